@@ -1,0 +1,129 @@
+"""Scene-occupancy average precision per future step, from score histograms."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import Tensor
+from torchmetrics import Metric
+
+
+def exact_average_precision(scores: np.ndarray | Tensor, labels: np.ndarray | Tensor) -> float:
+    """Exact (un-interpolated) AP, scikit-learn's ``average_precision_score`` definition.
+
+    ``AP = sum_k (R_k - R_{k-1}) P_k`` over the distinct score thresholds in descending order
+    (equal scores enter together), ``R_0 = 0``. 0 when there is no positive. Sorts all ``N`` inputs,
+    so meant for tests and small evaluations.
+
+    Args:
+        scores: ``(N,)`` scores, higher means positive.
+        labels: ``(N,)`` {0, 1} (or bool) ground truth.
+    """
+    if isinstance(scores, Tensor):
+        scores = scores.detach().cpu().numpy()
+    if isinstance(labels, Tensor):
+        labels = labels.detach().cpu().numpy()
+    s = np.asarray(scores, dtype=np.float64).reshape(-1)
+    y = np.asarray(labels).reshape(-1).astype(np.float64)
+    num_pos = y.sum()
+    if num_pos == 0 or s.size == 0:
+        return 0.0
+    order = np.argsort(-s, kind="stable")
+    s, y = s[order], y[order]
+    ends = np.append(np.flatnonzero(s[1:] != s[:-1]), s.size - 1)
+    tp = np.cumsum(y)[ends]
+    fp = (ends + 1) - tp
+    precision = tp / (tp + fp)
+    recall = tp / num_pos
+    d_recall = np.diff(recall, prepend=0.0)
+    return float(np.sum(d_recall * precision))
+
+
+def binned_average_precision(pos_hist: Tensor, neg_hist: Tensor) -> Tensor:
+    """AP from score histograms; ``(..., num_bins)`` counts over ascending equal-width bins.
+
+    Thresholds are the bin lower edges visited from the top bin down (a pixel is predicted positive
+    at threshold ``k / num_bins`` when its bin index is ``>= k``), so this is exactly
+    :func:`exact_average_precision` of the scores quantised to their bins:
+    ``AP = sum_k pos_k / P * TP_k / (TP_k + FP_k)`` with ``TP_k``, ``FP_k`` the counts in bins
+    ``>= k``. Returns ``(...)`` float64; 0 where there is no positive.
+    """
+    pos = torch.flip(pos_hist.double(), [-1])
+    neg = torch.flip(neg_hist.double(), [-1])
+    tp = torch.cumsum(pos, -1)
+    fp = torch.cumsum(neg, -1)
+    denom = tp + fp
+    precision = torch.where(denom > 0, tp / denom.clamp_min(1.0), torch.zeros_like(tp))
+    num_pos = tp[..., -1:]
+    d_recall = torch.where(num_pos > 0, pos / num_pos.clamp_min(1.0), torch.zeros_like(pos))
+    return (d_recall * precision).sum(-1)
+
+
+class OccupancyAP(Metric):
+    """Per-step scene-occupancy AP over every valid pixel of every frame.
+
+    States are two ``(num_steps, num_bins)`` long histograms (``sum`` reduce) of positive and
+    negative pixels over equal-width probability bins ``[k/n, (k+1)/n)`` (1.0 goes in the top bin),
+    so memory is constant in the number of pixels. AP per step is :func:`binned_average_precision`,
+    scikit-learn's step-wise definition applied to the scores rounded down to their bin. Ranking
+    inside a bin is lost (all its pixels become one tied threshold), which is why many bins are
+    needed: with the default 10000 the AP agrees with the exact value to ~1e-3 or better, whereas
+    e.g. 11 bins can be off by several points.
+
+    ``compute()`` returns ``{"ap_per_step": (T,), "avg_map": mean over steps,
+    "final_map": last step}`` (float64; a step without positives has AP 0, like scikit-learn).
+    """
+
+    is_differentiable = False
+    higher_is_better = True
+    full_state_update = False
+
+    pos_hist: Tensor
+    neg_hist: Tensor
+
+    def __init__(self, num_steps: int, num_bins: int = 10000, **kwargs) -> None:
+        super().__init__(**kwargs)
+        if num_steps < 1 or num_bins < 1:
+            raise ValueError("OccupancyAP: num_steps and num_bins must be positive")
+        self.num_steps = int(num_steps)
+        self.num_bins = int(num_bins)
+        shape = (self.num_steps, self.num_bins)
+        self.add_state(
+            "pos_hist", default=torch.zeros(shape, dtype=torch.long), dist_reduce_fx="sum"
+        )
+        self.add_state(
+            "neg_hist", default=torch.zeros(shape, dtype=torch.long), dist_reduce_fx="sum"
+        )
+
+    def update(self, probs: Tensor, target: Tensor, valid_mask: Tensor | None = None) -> None:
+        """Add a batch.
+
+        Args:
+            probs: ``(B, T, H, W)`` occupancy probabilities in [0, 1].
+            target: ``(B, T, H, W)`` {0, 1} (or bool) occupancy.
+            valid_mask: optional bool mask broadcastable to ``probs`` (e.g. ``(B, 1, H, W)``);
+                pixels where it is False are not counted.
+        """
+        if probs.ndim != 4 or probs.shape[1] != self.num_steps:
+            raise ValueError(
+                f"OccupancyAP: probs must be (B, {self.num_steps}, H, W), got {tuple(probs.shape)}"
+            )
+        if target.shape != probs.shape:
+            raise ValueError(f"OccupancyAP: target {tuple(target.shape)} != {tuple(probs.shape)}")
+        T, nb = self.num_steps, self.num_bins
+        dev = self.pos_hist.device
+        probs = probs.detach().to(dev)
+        bins = (probs.double() * nb).floor().long().clamp_(0, nb - 1)
+        flat = bins + torch.arange(T, device=dev).view(1, T, 1, 1) * nb  # step-major bin id
+        positive = target.detach().to(dev).bool()
+        if valid_mask is None:
+            valid = torch.ones_like(positive)
+        else:
+            valid = torch.broadcast_to(valid_mask.detach().to(dev).bool(), probs.shape)
+        self.pos_hist += torch.bincount(flat[valid & positive], minlength=T * nb).view(T, nb)
+        self.neg_hist += torch.bincount(flat[valid & ~positive], minlength=T * nb).view(T, nb)
+
+    def compute(self) -> dict[str, Tensor]:
+        """``{"ap_per_step": (T,), "avg_map": (), "final_map": ()}``."""
+        ap = binned_average_precision(self.pos_hist, self.neg_hist)
+        return {"ap_per_step": ap, "avg_map": ap.mean(), "final_map": ap[-1]}

@@ -1,0 +1,126 @@
+"""OccupancyAP and exact_average_precision against scikit-learn."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from sklearn.metrics import average_precision_score
+
+from pedpnp.metrics import OccupancyAP, exact_average_precision
+
+
+def _data(seed: int, B=3, T=3, H=48, W=48, p=0.15):
+    g = torch.Generator().manual_seed(seed)
+    target = torch.rand(B, T, H, W, generator=g) < p
+    logits = 1.5 * target.float() - 1.0 + torch.randn(B, T, H, W, generator=g)
+    return torch.sigmoid(logits).double(), target
+
+
+def _sk_per_step(probs, target, mask=None) -> np.ndarray:
+    out = []
+    for t in range(probs.shape[1]):
+        s, y = probs[:, t].reshape(-1), target[:, t].reshape(-1)
+        if mask is not None:
+            m = torch.broadcast_to(mask, probs.shape)[:, t].reshape(-1)
+            s, y = s[m], y[m]
+        out.append(average_precision_score(y.numpy(), s.numpy()))
+    return np.array(out)
+
+
+def test_many_bins_match_sklearn_and_few_bins_do_not() -> None:
+    """Inside a bin the ranking is lost (one tied threshold), so the binned AP is only close to the
+    exact one when bins are narrow: 10000 bins agree to 1e-3; 11 bins (0.1 wide) are off by more
+    than 1e-2."""
+    probs, target = _data(0)
+    want = _sk_per_step(probs, target)
+    fine, coarse = OccupancyAP(3, 10000), OccupancyAP(3, 11)
+    fine.update(probs, target)
+    coarse.update(probs, target)
+    out, out_coarse = fine.compute(), coarse.compute()
+    np.testing.assert_allclose(out["ap_per_step"].numpy(), want, atol=1e-3)
+    assert np.abs(out_coarse["ap_per_step"].numpy() - want).min() > 1e-2  # ~0.045 here
+    assert out["avg_map"].item() == pytest.approx(want.mean(), abs=1e-3)
+    assert out["final_map"].item() == pytest.approx(want[-1], abs=1e-3)
+    assert out["ap_per_step"].shape == (3,)
+
+
+@pytest.mark.parametrize("num_bins", [11, 257, 10000])
+def test_binned_ap_is_exact_ap_of_quantised_scores(num_bins: int) -> None:
+    probs, target = _data(1)
+    probs[0, 0, 0, :4] = torch.tensor([0.0, 1.0, 1.0, 0.5])  # the edges: 1.0 lands in the top bin
+    metric = OccupancyAP(3, num_bins)
+    metric.update(probs, target)
+    quantised = torch.clamp(torch.floor(probs * num_bins), max=num_bins - 1)
+    want = _sk_per_step(quantised, target)
+    np.testing.assert_allclose(metric.compute()["ap_per_step"].numpy(), want, atol=1e-9)
+    assert metric.pos_hist.sum() + metric.neg_hist.sum() == probs.numel()
+    assert metric.pos_hist.sum() == target.sum()
+
+
+def test_accumulation_equals_single_update_and_valid_mask() -> None:
+    probs, target = _data(2, B=6)
+    mask = torch.rand(6, 1, 48, 48, generator=torch.Generator().manual_seed(3)) < 0.6
+    one, many = OccupancyAP(3, 500), OccupancyAP(3, 500)
+    one.update(probs, target, mask)
+    for sl in (slice(0, 1), slice(1, 4), slice(4, 6)):
+        many.update(probs[sl], target[sl], mask[sl])
+    assert torch.equal(one.pos_hist, many.pos_hist) and torch.equal(one.neg_hist, many.neg_hist)
+    a, b = one.compute(), many.compute()
+    assert torch.equal(a["ap_per_step"], b["ap_per_step"])
+    # The mask drops pixels: same as scikit-learn on the masked, quantised subset.
+    quantised = torch.clamp(torch.floor(probs * 500), max=499)
+    np.testing.assert_allclose(a["ap_per_step"].numpy(), _sk_per_step(quantised, target, mask),
+                               atol=1e-9)  # fmt: skip
+    unmasked = OccupancyAP(3, 500)
+    unmasked.update(probs, target)
+    assert not torch.allclose(unmasked.compute()["ap_per_step"], a["ap_per_step"])
+
+
+def test_no_positive_step_is_zero_and_perfect_is_one() -> None:
+    probs, target = _data(4, T=2)
+    target[:, 0] = False
+    probs[:, 1] = target[:, 1].double() * 0.5 + 0.25  # positives 0.75, negatives 0.25
+    metric = OccupancyAP(2, 100)
+    metric.update(probs, target)
+    out = metric.compute()
+    assert out["ap_per_step"].tolist() == [0.0, 1.0]
+    assert out["avg_map"].item() == 0.5 and out["final_map"].item() == 1.0
+    with pytest.raises(ValueError):
+        metric.update(probs[:, :1], target[:, :1])
+
+
+def test_states_reduce_across_ranks() -> None:
+    probs, target = _data(5, B=4)
+    single, r0, r1, merged = (OccupancyAP(3, 1000) for _ in range(4))
+    single.update(probs, target)
+    r0.update(probs[:1], target[:1])
+    r1.update(probs[1:], target[1:])
+    sim = OccupancyAP(3, 1000)
+    for name, fx in sim._reductions.items():
+        assert fx is not None
+        setattr(sim, name, fx(torch.stack([getattr(r0, name), getattr(r1, name)])))
+    merged.merge_state(r0)
+    merged.merge_state(r1)
+    want = single.compute()["ap_per_step"]
+    assert torch.equal(sim.compute()["ap_per_step"], want)
+    assert torch.equal(merged.compute()["ap_per_step"], want)
+    assert not torch.equal(r0.compute()["ap_per_step"], want)
+
+
+def test_exact_average_precision_equals_sklearn() -> None:
+    rng = np.random.default_rng(0)
+    for trial in range(30):
+        n = int(rng.integers(1, 400))
+        y = rng.random(n) < rng.uniform(0.05, 0.9)
+        s = rng.normal(size=n) + y * rng.uniform(0, 2)
+        if trial % 2:
+            s = s.round(1)  # many ties
+        if y.sum() == 0:
+            assert exact_average_precision(s, y) == 0.0
+            continue
+        want = average_precision_score(y, s)
+        assert exact_average_precision(s, y) == pytest.approx(want, abs=1e-9)
+        assert exact_average_precision(torch.tensor(s), torch.tensor(y)) == pytest.approx(
+            want, abs=1e-9
+        )
