@@ -51,12 +51,12 @@ class BEVGrid:
     @property
     def height(self) -> int:
         """Number of rows (cells along y)."""
-        return int(round((self.y_max - self.y_min) / self.resolution))
+        return round((self.y_max - self.y_min) / self.resolution)
 
     @property
     def width(self) -> int:
         """Number of columns (cells along x)."""
-        return int(round((self.x_max - self.x_min) / self.resolution))
+        return round((self.x_max - self.x_min) / self.resolution)
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -176,7 +176,9 @@ def _frame_slots(batch_idx: Tensor, num_frames: int) -> tuple[Tensor, int]:
     order = torch.argsort(batch_idx, stable=True)
     counts = torch.bincount(batch_idx, minlength=num_frames)
     starts = torch.cumsum(counts, 0) - counts
-    slot_sorted = torch.arange(batch_idx.numel(), device=batch_idx.device) - starts[batch_idx[order]]
+    slot_sorted = (
+        torch.arange(batch_idx.numel(), device=batch_idx.device) - starts[batch_idx[order]]
+    )
     slots = torch.empty_like(slot_sorted)
     slots[order] = slot_sorted
     return slots, int(counts.max())
@@ -281,7 +283,7 @@ def rasterize_discs(
     out = np.zeros((t, grid.height, grid.width), np.uint8)
     if n == 0:
         return out
-    reach = int(math.ceil(radius / grid.resolution)) + 1
+    reach = math.ceil(radius / grid.resolution) + 1
     offs = np.arange(-reach, reach + 1)
     dr, dc = np.meshgrid(offs, offs, indexing="ij")
     rc = grid.pixel_index(centres)  # (N, T, 2)

@@ -36,7 +36,7 @@ class Voxelizer:
 
     @property
     def num_z(self) -> int:
-        return int(round((self.z_max - self.z_min) / self.z_res))
+        return round((self.z_max - self.z_min) / self.z_res)
 
     @property
     def channels(self) -> int:

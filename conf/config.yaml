@@ -1,0 +1,46 @@
+# pedpnp: the composed config of `python -m pedpnp.train`. Groups: data model backbone loss
+# curriculum trainer logger scale. `scale` comes last so it sets sizes for every group; command-line
+# overrides win over all of them.
+defaults:
+  - _self_
+  - data: simtown
+  - model: fcn
+  - backbone: pixor
+  - loss: default
+  - curriculum: gt_only
+  - trainer: default
+  - logger: mlflow
+  - scale: cpu
+
+seed: 0
+experiment_name: pedpnp
+# What `train` returns (for sweepers) and what ModelCheckpoint keeps the best of.
+optimized_metric: val/scene_avg_map
+optimized_mode: max
+# Centre distance (m) for matching detections to ground truth: motion targets and motion metrics.
+match_radius: 0.5
+
+optim:
+  lr: 1.0e-3
+
+detection:
+  pos_radius: 0.75      # anchor positive within this distance (m) of a detectable centroid
+  min_points: 1         # pedestrians with fewer LiDAR points are neither targets nor counted by AP
+  score_threshold: 0.1  # decoded detections below this are dropped before NMS
+  nms_radius: 0.3       # distance NMS (paper)
+  pre_nms_top_k: 256
+  max_detections: 64
+  box_size: [0.6, 0.6]
+  header_width: 64
+
+metrics:
+  ap_thresholds: [0.5]
+
+hydra:
+  run:
+    dir: outputs/${now:%Y-%m-%d_%H-%M-%S.%f}
+  sweep:
+    dir: multirun/${now:%Y-%m-%d_%H-%M-%S.%f}
+    subdir: ${hydra.job.num}
+  job:
+    chdir: false

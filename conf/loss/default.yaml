@@ -1,0 +1,8 @@
+# L = λ1 L_class + λ2 L_reg + λ3 L_pred + λ4 L_scene (paper: 1, 1, 1, 0.5).
+weights:
+  _target_: pedpnp.losses.LossWeights
+  class_: 1.0
+  reg: 1.0
+  pred: 1.0
+  scene: 0.5
+hard_negative_ratio: 3.0

@@ -1,0 +1,28 @@
+# @package _global_
+# The default: trains in minutes on a 2-core CPU.
+grid:
+  x_min: -20.0
+  x_max: 20.0
+  y_min: -20.0
+  y_max: 20.0
+  resolution: 0.25   # input voxel size (m); the scene grid is 4x coarser (1 m)
+  z_min: 0.0
+  z_max: 2.5
+  z_res: 0.25
+  num_sweeps: 5
+  horizon: 3.0
+  dt: 0.5
+actor_grid:
+  height: 32
+  width: 32
+  resolution: 0.5
+  offset_x: 0.0
+backbone:
+  lidar_widths: [16, 32, 64, 96]
+  lidar_layers: [1, 2, 2, 2]
+  map_widths: [8, 16, 32, 32]
+  map_layers: [1, 1, 2, 2]
+  header_width: 64
+  header_layers: 3
+trainer:
+  max_epochs: 12

@@ -1,0 +1,9 @@
+_target_: lightning.Trainer
+accelerator: auto
+devices: 1
+max_epochs: 10
+log_every_n_steps: 10
+gradient_clip_val: 10.0
+num_sanity_val_steps: 0
+enable_progress_bar: true
+deterministic: false

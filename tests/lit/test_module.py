@@ -1,0 +1,146 @@
+"""The LightningModule on hand-made batches: overfitting, empty frames, evaluation path."""
+
+import torch
+
+from pedpnp.data.types import Batch
+from pedpnp.geometry import BEVGrid, rasterize_discs
+from pedpnp.lit.curriculum import Curriculum
+from pedpnp.lit.module import PnPModule
+from pedpnp.losses import LossWeights
+from pedpnp.models.backbone import TwoStreamBackbone
+from pedpnp.models.heads.fcn import FCNHead
+
+INPUT = BEVGrid(-6.4, 6.4, -6.4, 6.4, 0.4)  # 32 x 32 -> scene 8 x 8 at 1.6 m
+ACTOR = BEVGrid.centred(8, 8, 0.5)
+T = 2
+
+
+def make_module(curriculum: Curriculum | None = None) -> PnPModule:
+    def backbone(**kw):
+        return TwoStreamBackbone(
+            lidar_widths=(8, 8, 16, 16),
+            lidar_layers=(1, 1, 1, 1),
+            map_widths=(4, 4, 8, 8),
+            map_layers=(1, 1, 1, 1),
+            header_width=16,
+            header_layers=2,
+            **kw,
+        )
+
+    def head(**kw):
+        return FCNHead(width=8, layers=1, **kw)
+
+    return PnPModule(
+        backbone=backbone,
+        head=head,
+        input_grid=INPUT,
+        actor_grid=ACTOR,
+        lidar_channels=3,
+        map_channels=2,
+        num_steps=T,
+        detection={"pos_radius": 1.0, "header_width": 16, "score_threshold": 0.05},
+        loss=LossWeights(),
+        curriculum=curriculum or Curriculum(warmup_steps=0, drop=0.0, floor=1.0),
+    )
+
+
+def make_batch(seed: int = 0, actors_per_frame: tuple[int, ...] = (3, 2)) -> Batch:
+    g = torch.Generator().manual_seed(seed)
+    b = len(actors_per_frame)
+    n = sum(actors_per_frame)
+    boxes = torch.zeros(n, 5)
+    boxes[:, :2] = torch.rand(n, 2, generator=g) * 8 - 4
+    boxes[:, 2] = torch.rand(n, generator=g) * 6 - 3
+    boxes[:, 3:] = 0.6
+    vel = torch.stack([torch.cos(boxes[:, 2]), torch.sin(boxes[:, 2])], -1)
+    steps = torch.arange(1, T + 1).float()[None, :, None]
+    future = boxes[:, None, :2] + 0.5 * steps * vel[:, None]
+    batch_idx = torch.repeat_interleave(torch.arange(b), torch.tensor(actors_per_frame))
+    lidar = torch.zeros(b, 3, *INPUT.shape)
+    rc = INPUT.pixel_index(boxes[:, :2])
+    lidar[batch_idx, 0, rc[:, 0], rc[:, 1]] = 1.0  # a pedestrian shows as occupied voxels
+    occ = torch.zeros(b, T, 8, 8)
+    for f in range(b):
+        sel = batch_idx == f
+        grid = INPUT.scaled(4)
+        occ[f] = torch.from_numpy(
+            rasterize_discs(
+                future[sel].numpy(), torch.ones(int(sel.sum()), T).bool().numpy(), grid, 0.3
+            )
+        )
+    return Batch(
+        lidar=lidar,
+        map=torch.rand(b, 2, *INPUT.shape, generator=g).round(),
+        gt_boxes=boxes,
+        gt_future=future,
+        gt_future_valid=torch.ones(n, T, dtype=torch.bool),
+        gt_num_points=torch.full((n,), 10),
+        batch_idx=batch_idx,
+        occupancy=occ,
+        meta=[{} for _ in range(b)],
+    )
+
+
+def test_overfits_one_fixed_batch():
+    torch.manual_seed(0)
+    module = make_module()
+    batch = make_batch()
+    opt = torch.optim.Adam(module.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(80):
+        opt.zero_grad()
+        loss = module.training_step(batch, 0)
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert losses[-1] < losses[0] / 4, (losses[0], losses[-1])
+
+
+def test_gradients_reach_the_backbone_through_roi_align():
+    module = make_module()
+    batch = make_batch()
+    context = module.backbone(batch.lidar, batch.map)
+    context.retain_grad()
+    out = module.head(context, batch.gt_boxes, batch.batch_idx)
+    nll, inside = out.motion.nll_world(batch.gt_future, batch.gt_boxes[:, :3])
+    nll[inside].sum().backward()
+    assert context.grad.abs().sum() > 0
+    assert module.backbone.lidar.blocks[0].body[0][0].weight.grad.abs().sum() > 0
+
+
+def test_frames_without_pedestrians_train_and_evaluate():
+    module = make_module(Curriculum(warmup_steps=0, drop=0.0, start=0.0, floor=0.0))
+    batch = make_batch(actors_per_frame=(0, 0))
+    loss = module.training_step(batch, 0)
+    assert torch.isfinite(loss)
+    loss.backward()
+    module.eval()
+    with torch.no_grad():
+        module.validation_step(batch, 0)
+    module.on_validation_epoch_end = lambda: None  # no trainer to log into
+    out = module.metrics["val"]["scene"].compute()
+    assert torch.isfinite(out["avg_map"]) or out["avg_map"].isnan()
+
+
+def test_training_on_detections_uses_matched_targets():
+    module = make_module(Curriculum(warmup_steps=0, drop=0.0, start=0.0, floor=0.0))
+    batch = make_batch()
+    with torch.no_grad():
+        context = module.backbone(batch.lidar, batch.map)
+        scores, offsets = module.detector(context)
+    # plant confident detections exactly at the truths of frame 0 only
+    grid = module.scene_grid
+    scores = torch.full_like(scores, -10.0)
+    sel = batch.batch_idx == 0
+    rc = grid.pixel_index(batch.gt_boxes[sel, :2])
+    scores[0, rc[:, 0], rc[:, 1]] = 10.0
+    centres = grid.cell_centres()[rc[:, 0], rc[:, 1]]
+    offsets = torch.zeros_like(offsets)
+    offsets[0, 0, rc[:, 0], rc[:, 1]] = (batch.gt_boxes[sel, 0] - centres[:, 0]) / grid.resolution
+    offsets[0, 1, rc[:, 0], rc[:, 1]] = (batch.gt_boxes[sel, 1] - centres[:, 1]) / grid.resolution
+    offsets[0, 3] = 1.0
+    boxes, frames, future, valid = module._training_boxes(batch, scores, offsets)
+    assert (frames == 0).all() and len(boxes) == int(sel.sum())
+    d = torch.cdist(boxes[:, :2], batch.gt_boxes[sel, :2]).argmin(1)
+    assert torch.allclose(future, batch.gt_future[sel][d])
+    assert valid.all()
