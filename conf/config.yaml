@@ -4,7 +4,7 @@
 defaults:
   - _self_
   - data: simtown
-  - model: fcn
+  - model: sagnn
   - backbone: pixor
   - loss: default
   - curriculum: gt_only

@@ -42,7 +42,7 @@ def test_smoke_training_logs_one_complete_mlflow_run(smoke_run):
     run = runs[0]
     assert run.info.status == "FINISHED"
     params = run.data.params
-    assert params["model._target_"] == "pedpnp.models.heads.fcn.FCNHead"
+    assert params["model._target_"] == "pedpnp.models.sagnn.SAGNNHead"
     assert params["grid.resolution"] == "0.4"
     for key in ("val/det_ap_0.5", "val/scene_avg_map", "val/scene_final_map", "val/motion_nll"):
         assert len(client.get_metric_history(run.info.run_id, key)) == 2, key  # one per epoch

@@ -1,6 +1,9 @@
-# Per-actor FCN over rotated RoI features; no interaction; scene occupancy = P_agg.
-_target_: pedpnp.models.heads.fcn.FCNHead
-_partial_: true
-width: 32
-layers: 3
+# Ablation "FCN": per-actor FCN on rotated RoI features, no CoordConv, no messages; scene = P_agg.
+defaults:
+  - _base
+  - _self_
+
 coordconv: false
+actor_actor: false
+actor_scene: false
+scene_actor: false

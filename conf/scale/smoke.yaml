@@ -25,8 +25,12 @@ backbone:
   header_width: 16
   header_layers: 2
 model:
-  width: 8
-  layers: 1
+  state_channels: 8
+  emb_channels: 4
+  message_channels: 16
+  scene_channels: 8
+  rounds: 1
+  actor_layers: 1
 detection:
   pos_radius: 1.0
   header_width: 16

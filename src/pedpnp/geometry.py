@@ -169,7 +169,7 @@ def warp_affines(src_grid: BEVGrid, dst_grid: BEVGrid, dst_to_src: Tensor) -> Te
     return src_n @ dst_to_src @ dst_m
 
 
-def _frame_slots(batch_idx: Tensor, num_frames: int) -> tuple[Tensor, int]:
+def frame_slots(batch_idx: Tensor, num_frames: int) -> tuple[Tensor, int]:
     """Position of each actor within its frame and the largest actor count of any frame."""
     if batch_idx.numel() == 0:
         return batch_idx.clone(), 0
@@ -210,7 +210,7 @@ def rotated_roi_align(
         return features.new_zeros(0, c, h, w)
     theta = warp_affines(scene_grid, actor_grid, se2_matrix(poses.float()).to(features))
     grid = _sample_grid(theta, (h, w))  # (N, h, w, 2)
-    slots, n_max = _frame_slots(batch_idx, b)
+    slots, n_max = frame_slots(batch_idx, b)
     padded = grid.new_full((b, n_max, h, w, 2), 2.0)  # out-of-range: sampled as zeros
     padded[batch_idx, slots] = grid
     out = F.grid_sample(
@@ -237,6 +237,25 @@ def actor_to_scene(
     theta = warp_affines(actor_grid, scene_grid, scene_to_actor)
     grid = _sample_grid(theta, scene_grid.shape)
     return F.grid_sample(actor_maps, grid, mode="bilinear", align_corners=False)
+
+
+def actor_to_actor(
+    maps: Tensor, src_poses: Tensor, dst_poses: Tensor, actor_grid: BEVGrid
+) -> Tensor:
+    """``T_{j->i}``: each sender's map ``(E, C, h_I, w_I)`` resampled onto its receiver's actor grid.
+
+    ``src_poses``, ``dst_poses`` ``(E, 3)``: sender and receiver poses in the ego frame. A feature at
+    a world point of the sender's map lands at the same world point in the receiver's map; cells of
+    the receiver's grid outside the sender's grid get 0. One ``grid_sample`` for all edges.
+    """
+    e = maps.shape[0]
+    if e == 0:
+        return maps.new_zeros(0, maps.shape[1], *actor_grid.shape)
+    src_m = se2_matrix(src_poses.float()).to(maps)
+    dst_m = se2_matrix(dst_poses.float()).to(maps)
+    theta = warp_affines(actor_grid, actor_grid, se2_inverse(src_m) @ dst_m)
+    grid = _sample_grid(theta, actor_grid.shape)
+    return F.grid_sample(maps, grid, mode="bilinear", align_corners=False)
 
 
 def aggregate_occupancy(

@@ -8,7 +8,7 @@ from pedpnp.lit.curriculum import Curriculum
 from pedpnp.lit.module import PnPModule
 from pedpnp.losses import LossWeights
 from pedpnp.models.backbone import TwoStreamBackbone
-from pedpnp.models.heads.fcn import FCNHead
+from pedpnp.models.sagnn import SAGNNHead
 
 INPUT = BEVGrid(-6.4, 6.4, -6.4, 6.4, 0.4)  # 32 x 32 -> scene 8 x 8 at 1.6 m
 ACTOR = BEVGrid.centred(8, 8, 0.5)
@@ -28,7 +28,15 @@ def make_module(curriculum: Curriculum | None = None) -> PnPModule:
         )
 
     def head(**kw):
-        return FCNHead(width=8, layers=1, **kw)
+        return SAGNNHead(
+            state_channels=8,
+            actor_layers=1,
+            actor_actor=False,
+            actor_scene=False,
+            scene_actor=False,
+            coordconv=False,
+            **kw,
+        )
 
     return PnPModule(
         backbone=backbone,

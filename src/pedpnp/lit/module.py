@@ -29,7 +29,7 @@ from pedpnp.losses import (
 )
 from pedpnp.metrics import DetectionAP, MotionNLL, OccupancyAP, greedy_match
 from pedpnp.models.detection import DetectionHeader, Detections, decode, encode_targets
-from pedpnp.models.heads.fcn import HeadOutput
+from pedpnp.models.heads.categorical import HeadOutput
 
 
 class PnPModule(L.LightningModule):

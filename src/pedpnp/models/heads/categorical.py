@@ -49,3 +49,20 @@ class CategoricalMotion:
     def nll_world(self, future: Tensor, poses: Tensor) -> tuple[Tensor, Tensor]:
         """:meth:`nll` of ego-frame ``future (N, T, 2)`` for actors at ``poses (N, 3)``."""
         return self.nll(world_to_actor(poses, future))
+
+
+@dataclass
+class HeadOutput:
+    """What every prediction head returns: ``motion`` (with ``pmf``/``nll``) and ``scene``
+    occupancy probabilities ``(B, T, H_s, W_s)``."""
+
+    motion: CategoricalMotion
+    scene: Tensor
+
+
+def coord_channels(actor_grid: BEVGrid, n: int, device: torch.device) -> Tensor:
+    """CoordConv channels ``(n, 2, h_I, w_I)``: actor-frame x and y of each cell, in [-1, 1]."""
+    xy = actor_grid.cell_centres(device)  # (h, w, 2)
+    lo = torch.tensor([actor_grid.x_min, actor_grid.y_min], device=device)
+    hi = torch.tensor([actor_grid.x_max, actor_grid.y_max], device=device)
+    return (2 * (xy - lo) / (hi - lo) - 1).permute(2, 0, 1)[None].expand(n, -1, -1, -1)

@@ -1,0 +1,12 @@
+# Shared by the five SA-GNN ablation configs: one head, switches decide what runs.
+# Sizes here are `scale=cpu`'s; scale files override them.
+_target_: pedpnp.models.sagnn.SAGNNHead
+_partial_: true
+state_channels: 32    # D_s, actor node state width
+emb_channels: 16      # F_emb output; F_actor sees 2 x this (paper: 2 x 96 = 192)
+message_channels: 64  # D', vector message width (paper: 256)
+scene_channels: 32    # D_S, scene node state width
+rounds: 2             # K message-passing rounds: the paper does not give it
+neighbours: 6         # k nearest (paper)
+radius: 32.0          # m (paper)
+actor_layers: 2       # 3x3 layers of O_actor
