@@ -50,12 +50,10 @@ def test_smoke_training_logs_one_complete_mlflow_run(smoke_run):
     assert 0.0 <= run.data.metrics["test/scene_avg_map"] <= 1.0
     artifacts = {a.path for a in client.list_artifacts(run.info.run_id)}
     assert "config.yaml" in artifacts
-    ckpts = [a.path for a in client.list_artifacts(run.info.run_id, "model/checkpoints")]
-    assert ckpts, artifacts
-    files = [
-        f.path
-        for c in ckpts
-        for f in client.list_artifacts(run.info.run_id, c)
-        if f.path.endswith(".ckpt")
-    ]
-    assert files, ckpts
+
+    def walk(path=None):
+        for f in client.list_artifacts(run.info.run_id, path):
+            yield from walk(f.path) if f.is_dir else [f.path]
+
+    ckpts = [p for p in walk() if p.endswith(".ckpt")]
+    assert ckpts, artifacts  # Lightning's MLflow logger uploads the checkpoints at the end

@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import json
 import math
 import socket
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -276,25 +280,7 @@ def test_states_reduce_across_ranks() -> None:
     )
 
 
-def _ddp_worker(rank: int, port: int, data: dict, results) -> None:
-    import torch.distributed as dist
-
-    dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=2)
-    try:
-        det, occ, nll = DetectionAP(thresholds=(0.5, 1.0)), OccupancyAP(2, 100), MotionNLL(3)
-        if rank == 0:  # rank 1 gets no detection batch at all (the empty-rank corner case)
-            for b in data["det"]:
-                det.update(*b)
-        occ.update(*data["occ"][rank])
-        nll.update(*data["nll"][rank])
-        out = {**det.compute(), **occ.compute(), **nll.compute()}
-        results[rank] = {k: v.tolist() for k, v in out.items()}
-    finally:
-        dist.destroy_process_group()
-
-
-def test_ddp_gloo_two_ranks_equal_single_process() -> None:
-    mp = torch.multiprocessing.get_context("fork")
+def test_ddp_gloo_two_ranks_equal_single_process(tmp_path) -> None:
     rng = np.random.default_rng(2)
     g = torch.Generator().manual_seed(0)
     occ = [
@@ -315,15 +301,28 @@ def test_ddp_gloo_two_ranks_equal_single_process() -> None:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    with mp.Manager() as manager:
-        results = manager.dict()
-        procs = [mp.Process(target=_ddp_worker, args=(r, port, data, results)) for r in range(2)]
+    torch.save(data, tmp_path / "data.pt")
+    worker = Path(__file__).with_name("_ddp_worker.py")
+    procs = [
+        subprocess.Popen(
+            [
+                sys.executable,
+                str(worker),
+                str(r),
+                str(port),
+                str(tmp_path / "data.pt"),
+                str(tmp_path / f"rank{r}.json"),
+            ],
+        )
+        for r in range(2)
+    ]
+    try:
+        codes = [p.wait(timeout=120) for p in procs]
+    finally:
         for p in procs:
-            p.start()
-        for p in procs:
-            p.join(60)
-        assert all(p.exitcode == 0 for p in procs)
-        results = dict(results)
+            p.kill()
+    assert codes == [0, 0]
+    results = {r: json.loads((tmp_path / f"rank{r}.json").read_text()) for r in range(2)}
     for r in range(2):
         assert results[r].keys() == want.keys()
         for k in want:
