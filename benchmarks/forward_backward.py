@@ -1,0 +1,134 @@
+"""Forward + backward time and peak memory of one frame, per model and actor count.
+
+    python benchmarks/forward_backward.py --scale paper --models sagnn fcn --actors 10 30 60
+
+Each (model, actors) case runs in a fresh subprocess so its peak resident memory is its own. The
+frame is random (LiDAR occupancy at 5 %, a random map, actors spread over the region): timings do not
+depend on content. Writes JSON with machine info to ``benchmarks/results/``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+
+
+def machine_info() -> dict:
+    import torch
+
+    return {
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "cpu": platform.processor() or platform.machine(),
+        "cores": os.cpu_count(),
+        "threads": torch.get_num_threads(),
+        "device": "cuda:" + torch.cuda.get_device_name(0) if torch.cuda.is_available() else "cpu",
+    }
+
+
+def run_case(scale: str, model: str, actors: int, repeats: int, device: str) -> dict:
+    """One case in this process: build from the composed config, time fwd+bwd."""
+    import torch
+    from hydra import compose, initialize_config_dir
+
+    from pedpnp.train import build
+
+    with initialize_config_dir(version_base="1.3", config_dir=str(HERE.parent / "conf")):
+        cfg = compose("config", overrides=[f"scale={scale}", f"model={model}"])
+    _, module = build(cfg)
+    module = module.to(device).train()
+    grid = module.input_grid
+    g = torch.Generator().manual_seed(0)
+    c_lidar = module.backbone.lidar.blocks[0].body[0][0].in_channels
+    c_map = module.backbone.map.blocks[0].body[0][0].in_channels
+    lidar = (torch.rand(1, c_lidar, *grid.shape, generator=g) < 0.05).float().to(device)
+    raster = (torch.rand(1, c_map, *grid.shape, generator=g) < 0.3).float().to(device)
+    boxes = torch.zeros(actors, 5)
+    boxes[:, 0] = grid.x_min + 4 + torch.rand(actors, generator=g) * (grid.x_max - grid.x_min - 8)
+    boxes[:, 1] = grid.y_min + 4 + torch.rand(actors, generator=g) * (grid.y_max - grid.y_min - 8)
+    boxes[:, 2] = torch.rand(actors, generator=g) * 6.28 - 3.14
+    boxes = boxes.to(device)
+    batch_idx = torch.zeros(actors, dtype=torch.long, device=device)
+    target = boxes[:, None, :2].expand(-1, module.num_steps, -1) + 0.5
+
+    def step() -> dict[str, float]:
+        times = {}
+        t0 = time.perf_counter()
+        context = module.backbone(lidar, raster)
+        scores, offsets = module.detector(context)
+        t1 = time.perf_counter()
+        out = module.head(context, boxes, batch_idx)
+        nll, _ = out.motion.nll_world(target, boxes[:, :3])
+        loss = nll.mean() + out.scene.mean() + scores.mean() + offsets.mean()
+        t2 = time.perf_counter()
+        loss.backward()
+        if device.startswith("cuda"):
+            torch.cuda.synchronize()
+        t3 = time.perf_counter()
+        times.update(
+            backbone_fwd_s=t1 - t0, head_fwd_s=t2 - t1, backward_s=t3 - t2, total_s=t3 - t0
+        )
+        module.zero_grad(set_to_none=True)
+        return times
+
+    step()  # warm-up
+    runs = [step() for _ in range(repeats)]
+    best = min(runs, key=lambda r: r["total_s"])
+    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    out = {"scale": scale, "model": model, "actors": actors, **best, "peak_rss_mb": peak_mb}
+    if device.startswith("cuda"):
+        out["peak_cuda_mb"] = torch.cuda.max_memory_allocated() / 2**20
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--scale", default="paper")
+    parser.add_argument("--models", nargs="+", default=["sagnn", "fcn"])
+    parser.add_argument("--actors", nargs="+", type=int, default=[30])
+    parser.add_argument("--repeats", type=int, default=1)
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--case", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--out", default=str(HERE / "results"))
+    args = parser.parse_args()
+    if args.case:
+        res = run_case(args.scale, args.models[0], args.actors[0], args.repeats, args.device)
+        print(json.dumps(res))
+        return
+    results = []
+    for model in args.models:
+        for n in args.actors:
+            cmd = [sys.executable, __file__, "--case", "--scale", args.scale, "--models", model]
+            cmd += ["--actors", str(n), "--repeats", str(args.repeats), "--device", args.device]
+            proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
+            if proc.returncode != 0:
+                print(proc.stderr[-3000:], file=sys.stderr)
+                raise SystemExit(f"case {model} x {n} failed")
+            res = json.loads(proc.stdout.strip().splitlines()[-1])
+            print(
+                f"{model:16s} actors={n:3d}  total {res['total_s']:.2f} s  (backbone fwd "
+                f"{res['backbone_fwd_s']:.2f}, head fwd {res['head_fwd_s']:.2f}, backward "
+                f"{res['backward_s']:.2f})  peak RSS {res['peak_rss_mb']:.0f} MB",
+                flush=True,
+            )
+            results.append(res)
+    stamp = datetime.now(timezone.utc).strftime("%Y-%m-%d")
+    out_dir = Path(args.out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / f"{stamp}-forward_backward-{args.scale}-{platform.node() or 'host'}.json"
+    path.write_text(json.dumps({"machine": machine_info(), "results": results}, indent=2))
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()
