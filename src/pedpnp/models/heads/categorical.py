@@ -50,6 +50,14 @@ class CategoricalMotion:
         """:meth:`nll` of ego-frame ``future (N, T, 2)`` for actors at ``poses (N, 3)``."""
         return self.nll(world_to_actor(poses, future))
 
+    def loss_world(self, future: Tensor, poses: Tensor) -> tuple[Tensor, Tensor]:
+        """Training loss per (actor, step) and where it applies: the categorical NLL.
+
+        Every motion type implements this (Gaussian heads: their density NLL; sample heads: the
+        variety loss), so the LightningModule trains any head the same way.
+        """
+        return self.nll_world(future, poses)
+
 
 @dataclass
 class HeadOutput:
