@@ -26,7 +26,7 @@ sim:
   dt: ${grid.dt}
   frames_per_scene: 8
   frame_stride: 1.0
-  num_pedestrians: 30
+  num_pedestrians: 40
   num_parked_cars: 10
   beams: 32
   azimuth_steps: 720

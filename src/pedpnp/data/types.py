@@ -21,7 +21,8 @@ class RawFrame:
     Shapes: ``points (P, 4)`` x, y, z, sweep (0 = t0, k = k sweeps earlier), already compensated
     into the t0 ego frame; ``map (M, H, W)`` uint8 on the input grid; ``gt_boxes (N, 5)`` x, y,
     heading, length, width; ``gt_future (N, T, 2)``; ``gt_future_valid (N, T)``;
-    ``gt_num_points (N,)``.
+    ``gt_num_points (N,)``. ``extras`` holds optional source-specific arrays that models never
+    read (SimTown: per-actor ``behaviour (N,)`` bits and ``track_id (N,)``, ``occluders (K, 7)``).
     """
 
     points: np.ndarray
@@ -31,6 +32,7 @@ class RawFrame:
     gt_future_valid: np.ndarray
     gt_num_points: np.ndarray
     meta: dict[str, Any] = field(default_factory=dict)
+    extras: dict[str, np.ndarray] = field(default_factory=dict)
 
     def validate(self, source: str = "frame") -> None:
         """Raise ``ValueError`` naming ``source`` and the field when a shape or dtype is off."""

@@ -13,7 +13,7 @@ import pytest
 from pedpnp.data.sim import MAP_CHANNELS, SimConfig, load_scene, simulate_scene, write_split
 from pedpnp.data.sim.agents import PedTracks
 from pedpnp.data.sim.generate import render_frames, save_scene, sim_config_hash, timeline
-from pedpnp.data.sim.world import World
+from pedpnp.data.sim.world import Signals, World
 
 SMALL = dict(
     x_min=-12.0,
@@ -110,12 +110,17 @@ def _wall_world():
     return World(
         x_lo=-100.0,
         x_hi=100.0,
+        y_lim=100.0,
         lane_width=3.5,
         parking_width=2.0,
         sidewalk_width=3.0,
-        crosswalks=np.zeros(0),
+        cross_x=500.0,
+        cross_lane=3.0,
+        crosswalks=np.zeros((0, 5)),
+        driveways=np.zeros((0, 4)),
         buildings=wall,
         cars=np.zeros((0, 6)),
+        signals=Signals(10.0, 10.0, 0.0, 20.0, 6.0, 0.0),
     )
 
 

@@ -1,4 +1,4 @@
-"""The street and its map raster: channels where the geometry says, in the t0 ego frame."""
+"""The town and its map raster: channels where the geometry says, in the t0 ego frame."""
 
 from __future__ import annotations
 
@@ -6,11 +6,13 @@ import numpy as np
 import pytest
 
 from pedpnp.data.sim.world import (
-    CROSSWALK_WIDTH,
+    G_CROSS,
+    G_MAIN,
     MAP_CHANNELS,
     make_world,
     points_in_boxes,
     rasterize_map,
+    segment_hits_boxes,
 )
 from pedpnp.geometry import BEVGrid
 
@@ -30,86 +32,92 @@ def _at(raster, grid, xy_ego):
     return raster[:, r, c]
 
 
-def test_shape_dtype_and_binary(world):
-    m = rasterize_map(world, GRID, np.array([0.0, -world.lane_width / 2, 0.0]))
+def test_shape_dtype_binary_and_exclusive_areas(world):
+    m = rasterize_map(world, GRID, np.array([world.cross_x, -world.lane_width / 2, 0.0]))
     assert m.shape == (len(MAP_CHANNELS), 160, 160) and m.dtype == np.uint8
     assert set(np.unique(m)) <= {0, 1}
-    assert m[CH["road"]].any() and m[CH["sidewalk"]].any() and m[CH["building"]].any()
-    # road, sidewalk and building never overlap
+    for name in ("road", "sidewalk", "building", "crosswalk", "intersection", "stop_line"):
+        assert m[CH[name]].any(), name
     assert (m[CH["road"]].astype(int) + m[CH["sidewalk"]] + m[CH["building"]]).max() == 1
+    # signals only on crosswalks, never both colours
+    sig = m[CH["signal_green"]].astype(int) + m[CH["signal_red"]]
+    assert sig.max() <= 1 and not (sig & (1 - m[CH["crosswalk"]])).any()
 
 
 def test_channels_where_geometry_says(world):
-    ego_x = 7.3
-    ego = np.array([ego_x, -world.lane_width / 2, 0.0])
+    xi = world.cross_x
+    ego = np.array([xi, -world.lane_width / 2, 0.0])  # ego at the intersection's x
     m = rasterize_map(world, GRID, ego)
-    ey = world.lane_width / 2  # ego-frame y of the world road centre line
-    under = _at(m, GRID, [0.1, 0.1])
-    assert under[CH["road"]] == 1 and under[CH["building"]] == 0 and under[CH["sidewalk"]] == 0
-    assert (
-        _at(m, GRID, [0.0, ey + 0.01])[CH["lane_divider"]] == 1 or world.on_crosswalk_x(ego_x) >= 0
-    )
-    # the divider is one line: no divider a lane away
-    assert _at(m, GRID, [0.0, ey + world.lane_width / 2])[CH["lane_divider"]] == 0
-    # sidewalk centre on both sides
-    for s in (-1, 1):
-        y_world = s * (world.curb + world.sidewalk_width / 2)
-        cell = _at(m, GRID, [0.0, y_world + world.lane_width / 2])
-        assert cell[CH["sidewalk"]] == 1 and cell[CH["road"]] == 0
-    # parking lane, away from crosswalks
-    xs = np.arange(-19.0, 19.0, 0.5)
-    free = world.on_crosswalk_x(xs + ego_x, margin=-0.5) < 0
-    x_free = xs[free][0]
-    y_park = -(world.lane_width + world.parking_width / 2)
-    cell = _at(m, GRID, [x_free, y_park + world.lane_width / 2])
-    assert cell[CH["parking"]] == 1 and cell[CH["road"]] == 1
-    # a building centre inside the grid is a building cell
+    ey = world.lane_width / 2  # ego-frame y of the main street's centre line
+    assert _at(m, GRID, [0.1, 0.1])[CH["intersection"]] == 1
+    # corner squares are sidewalk; the cross street beyond the crosswalks is road, not intersection
+    c = world.cross_curb + world.sidewalk_width / 2
+    for sx in (-1, 1):
+        for sy in (-1, 1):
+            cell = _at(m, GRID, [sx * c, sy * (world.curb + world.sidewalk_width / 2) + ey])
+            assert cell[CH["sidewalk"]] == 1 and cell[CH["road"]] == 0
+    far = _at(m, GRID, [0.3, world.outer + 3.0 + ey])
+    assert far[CH["road"]] == 1 and far[CH["intersection"]] == 0 and far[CH["crosswalk"]] == 0
+    # crosswalks across the main street join the corners
+    for sx in (-1, 1):
+        cell = _at(m, GRID, [sx * c, ey])
+        assert cell[CH["crosswalk"]] == 1 and cell[CH["road"]] == 1
+    # a building row beyond the main sidewalk, away from the cross street
     b = world.buildings
-    bx, by = b[:, 0] - ego_x, b[:, 1] + world.lane_width / 2
+    bx, by = b[:, 0] - xi, b[:, 1] + ey
     inside = (np.abs(bx) < 18) & (np.abs(by) < 18) & (b[:, 3] > 2)
-    if inside.any():
-        j = np.flatnonzero(inside)[0]
-        assert _at(m, GRID, [bx[j], by[j]])[CH["building"]] == 1
-    # far to the side (>= building line): building or an alley, never road
-    far = _at(m, GRID, [0.0, -(world.outer + 1.0) + world.lane_width / 2])
-    assert far[CH["road"]] == 0 and far[CH["sidewalk"]] == 0
+    assert inside.any()
+    j = np.flatnonzero(inside)[0]
+    assert _at(m, GRID, [bx[j], by[j]])[CH["building"]] == 1
 
 
-def test_crosswalk_channel_spans_the_road(world):
-    cx = world.crosswalks[0]
-    ego = np.array([cx - 5.0, -world.lane_width / 2, 0.0])
-    m = rasterize_map(world, GRID, ego)
-    for y_world in np.linspace(-world.curb + 0.2, world.curb - 0.2, 7):
-        cell = _at(m, GRID, [5.0, y_world + world.lane_width / 2])
-        assert cell[CH["crosswalk"]] == 1 and cell[CH["road"]] == 1 and cell[CH["parking"]] == 0
-    x_off = 5.0 + CROSSWALK_WIDTH / 2 + 0.5
-    off = _at(m, GRID, [x_off, 0.0])
-    assert off[CH["crosswalk"]] == int(world.on_crosswalk_x(x_off + ego[0]) >= 0)
-    assert off[CH["road"]] == 1
+def test_signal_channels_follow_the_phase(world):
+    xi = world.cross_x
+    ego = np.array([xi, 0.0, 0.0])
+    sig = world.signals
+    ts = np.arange(0.0, sig.cycle, 1.0)
+    seen = set()
+    for t in ts:
+        m = rasterize_map(world, GRID, ego, t=float(t))
+        green = sig.ped_green(world.crosswalks[:, 4], float(t))
+        for k, cw in enumerate(world.crosswalks[:4]):
+            cell = _at(m, GRID, [cw[0] - xi, cw[1]])
+            assert cell[CH["signal_green"]] == int(green[k])
+            assert cell[CH["signal_red"]] == int(not green[k])
+            seen.add((int(cw[4]), bool(green[k])))
+        main_g, cross_g = sig.car_green(float(t))
+        # pedestrians never walk across a street whose cars have green
+        assert not (main_g and green[world.crosswalks[:, 4] == G_MAIN].any())
+        assert not (cross_g and green[world.crosswalks[:, 4] == G_CROSS].any())
+    assert seen == {(G_MAIN, True), (G_MAIN, False), (G_CROSS, True), (G_CROSS, False)}
 
 
-def test_rotated_ego_frame():
-    world = make_world(np.random.default_rng(5), -80.0, 80.0, 0)
-    # ego heading +90 deg: the road runs along the ego y axis and world -y is ego +x
-    m = rasterize_map(world, GRID, np.array([0.0, 0.0, np.pi / 2]))
-    assert _at(m, GRID, [0.0, 15.0])[CH["road"]] == 1
-    assert _at(m, GRID, [world.curb + 0.3, 0.0])[CH["sidewalk"]] == 1
-    assert _at(m, GRID, [world.curb + 0.3, 0.0])[CH["road"]] == 0
-    # row index grows with ego y: the road is a vertical band of columns
-    road = m[CH["road"]]
-    assert road[:, 80].all()
+def test_rotated_ego_frame(world):
+    # ego heading +90 deg: the main street runs along the ego y axis, world -y is ego +x
+    m = rasterize_map(world, GRID, np.array([world.cross_x + 15.0, 0.0, np.pi / 2]))
+    assert _at(m, GRID, [0.0, 2.0])[CH["road"]] == 1
+    assert _at(m, GRID, [world.curb + 0.3, 2.0])[CH["sidewalk"]] == 1
+    assert m[CH["road"]][:, 80].mean() > 0.9  # row index grows with ego y: a vertical band
 
 
-def test_parked_cars_in_parking_lanes_off_crosswalks(world):
+def test_parked_cars_in_parking_lanes_off_crosswalks_and_intersection(world):
     c = world.cars
-    assert c.shape == (12, 6)
+    assert 0 < len(c) <= 12
     np.testing.assert_array_less(world.lane_width, np.abs(c[:, 1]))
     np.testing.assert_array_less(np.abs(c[:, 1]), world.curb)
-    assert (world.on_crosswalk_x(c[:, 0], margin=-c[:, 3].max() / 2) < 0).all()
-    # no two cars overlap: no car's centre inside another car's footprint, slot spacing > length
+    assert (world.crosswalk_at(c[:, :2]) < 0).all()
+    assert (np.abs(c[:, 0] - world.cross_x) > world.cross_outer).all()
     xs = np.sort(c[c[:, 1] < 0, 0])
     assert (np.diff(xs) > 4.8).all()
-    # a car's footprint holds its own centre
-    own = np.stack([points_in_boxes(c[i : i + 1, :2], c[i : i + 1]) for i in range(len(c))])
-    assert own.all()
     assert points_in_boxes(c[:, :2], c).all()
+
+
+def test_segment_hits_boxes_by_hand():
+    box = np.array([[5.0, 0.0, 0.0, 2.0, 2.0, 1.5]])
+    ends = np.array([[10.0, 0.0], [10.0, 5.0], [3.0, 0.0], [5.0, 0.5], [10.0, 1.9]])
+    hit = segment_hits_boxes(np.zeros(2), ends, box)[:, 0]
+    # through it, beside it, short of it, ending inside, grazing the corner region (y=0.76..0.95)
+    assert hit.tolist() == [True, False, False, True, True]
+    rot = np.array([[5.0, 0.0, np.pi / 4, 4.0, 0.2, 1.0]])
+    assert segment_hits_boxes(np.zeros(2), np.array([[10.0, 0.0]]), rot)[0, 0]
+    assert not segment_hits_boxes(np.zeros(2), np.array([[10.0, 3.5]]), rot)[0, 0]

@@ -1,38 +1,59 @@
-"""SimTown pedestrians: a vectorised rule-based crowd on the street of :mod:`.world`.
+"""SimTown agents (v2): a rule-based, social-force crowd and lane-following cars, vectorised.
 
-Each pedestrian has a preferred speed (0.8-1.8 m/s), a radius and a height, and one of three modes:
+Pedestrians (one row per person; a Python loop over time steps only):
 
-* ``WALK``: along its sidewalk in direction ``+x`` or ``-x``, keeping a personal lateral offset.
-  On entering a crosswalk's x-span it decides once, with probability ``crossing_prob``, to cross
-  (the multimodality a forecaster must capture); otherwise it carries on along the sidewalk.
-* ``CROSS``: across the carriageway to the far sidewalk, drifting towards the crosswalk's centre
-  line; on arrival it walks on along the new sidewalk, in a random direction.
-* ``STAND``: still for the whole scene (waiting, chatting), a share ``standing_prob``.
+* Each has a preferred speed (0.8-1.8 m/s), a radius, a height, a lateral place on the sidewalk and a
+  mode: ``WALK`` along a sidewalk (``axis`` 0: main street, moving in x; 1: cross street, moving in
+  y), ``WAIT`` at a kerb, ``CROSS`` a street, ``STAND`` (idle; a share ``standing_prob`` stands all
+  scene, walkers pause now and then for 2-8 s).
+* Decision points make the futures multimodal. Entering a corner square of the intersection towards
+  it, a walker goes straight (crosses the street ahead), turns onto the other street's sidewalk,
+  crosses the other street (to the opposite corner) or pauses, with probabilities
+  :data:`CORNER_CHOICES`. At a mid-block crosswalk a walker crosses with ``crossing_prob``.
+* Signals: a crosser walks to the kerb and waits until its crosswalk shows walk and no moving car is
+  within :data:`GAP_DISTANCE` (gap acceptance); zebras need only the gap. A share ``jaywalk_prob``
+  are jaywalkers: they cross on red when the gap allows, and now and then cross mid-block outside
+  any crosswalk. A crossing counts as jaywalking when it starts on red or outside a crosswalk.
+* Groups: a share ``group_prob`` of people walk in groups of 2-3 that keep a formation around the
+  leader (who makes every decision); followers are pulled to their slot beside the leader.
+* Social force (Helbing-Molnar style): ``(v_desired - v) / tau`` plus exponential repulsion from
+  other pedestrians, building walls and car bodies (parked, moving, ego); a step that would enter a
+  building or a car footprint is not taken.
+* Appearance / disappearance: pedestrians who leave the active region despawn; new ones appear at the
+  region's sidewalk borders walking inwards (``spawn_rate`` per second, Poisson).
 
-Pedestrians repel each other within 0.8 m (a soft social force), never walk into buildings and never
-step into the ego car's footprint (they wait). The ego car is simulated in the same loop: it drives
-along its lane towards a cruise speed (+1.5 m/s^2) and brakes (-4 m/s^2, to a stop if need be) while
-a pedestrian stands in its lane within stopping distance, so crossers make it yield.
-A pedestrian leaving the street section ``[x_lo, x_hi]`` despawns for good (``alive`` False).
-Fixed step :data:`SIM_DT`; one Python loop over time steps, everything else vectorised over people.
+Cars (index 0 is the ego): one lane each way on both streets (right-hand traffic), no turns. Each
+car drives towards its cruise speed and brakes (comfortable 2.5 m/s^2 target, up to 7 m/s^2) for the
+nearest obstacle ahead in its corridor: a red stop line it can still stop at, a pedestrian, or
+another car. Cars other than the ego wrap around at the end of their lane (far outside the sensor
+range). Fixed step :data:`SIM_DT`.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
-from .world import World
+from .world import G_CROSS, G_MID, STOP_LINE_GAP, World
 
 SIM_DT = 0.1
-WALK, CROSS, STAND = 0, 1, 2
-#: Share of (non-standing) pedestrians that start on a crosswalk, mid-crossing.
-START_ON_CROSSWALK = 0.1
-REPULSION_RANGE = 0.8
-REPULSION_GAIN = 1.5
-EGO_LENGTH, EGO_WIDTH = 4.6, 1.9
-EGO_ACCEL, EGO_BRAKE = 1.5, 4.0
+WALK, CROSS, STAND, WAIT = 0, 1, 2, 3
+#: Behaviour label bits (per pedestrian and step).
+B_CROSSING, B_JAYWALKING, B_GROUP, B_WAITING, B_STANDING = 1, 2, 4, 8, 16
+#: Corner decision: straight across, turn onto the other street, cross the other street, pause.
+CORNER_CHOICES = (0.35, 0.25, 0.3, 0.1)
+#: Share of walkers that start mid-crossing on a crosswalk.
+START_ON_CROSSWALK = 0.15
+GAP_DISTANCE = 15.0
+JAYWALK_HAZARD = 0.08  # mid-block jaywalks per second of walking, for a jaywalker
+IDLE_HAZARD = 0.02  # pauses per second of walking
+TAU = 0.4
+PED_A, PED_B = 2.0, 0.3
+WALL_A, WALL_B = 3.0, 0.2
+CAR_A, CAR_B = 4.0, 0.3
+EGO_LENGTH, EGO_WIDTH, EGO_HEIGHT = 4.6, 1.9, 1.5
+CAR_ACCEL, CAR_COMFORT, CAR_BRAKE = 2.0, 2.5, 7.0
 
 
 @dataclass
@@ -40,7 +61,8 @@ class PedTracks:
     """World-frame tracks of ``N`` pedestrians over ``S`` steps of :data:`SIM_DT`.
 
     ``xy (S, N, 2)``, ``heading (S, N)``, ``alive (S, N)`` bool, ``mode (S, N)`` int8,
-    ``radius (N,)``, ``height (N,)``. Positions freeze once a pedestrian despawns.
+    ``radius (N,)``, ``height (N,)``, ``behaviour (S, N)`` uint8 bits ``B_*``, ``leader (N,)`` index
+    of each one's group leader (itself when alone). Positions freeze once a pedestrian despawns.
     """
 
     xy: np.ndarray
@@ -49,6 +71,14 @@ class PedTracks:
     mode: np.ndarray
     radius: np.ndarray
     height: np.ndarray
+    behaviour: np.ndarray | None = None
+    leader: np.ndarray | None = field(default=None)
+
+    def __post_init__(self) -> None:
+        if self.behaviour is None:
+            self.behaviour = np.zeros(self.alive.shape, np.uint8)
+        if self.leader is None:
+            self.leader = np.arange(self.radius.shape[0])
 
     def cylinders(self, step: int) -> tuple[np.ndarray, np.ndarray]:
         """Cylinders ``(C, 4)`` ``x, y, radius, height`` of the pedestrians alive at ``step``, and
@@ -60,126 +90,536 @@ class PedTracks:
         return cyl, idx
 
 
-def simulate_pedestrians(
+@dataclass
+class CrowdParams:
+    """Behaviour knobs of :func:`simulate_agents` (shares in [0, 1], rates per second)."""
+
+    num: int = 30
+    crossing_prob: float = 0.5
+    standing_prob: float = 0.1
+    jaywalk_prob: float = 0.15
+    group_prob: float = 0.3
+    spawn_rate: float = 1.2
+    num_cars: int = 6
+
+
+def _box_push(pos: np.ndarray, boxes: np.ndarray, radius: np.ndarray, a: float, b: float):
+    """Repulsion ``(N, 2)`` from box footprints ``(B, 6)`` and whether each point ``(N, 2)`` is
+    within ``radius`` of any footprint ``(N,)``."""
+    if boxes.shape[0] == 0:
+        return np.zeros_like(pos), np.zeros(pos.shape[0], bool)
+    c, s = np.cos(boxes[:, 2]), np.sin(boxes[:, 2])
+    d = pos[:, None, :] - boxes[None, :, :2]
+    lx = d[..., 0] * c + d[..., 1] * s
+    ly = -d[..., 0] * s + d[..., 1] * c
+    qx = np.clip(lx, -boxes[:, 3] / 2, boxes[:, 3] / 2)
+    qy = np.clip(ly, -boxes[:, 4] / 2, boxes[:, 4] / 2)
+    ex, ey = lx - qx, ly - qy  # from the nearest footprint point, in the box frame
+    dist = np.hypot(ex, ey)
+    inside = dist < 1e-9
+    # inside: push out along the shallower axis
+    px = np.where(np.abs(lx) / boxes[:, 3] > np.abs(ly) / boxes[:, 4], np.sign(lx), 0.0)
+    ex = np.where(inside, px, ex / np.maximum(dist, 1e-9))
+    ey = np.where(
+        inside, np.where(px == 0, np.sign(ly) + (ly == 0), 0.0), ey / np.maximum(dist, 1e-9)
+    )
+    mag = a * np.exp((radius[:, None] - dist) / b) * (dist < 2.0)
+    fx = (ex * c - ey * s) * mag
+    fy = (ex * s + ey * c) * mag
+    hit = (dist < radius[:, None]).any(1)
+    return np.stack([fx.sum(1), fy.sum(1)], -1), hit
+
+
+def _car_boxes(s_pos, lane_axis, lane_dir, lane_lat, length, width, height) -> np.ndarray:
+    """World boxes ``(M, 6)`` of cars at lane coordinates ``s_pos`` (travel direction positive)."""
+    coord = lane_dir * s_pos
+    x = np.where(lane_axis == 0, coord, lane_lat)
+    y = np.where(lane_axis == 0, lane_lat, coord)
+    heading = np.where(lane_axis == 0, np.where(lane_dir > 0, 0.0, np.pi), lane_dir * np.pi / 2)
+    return np.stack([x, y, heading, length, width, height], -1)
+
+
+def simulate_agents(
     world: World,
     rng: np.random.Generator,
-    num: int,
+    params: CrowdParams,
     steps: int,
-    x_lo: float,
-    x_hi: float,
-    crossing_prob: float,
-    standing_prob: float,
+    region: tuple[float, float, float],
     ego_start: tuple[float, float] = (0.0, 0.0),
     ego_cruise: float = 0.0,
-) -> tuple[PedTracks, np.ndarray]:
-    """Spawn ``num`` pedestrians in ``[x_lo, x_hi]`` and simulate ``steps`` steps (step 0 = spawn)
-    together with the ego car (heading +x, starting at ``ego_start`` at ``ego_cruise`` m/s).
+    warmup_steps: int = 0,
+) -> tuple[PedTracks, np.ndarray, np.ndarray]:
+    """Simulate pedestrians and cars for ``warmup_steps + steps`` steps and return the last
+    ``steps`` (the warm-up lets queues at kerbs and signals, crossings and spawns reach a steady
+    state before the first recorded step). ``ego_start`` is the ego's place at the first warm-up
+    step.
 
-    Returns the tracks and the ego poses ``(steps, 3)`` in the world.
+    ``region = (x_lo, x_hi, y_lim)``: pedestrians live in ``x_lo <= x <= x_hi``, ``|y| <= y_lim``.
+    Returns the pedestrian tracks, the ego poses ``(S, 3)`` and the other cars' boxes
+    ``(S, M, 6)`` (world frame; the ego, car 0, excluded).
     """
-    n = num
-    curb, outer = world.curb, world.outer
+    x_lo, x_hi, y_lim = region
+    C, OUT, SW = world.curb, world.outer, world.sidewalk_width
+    xi, Cx, CO = world.cross_x, world.cross_curb, world.cross_outer
+    cw = world.crosswalks
+    sig = world.signals
+    recorded = steps
+    steps = steps + int(warmup_steps)
+    w0 = int(warmup_steps)
+    t_total = steps * SIM_DT
+
+    # ---------------------------------------------------------------- pedestrians: slots
+    n0 = int(params.num)
+    n_spawn = int(rng.poisson(params.spawn_rate * t_total)) if params.spawn_rate > 0 else 0
+    n = n0 + n_spawn
+    spawn_step = np.concatenate([np.zeros(n0, int), np.sort(rng.integers(1, steps, n_spawn))])
     speed = rng.uniform(0.8, 1.8, n)
     radius = rng.uniform(0.25, 0.33, n)
     height = rng.uniform(1.5, 1.9, n)
-    side = rng.choice([-1.0, 1.0], n)  # which sidewalk (sign of y)
-    # personal lateral position inside the sidewalk, as a fraction of its width
-    lat = curb + rng.uniform(0.2, 0.8, n) * world.sidewalk_width
-    direction = rng.choice([-1.0, 1.0], n)
-    mode = np.where(rng.random(n) < standing_prob, STAND, WALK).astype(np.int8)
+    lat = rng.uniform(0.2, 0.8, n)
+    jay = rng.random(n) < params.jaywalk_prob
+    # groups: consecutive slots (leader first), same spawn step
+    leader = np.arange(n)
+    gstart = rng.random(n) < params.group_prob / 2.2  # ~group_prob of people end up in groups
+    gsize = rng.choice([2, 3], n, p=[0.7, 0.3])
+    i = 0
+    while i < n:  # set-up only (not per step)
+        if gstart[i] and i + gsize[i] <= n and spawn_step[i] == spawn_step[i + gsize[i] - 1]:
+            leader[i + 1 : i + gsize[i]] = i
+            i += gsize[i]
+        else:
+            i += 1
+    follower = leader != np.arange(n)
+    rank = np.arange(n) - leader
+    offset_local = np.stack([np.where(rank == 2, -0.8, 0.0), np.where(rank == 1, -0.75, 0.0)], -1)
+    offset_local[rank == 2] = [-0.1, 0.75]
+    speed = np.where(follower, speed[leader], speed)
+    jay = np.where(follower, jay[leader], jay)
+
+    # initial places: main sidewalks (axis 0) or cross sidewalks (axis 1), or a region border
+    len_main = 2 * (x_hi - x_lo)
+    len_cross = 4 * max(y_lim - OUT, 0.0)
+    axis = (rng.random(n) < len_cross / (len_main + len_cross)).astype(np.int8)
+    side = rng.choice([-1.0, 1.0], n)
+    dirn = rng.choice([-1.0, 1.0], n)
     x = rng.uniform(x_lo, x_hi, n)
-    y = side * lat
+    away = np.abs(x - xi) < CO + 0.5
+    x = np.where(away, xi + np.sign(x - xi + 1e-9) * (CO + rng.uniform(0.5, 5.0, n)), x)
+    y0 = side * (C + lat * SW)
+    yc = rng.choice([-1.0, 1.0], n) * rng.uniform(OUT + 0.5, max(y_lim, OUT + 1.0), n)
+    pos = np.where(
+        axis[:, None] == 0, np.stack([x, y0], -1), np.stack([xi + side * (Cx + lat * SW), yc], -1)
+    )
+    # spawned ones enter at a border, walking inwards
+    border = rng.integers(0, 4, n)  # 0: x_lo, 1: x_hi, 2: +y_lim, 3: -y_lim
+    late = spawn_step > 0
+    bx = np.where(border == 0, x_lo + 0.3, x_hi - 0.3)
+    by = np.where(border == 2, y_lim - 0.3, -(y_lim - 0.3))
+    pos_b = np.where(
+        (border < 2)[:, None],
+        np.stack([bx, side * (C + lat * SW)], -1),
+        np.stack([xi + side * (Cx + lat * SW), by], -1),
+    )
+    pos = np.where(late[:, None], pos_b, pos)
+    axis = np.where(late, (border >= 2).astype(np.int8), axis).astype(np.int8)
+    dirn = np.where(late, np.array([1.0, -1.0, -1.0, 1.0])[border], dirn)
+    mode = np.where(rng.random(n) < params.standing_prob, STAND, WALK).astype(np.int8)
+    mode = np.where(late, WALK, mode).astype(np.int8)
+    idle_left = np.where(mode == STAND, np.inf, 0.0)
 
-    # some walkers start mid-crossing on a crosswalk
-    k = world.crosswalks.size
-    on_cw = (mode == WALK) & (rng.random(n) < START_ON_CROSSWALK) & (k > 0)
-    cw_pick = rng.integers(0, max(k, 1), n)
-    cw_x = world.crosswalks[cw_pick] if k else np.zeros(n)
-    cand = np.stack([cw_x + rng.uniform(-1.5, 1.5, n), rng.uniform(-curb, curb, n)], -1)
-    on_cw &= ~_in_ego(cand, np.asarray(ego_start, np.float64), radius + 0.3)
-    x = np.where(on_cw, cand[:, 0], x)
-    y = np.where(on_cw, cand[:, 1], y)
+    wait_pos = pos.copy()
+    cross_to = pos.copy()
+    cw_idx = np.full(n, -1)
+    post_axis, post_side, post_dir = axis.copy(), side.copy(), dirn.copy()
+    jaying = np.zeros(n, bool)
+    decided = np.zeros(n, bool)
+    zone_prev = np.full(n, -1)
+
+    # some walkers start mid-crossing on a random crosswalk (straight across it)
+    k = cw.shape[0]
+    on_cw = (mode == WALK) & ~late & ~follower & (rng.random(n) < START_ON_CROSSWALK)
+    pick = rng.integers(0, k, n)
+    frac = rng.uniform(-0.8, 0.8, n)
+    c_sel = cw[pick]
+    along_y = c_sel[:, 4] != G_CROSS  # crosswalk across the main street: walk along y
+    start_xy = np.where(
+        along_y[:, None],
+        np.stack([c_sel[:, 0] + (lat - 0.5) * c_sel[:, 2], frac * C], -1),
+        np.stack([xi + frac * Cx, c_sel[:, 1] + (lat - 0.5) * c_sel[:, 3]], -1),
+    )
+    to_y = np.where(dirn > 0, 1.0, -1.0)
+    end_xy = np.where(
+        along_y[:, None],
+        np.stack([start_xy[:, 0], to_y * (C + lat * SW)], -1),
+        np.stack([xi + to_y * (Cx + lat * SW), start_xy[:, 1]], -1),
+    )
+    pos = np.where(on_cw[:, None], start_xy, pos)
+    cross_to = np.where(on_cw[:, None], end_xy, cross_to)
     mode = np.where(on_cw, CROSS, mode).astype(np.int8)
-    # a crosser is heading away from ``side`` (its origin side)
-    last_cw = np.where(on_cw, cw_pick, -1)
-    cross_cw = np.where(on_cw, cw_pick, 0)
-
-    heading = np.where(mode == CROSS, np.arctan2(-side, 0.0), np.where(direction > 0, 0.0, np.pi))
+    cw_idx = np.where(on_cw, pick, cw_idx)
+    # after the crossing: on along the sidewalk there
+    post_axis = np.where(on_cw, np.where(along_y, 0, 1), post_axis).astype(np.int8)
+    post_side = np.where(on_cw, to_y, post_side)
+    post_dir = np.where(on_cw, rng.choice([-1.0, 1.0], n), post_dir)
+    heading = np.where(axis == 0, np.where(dirn > 0, 0.0, np.pi), dirn * np.pi / 2)
     heading = np.where(mode == STAND, rng.uniform(-np.pi, np.pi, n), heading)
 
-    xy_out = np.zeros((steps, n, 2))
-    head_out = np.zeros((steps, n))
-    alive_out = np.zeros((steps, n), bool)
-    mode_out = np.zeros((steps, n), np.int8)
-    ego_out = np.zeros((steps, 3))
-    ego = np.array(ego_start, np.float64)
-    ego_v = float(ego_cruise)
-    alive = np.ones(n, bool)
-    pos = np.stack([x, y], -1)
-    for s in range(steps):
-        xy_out[s], head_out[s], alive_out[s], mode_out[s] = pos, heading, alive, mode
-        ego_out[s, :2] = ego
-        # ego: brake for anyone in its lane within stopping distance (+ margin), else speed up
-        ahead = pos[:, 0] - ego[0] - EGO_LENGTH / 2
-        stop_dist = ego_v**2 / (2 * EGO_BRAKE) + 2.5
-        in_lane = np.abs(pos[:, 1] - ego[1]) < EGO_WIDTH / 2 + radius + 0.4
-        blocked = bool((alive & in_lane & (ahead > -0.5) & (ahead < stop_dist)).any())
-        ego_v = (
-            max(0.0, ego_v - EGO_BRAKE * SIM_DT)
-            if blocked
-            else min(ego_cruise, ego_v + EGO_ACCEL * SIM_DT)
+    def formation(p: np.ndarray, h: np.ndarray) -> np.ndarray:
+        ch, sh = np.cos(h[leader]), np.sin(h[leader])
+        ox = offset_local[:, 0] * ch - offset_local[:, 1] * sh
+        oy = offset_local[:, 0] * sh + offset_local[:, 1] * ch
+        return p[leader] + np.stack([ox, oy], -1)
+
+    pos = np.where(follower[:, None], formation(pos, heading), pos)
+    vel = np.zeros((n, 2))
+
+    # ---------------------------------------------------------------- cars
+    lanes = np.array(
+        [
+            [0, 1, -world.lane_width / 2],
+            [0, -1, world.lane_width / 2],
+            [1, 1, xi + world.cross_lane / 2],
+            [1, -1, xi - world.cross_lane / 2],
+        ]
+    )
+    m = 1 + int(params.num_cars)
+    car_lane = np.concatenate([[0], rng.choice(4, m - 1, p=[0.3, 0.3, 0.2, 0.2])]).astype(int)
+    la_axis, la_dir, la_lat = lanes[car_lane, 0], lanes[car_lane, 1], lanes[car_lane, 2]
+    lane_lo = np.where(la_axis == 0, np.where(la_dir > 0, world.x_lo, -world.x_hi), -world.y_lim)
+    lane_hi = np.where(la_axis == 0, np.where(la_dir > 0, world.x_hi, -world.x_lo), world.y_lim)
+    s_car = rng.uniform(lane_lo, lane_hi)
+    s_car[0] = ego_start[0]
+    # spread cars out: drop those within 10 m of an earlier car in the same lane (set-up only)
+    for j in range(1, m):
+        same = (car_lane[:j] == car_lane[j]) & (np.abs(s_car[:j] - s_car[j]) < 10.0)
+        if same.any():
+            s_car[j] = lane_lo[j] - 1000.0 * j  # parked far away: never seen
+    car_len = np.concatenate([[EGO_LENGTH], rng.uniform(4.2, 4.9, m - 1)])
+    car_w = np.concatenate([[EGO_WIDTH], rng.uniform(1.75, 1.95, m - 1)])
+    car_h = np.concatenate([[EGO_HEIGHT], rng.uniform(1.4, 1.8, m - 1)])
+    cruise = np.concatenate([[ego_cruise], rng.uniform(6.0, 11.0, m - 1)])
+    v_car = cruise * rng.uniform(0.6, 1.0, m)
+    v_car[0] = ego_cruise
+    # stop lines (lane id, s) and which signal holds them
+    lines = [
+        (0, xi - CO - STOP_LINE_GAP, 0),
+        (1, -(xi + CO + STOP_LINE_GAP), 0),
+        (2, -(OUT + STOP_LINE_GAP), 1),
+        (3, -(OUT + STOP_LINE_GAP), 1),
+    ]
+    for c in cw[cw[:, 4] == G_MID]:
+        lines += [(0, c[0] - c[2] - STOP_LINE_GAP, 2), (1, -(c[0] + c[2] + STOP_LINE_GAP), 2)]
+    line_lane = np.array([a for a, _, _ in lines])
+    line_s = np.array([b for _, b, _ in lines], np.float64)
+    line_sig = np.array([c for _, _, c in lines])
+
+    # buildings whose bounding circle comes within 3 m of the active region
+    bb = world.buildings
+    b_reach = np.hypot(bb[:, 3], bb[:, 4]) / 2 + 3.0
+    near_b = (bb[:, 0] > x_lo - b_reach) & (bb[:, 0] < x_hi + b_reach)
+    near_b &= np.abs(bb[:, 1]) < y_lim + b_reach
+    buildings = world.buildings[near_b]
+
+    xy_out = np.zeros((recorded, n, 2))
+    head_out = np.zeros((recorded, n))
+    alive_out = np.zeros((recorded, n), bool)
+    mode_out = np.zeros((recorded, n), np.int8)
+    beh_out = np.zeros((recorded, n), np.uint8)
+    cars_out = np.zeros((recorded, m, 6))
+    in_group = np.zeros(n, bool)
+    in_group[leader[follower]] = True
+    in_group |= follower
+    alive = spawn_step == 0
+
+    for st in range(steps):
+        t = st * SIM_DT
+        born = spawn_step == st
+        alive = alive | born
+        boxes_c = _car_boxes(s_car, la_axis, la_dir, la_lat, car_len, car_w, car_h)
+        # -------------------------------------------------------- record
+        lmode = mode[leader]
+        beh = (
+            (lmode == CROSS) * B_CROSSING
+            + ((lmode == CROSS) & jaying[leader]) * B_JAYWALKING
+            + in_group * B_GROUP
+            + ((lmode == WAIT) & (np.linalg.norm(vel, axis=-1) < 0.3)) * B_WAITING
+            + (lmode == STAND) * B_STANDING
+        ).astype(np.uint8)
+        r = st - w0
+        if r >= 0:
+            xy_out[r], head_out[r], alive_out[r], mode_out[r] = pos, heading, alive, lmode
+            beh_out[r] = beh
+            cars_out[r] = boxes_c
+
+        # -------------------------------------------------------- cars
+        main_g, cross_g = sig.car_green(t)
+        red_by_sig = np.array([not main_g, not cross_g, sig.mid_car_red(t)])
+        ahead = np.full(m, np.inf)
+        # red stop lines this car can still stop at
+        same_lane = line_lane[None, :] == car_lane[:, None]
+        g = line_s[None, :] - (s_car[:, None] + car_len[:, None] / 2)
+        can_stop = g > v_car[:, None] ** 2 / (2 * CAR_BRAKE) - 0.5
+        use = same_lane & red_by_sig[line_sig][None, :] & (g > -0.5) & can_stop
+        ahead = np.minimum(ahead, np.where(use, g, np.inf).min(1, initial=np.inf))
+        # pedestrians in the corridor
+        pa = np.where(alive)[0]
+        if pa.size:
+            pp = pos[pa]
+            p_s = np.where(la_axis[:, None] == 0, pp[None, :, 0], pp[None, :, 1]) * la_dir[:, None]
+            p_l = np.where(la_axis[:, None] == 0, pp[None, :, 1], pp[None, :, 0])
+            corr = np.abs(p_l - la_lat[:, None]) < car_w[:, None] / 2 + radius[pa][None] + 0.4
+            gp = p_s - s_car[:, None] - car_len[:, None] / 2 - radius[pa][None] - 1.5
+            ok = corr & (p_s > s_car[:, None]) & (gp < 40)
+            ahead = np.minimum(ahead, np.where(ok, gp, np.inf).min(1, initial=np.inf))
+        # other cars
+        o_s = (
+            np.where(la_axis[:, None] == 0, boxes_c[None, :, 0], boxes_c[None, :, 1])
+            * la_dir[:, None]
         )
-        ego = ego + np.array([ego_v * SIM_DT, 0.0])
-        # decisions on entering a crosswalk span
-        here = world.on_crosswalk_x(pos[:, 0], margin=0.5)
-        u = rng.random(n)
-        new_dir = rng.choice([-1.0, 1.0], n)
-        fresh = (mode == WALK) & (here >= 0) & (here != last_cw)
-        start = fresh & (u < crossing_prob)
-        last_cw = np.where(here >= 0, np.where(mode == WALK, here, last_cw), -1)
-        cross_cw = np.where(start, here, cross_cw)
-        mode = np.where(start, CROSS, mode).astype(np.int8)
-        # arrival on the far sidewalk
-        arrived = (mode == CROSS) & (pos[:, 1] * side < 0) & (np.abs(pos[:, 1]) > curb + 0.3)
-        side = np.where(arrived, -side, side)
-        direction = np.where(arrived, new_dir, direction)
+        o_l = np.where(la_axis[:, None] == 0, boxes_c[None, :, 1], boxes_c[None, :, 0])
+        same_ax = la_axis[:, None] == la_axis[None, :]
+        ext_l = np.where(same_ax, car_w[None] / 2, car_len[None] / 2)
+        ext_s = np.where(same_ax, car_len[None] / 2, car_w[None] / 2)
+        corr = np.abs(o_l - la_lat[:, None]) < car_w[:, None] / 2 + ext_l + 0.3
+        gc = o_s - s_car[:, None] - car_len[:, None] / 2 - ext_s - 2.0
+        ok = corr & (o_s > s_car[:, None]) & ~np.eye(m, dtype=bool)
+        ahead = np.minimum(ahead, np.where(ok, gc, np.inf).min(1, initial=np.inf))
+        v_des = np.minimum(cruise, np.sqrt(2 * CAR_COMFORT * np.maximum(ahead, 0.0)))
+        v_car = np.where(
+            v_des < v_car,
+            np.maximum(v_des, v_car - CAR_BRAKE * SIM_DT),
+            np.minimum(v_des, v_car + CAR_ACCEL * SIM_DT),
+        )
+        s_car = s_car + v_car * SIM_DT
+        wrap = (s_car > lane_hi) & (np.arange(m) > 0)
+        s_car = np.where(wrap, lane_lo, s_car)
+        moving_car = v_car > 1.0
+
+        # -------------------------------------------------------- pedestrian decisions (leaders)
+        lead = ~follower & alive
+        u = rng.random((n, 5))
+        choice = np.searchsorted(np.cumsum(CORNER_CHOICES), u[:, 0] * 0.999999)
+        rnd_dir = np.where(u[:, 1] < 0.5, -1.0, 1.0)
+        walk = lead & (mode == WALK)
+        px, py = pos[:, 0], pos[:, 1]
+        sy = np.sign(py + 1e-9)
+        sx = np.sign(px - xi + 1e-9)
+        d_int = dirn * (xi - px)
+        corner0 = walk & (axis == 0) & (d_int > 0) & (d_int < CO - 0.2) & (np.abs(py) > C)
+        corner1 = walk & (axis == 1) & (dirn * py < 0) & (np.abs(py) < OUT - 0.2) & (np.abs(py) > C)
+        mid_k = np.flatnonzero(cw[:, 4] >= G_MID)
+        in_mid = np.zeros(n, bool)
+        mid_sel = np.zeros(n, int)
+        for kk in mid_k:  # at most one mid-block crosswalk
+            here = walk & (axis == 0) & (np.abs(px - cw[kk, 0]) < cw[kk, 2] - 0.3)
+            in_mid |= here
+            mid_sel = np.where(here, kk, mid_sel)
+        zone = np.where(corner0 | corner1, 0, np.where(in_mid, 1, -1))
+        decided &= zone == zone_prev
+        zone_prev = zone
+        fresh = (zone >= 0) & ~decided
+        decided |= fresh
+
+        def start_wait(mask, wp, ct, k_idx, p_axis, p_side, p_dir):
+            nonlocal mode, wait_pos, cross_to, cw_idx, post_axis, post_side, post_dir
+            mode = np.where(mask, WAIT, mode).astype(np.int8)
+            wait_pos = np.where(mask[:, None], wp, wait_pos)
+            cross_to = np.where(mask[:, None], ct, cross_to)
+            cw_idx = np.where(mask, k_idx, cw_idx)
+            post_axis = np.where(mask, p_axis, post_axis).astype(np.int8)
+            post_side = np.where(mask, p_side, post_side)
+            post_dir = np.where(mask, p_dir, post_dir)
+
+        k_cross = 2 + (sy > 0)  # G_CROSS crosswalk on this side of the main street
+        k_main = (sx > 0).astype(int)  # G_MAIN crosswalk on this side of the cross street
+        # axis 0 at a corner: 0 straight (cross the cross street), 1 turn out, 2 cross main, 3 pause
+        c0 = corner0 & fresh
+        m_ = c0 & (choice == 0)
+        start_wait(
+            m_,
+            np.stack([xi - dirn * (Cx + 0.35), py], -1),
+            np.stack([xi + dirn * (Cx + 0.5), py], -1),
+            k_cross,
+            0,
+            side,
+            dirn,
+        )
+        m_ = c0 & (choice == 1)
+        axis = np.where(m_, 1, axis).astype(np.int8)
+        side = np.where(m_, -dirn, side)
+        dirn = np.where(m_, sy, dirn)
+        m_ = c0 & (choice == 2)
+        xw = xi - dirn * (Cx + lat * SW)
+        start_wait(
+            m_,
+            np.stack([xw, sy * (C + 0.35)], -1),
+            np.stack([xw, -sy * (C + lat * SW)], -1),
+            k_main,
+            0,
+            -sy,
+            rnd_dir,
+        )
+        # axis 1 at a corner: 0 straight (cross main), 1 turn onto main, 2 cross the cross street
+        c1 = corner1 & fresh
+        m_ = c1 & (choice == 0)
+        start_wait(
+            m_,
+            np.stack([px, sy * (C + 0.35)], -1),
+            np.stack([px, -sy * (C + 0.5)], -1),
+            k_main,
+            1,
+            side,
+            dirn,
+        )
+        m_ = c1 & (choice == 1)
+        axis = np.where(m_, 0, axis).astype(np.int8)
+        side_new = np.where(m_, sy, side)
+        dirn = np.where(m_, sx, dirn)
+        side = side_new
+        m_ = c1 & (choice == 2)
+        yw = sy * (C + lat * SW)
+        start_wait(
+            m_,
+            np.stack([xi + sx * (Cx + 0.35), yw], -1),
+            np.stack([xi - sx * (Cx + lat * SW), yw], -1),
+            k_cross,
+            0,
+            sy,
+            -sx,
+        )
+        pause = (corner0 | corner1) & fresh & (choice == 3)
+        # mid-block crosswalk
+        m_ = in_mid & fresh & (u[:, 2] < params.crossing_prob)
+        start_wait(
+            m_,
+            np.stack([px, sy * (C + 0.35)], -1),
+            np.stack([px, -sy * (C + lat * SW)], -1),
+            mid_sel,
+            0,
+            -sy,
+            rnd_dir,
+        )
+        # mid-block jaywalk (outside crosswalks, away from the intersection and parked cars)
+        free = np.abs(px - xi) > CO + 4.0
+        if cw.shape[0] > 4:
+            free &= np.abs(px - cw[4, 0]) > cw[4, 2] + 2.0
+        if world.cars.shape[0]:
+            free &= (np.abs(px[:, None] - world.cars[None, :, 0]) > 4.0).all(1)
+        jw = walk & (axis == 0) & (zone < 0) & jay & free & (u[:, 3] < JAYWALK_HAZARD * SIM_DT)
+        jw &= mode == WALK
+        start_wait(
+            jw,
+            np.stack([px, sy * (C + 0.35)], -1),
+            np.stack([px, -sy * (C + lat * SW)], -1),
+            -1,
+            0,
+            -sy,
+            dirn,
+        )
+        # pauses
+        idle_start = (walk & (mode == WALK) & (u[:, 4] < IDLE_HAZARD * SIM_DT)) | pause
+        mode = np.where(idle_start, STAND, mode).astype(np.int8)
+        idle_left = np.where(idle_start, 2.0 + 6.0 * u[:, 2], idle_left)
+        idle_left = np.where(mode == STAND, idle_left - SIM_DT, idle_left)
+        resume = (mode == STAND) & (idle_left <= 0)
+        mode = np.where(resume, WALK, mode).astype(np.int8)
+        decided &= ~resume
+
+        # WAIT -> CROSS: at the kerb, walk signal (or a jaywalker), and a gap in the traffic
+        green = sig.ped_green(cw[:, 4], t)
+        sig_ok = np.where(cw_idx >= 0, green[np.maximum(cw_idx, 0)], False)
+        d_car = np.hypot(
+            wait_pos[:, None, 0] - boxes_c[None, :, 0], wait_pos[:, None, 1] - boxes_c[None, :, 1]
+        )
+        gap_ok = ~((d_car < GAP_DISTANCE) & moving_car[None]).any(1)
+        # at its place on the kerb, or queued behind it and standing
+        d_wait = np.linalg.norm(pos - wait_pos, axis=-1)
+        at_kerb = (d_wait < 0.5) | ((d_wait < 2.5) & (np.linalg.norm(vel, axis=-1) < 0.2))
+        go = lead & (mode == WAIT) & at_kerb & gap_ok & (sig_ok | jay)
+        jaying = np.where(go, ~sig_ok, jaying)
+        mode = np.where(go, CROSS, mode).astype(np.int8)
+        # CROSS -> WALK on arrival
+        arrived = lead & (mode == CROSS) & (np.linalg.norm(pos - cross_to, axis=-1) < 0.4)
         mode = np.where(arrived, WALK, mode).astype(np.int8)
+        axis = np.where(arrived, post_axis, axis).astype(np.int8)
+        side = np.where(arrived, post_side, side)
+        dirn = np.where(arrived, post_dir, dirn)
+        jaying &= ~arrived
+        decided &= ~arrived
+        zone_prev = np.where(arrived, -1, zone_prev)
 
-        # desired velocities
-        v = np.zeros((n, 2))
+        # -------------------------------------------------------- desired velocities
+        v_des = np.zeros((n, 2))
         walk = mode == WALK
-        v[:, 0] = np.where(walk, direction * speed, 0.0)
-        v[:, 1] = np.where(walk, np.clip(1.0 * (side * lat - pos[:, 1]), -0.5, 0.5), 0.0)
-        cross = mode == CROSS
-        target_x = world.crosswalks[cross_cw] if k else pos[:, 0]
-        v[:, 0] = np.where(cross, np.clip(0.8 * (target_x - pos[:, 0]), -0.4, 0.4), v[:, 0])
-        v[:, 1] = np.where(cross, -side * speed, v[:, 1])
+        lat_y = side * (C + lat * SW)
+        lat_x = xi + side * (Cx + lat * SW)
+        v_des[:, 0] = np.where(axis == 0, dirn * speed, np.clip(1.0 * (lat_x - px), -0.6, 0.6))
+        v_des[:, 1] = np.where(axis == 0, np.clip(1.0 * (lat_y - py), -0.6, 0.6), dirn * speed)
+        v_des *= walk[:, None]
+        tgt = np.where((mode == WAIT)[:, None], wait_pos, cross_to)
+        d = tgt - pos
+        dn = np.linalg.norm(d, axis=-1)
+        sp = np.where(mode == WAIT, np.minimum(speed, 1.5 * dn), 1.1 * speed)
+        goal = (d / np.maximum(dn, 1e-9)[:, None]) * sp[:, None]
+        v_des = np.where(((mode == WAIT) | (mode == CROSS))[:, None], goal, v_des)
+        # followers: the leader's desired velocity plus a pull to their formation slot
+        slot = formation(pos, heading)
+        v_f = v_des[leader] + 1.5 * (slot - pos)
+        v_des = np.where(follower[:, None], v_f, v_des)
 
-        # soft repulsion between living pedestrians
+        # -------------------------------------------------------- forces and integration
         diff = pos[:, None, :] - pos[None, :, :]
         dist = np.sqrt((diff**2).sum(-1)) + np.eye(n) * 1e3
-        pair = alive[:, None] & alive[None, :] & (dist < REPULSION_RANGE)
-        push = np.where(pair, (REPULSION_RANGE - dist) / np.maximum(dist, 1e-3), 0.0)
-        v = v + REPULSION_GAIN * (push[..., None] * diff).sum(1) * (mode != STAND)[:, None]
-        vmax = 1.4 * speed
-        vn = np.linalg.norm(v, axis=-1)
-        v = v * np.minimum(1.0, vmax / np.maximum(vn, 1e-9))[:, None]
-        v = v * alive[:, None]
+        rr = radius[:, None] + radius[None, :]
+        pair = alive[:, None] & alive[None, :] & (dist < 2.0)
+        mag = np.where(pair, PED_A * np.exp((rr - dist) / PED_B), 0.0)
+        f = (mag[..., None] * diff / np.maximum(dist, 1e-6)[..., None]).sum(1)
+        fw, _ = _box_push(pos, buildings, radius, WALL_A, WALL_B)
+        car_all = np.concatenate([world.cars, boxes_c], 0)
+        fc, _ = _box_push(pos, car_all, radius, CAR_A, CAR_B)
+        still = (mode[leader] == STAND) | ((mode[leader] == WAIT) & (dn < 0.5))
+        # idle people are nudged less; one waiting at its place on the kerb holds it
+        anchored = (mode[leader] == WAIT) & (dn < 0.5) & ~follower
+        gain = np.where(anchored, 0.0, np.where(still, 0.3, 1.0))
+        acc = (v_des - vel) / TAU + (f + fw + fc) * gain[:, None]
+        vel = vel + acc * SIM_DT
+        vmax = np.where(follower, 2.2, 1.4 * speed)
+        vn = np.linalg.norm(vel, axis=-1)
+        vel = vel * np.minimum(1.0, vmax / np.maximum(vn, 1e-9))[:, None]
+        vel = vel * alive[:, None]
+        new = pos + vel * SIM_DT
+        # never step into a building or a car body (one already inside may leave)
+        _, hit_b = _box_push(new, buildings, radius, 0.0, 1.0)
+        _, hit_c = _box_push(new, car_all, radius, 0.0, 1.0)
+        _, was_c = _box_push(pos, car_all, radius, 0.0, 1.0)
+        block = hit_b | (hit_c & ~was_c)
+        vel = np.where(block[:, None], 0.0, vel)
+        pos = np.where(block[:, None], pos, new)
+        moving = np.linalg.norm(vel, axis=-1) > 0.2
+        heading = np.where(moving, np.arctan2(vel[:, 1], vel[:, 0]), heading)
+        inside = (pos[:, 0] >= x_lo) & (pos[:, 0] <= x_hi) & (np.abs(pos[:, 1]) <= y_lim)
+        gone = alive & ~inside
+        gone = gone | gone[leader]  # a group leaves together
+        alive = alive & ~gone & (spawn_step <= st)
+        pos = np.where((~alive & (spawn_step <= st))[:, None], pos - vel * SIM_DT, pos)
+        vel = vel * alive[:, None]
 
-        moving = np.linalg.norm(v, axis=-1) > 0.2
-        heading = np.where(moving, np.arctan2(v[:, 1], v[:, 0]), heading)
-        new = pos + v * SIM_DT
-        new[:, 1] = np.clip(new[:, 1], -(outer - radius), outer - radius)
-        # wait rather than step into the ego car (one already inside may walk out)
-        into_ego = _in_ego(new, ego, radius + 0.2) & ~_in_ego(pos, ego, radius + 0.2)
-        pos = np.where(into_ego[:, None], pos, new)
-        alive = alive & (pos[:, 0] >= x_lo) & (pos[:, 0] <= x_hi)
-        pos = np.where(alive[:, None], pos, xy_out[s])
-    return PedTracks(xy_out, head_out, alive_out, mode_out, radius, height), ego_out
+    ego = np.zeros((recorded, 3))
+    ego[:, :2] = cars_out[:, 0, :2]
+    ego[:, 2] = 0.0
+    ego[:, 1] = ego_start[1]
+    peds = PedTracks(xy_out, head_out, alive_out, mode_out, radius, height, beh_out, leader)
+    return peds, ego, cars_out[:, 1:]
 
 
-def _in_ego(xy: np.ndarray, ego_xy: np.ndarray, margin: np.ndarray) -> np.ndarray:
-    """``(N,)`` bool: points ``(N, 2)`` within ``margin`` of the ego footprint (heading +x)."""
-    return (np.abs(xy[:, 0] - ego_xy[0]) < EGO_LENGTH / 2 + margin) & (
-        np.abs(xy[:, 1] - ego_xy[1]) < EGO_WIDTH / 2 + margin
-    )
+__all__ = [
+    "B_CROSSING",
+    "B_GROUP",
+    "B_JAYWALKING",
+    "B_STANDING",
+    "B_WAITING",
+    "SIM_DT",
+    "CrowdParams",
+    "PedTracks",
+    "simulate_agents",
+]

@@ -33,13 +33,30 @@ from tqdm import tqdm
 from pedpnp.data.types import RawFrame
 from pedpnp.geometry import BEVGrid, wrap_angle
 
-from .agents import SIM_DT, PedTracks, simulate_pedestrians
-from .lidar import LidarSpec, render_sweep
-from .world import MAP_CHANNELS, World, make_world, rasterize_map, world_to_ego
+from .agents import SIM_DT, CrowdParams, PedTracks, simulate_agents
+from .lidar import LIDAR_PRESETS, LidarSpec, render_sweep
+from .world import (
+    MAP_CHANNELS,
+    World,
+    boxes_to_ego,
+    make_world,
+    rasterize_map,
+    segment_hits_boxes,
+    world_to_ego,
+)
 
 #: Bump when the generator's output changes for the same config (invalidates caches).
-GENERATOR_VERSION = 1
-FILE_FORMAT = 1
+#: v2: intersection with signals, moving cars, groups, jaywalkers, behaviour labels, 13 map channels.
+GENERATOR_VERSION = 2
+FILE_FORMAT = 2
+#: Occlusion bits added to the behaviour labels: the 2D segment from the sensor to the pedestrian's
+#: centroid at t0 crosses the footprint of a parked car / a moving car / a building. "In the open":
+#: none of the three (other pedestrians may still occlude).
+#: Seconds of crowd and traffic simulation before the first recorded step (see ``simulate_agents``).
+WARMUP = 8.0
+B_BEHIND_PARKED, B_BEHIND_MOVING, B_BEHIND_BUILDING = 32, 64, 128
+#: Occluder kinds in ``extras["occluders"][:, 6]``.
+OCC_PARKED, OCC_MOVING = 1, 2
 #: Point coordinates are snapped to this grid (m), far below the range noise, so that the cache can
 #: store them exactly as int16 (``|coordinate| < 163 m``; beyond that, as float32).
 POINT_QUANTUM = 0.005
@@ -53,6 +70,10 @@ _ARRAYS = (
     "gt_future_valid",
     "gt_num_points",
     "actor_offsets",
+    "behaviour",
+    "track_id",
+    "occluders",
+    "occluder_offsets",
 )
 
 
@@ -82,12 +103,20 @@ class SimConfig:
     dt: float = 0.5
     frames_per_scene: int = 8
     frame_stride: float = 1.0
-    num_pedestrians: int = 30
-    crossing_prob: float = 0.3
+    num_pedestrians: int = 40
+    crossing_prob: float = 0.5
     standing_prob: float = 0.1
+    jaywalk_prob: float = 0.15
+    group_prob: float = 0.3
+    spawn_rate: float = 1.2
     num_parked_cars: int = 10
+    num_moving_cars: int = 6
     ego_speed: tuple[float, float] = (0.0, 8.0)
     ego_stop_prob: float = 0.2
+    #: ``custom`` (``beams`` evenly over ``fov_down..fov_up``) or a preset of
+    #: :data:`~pedpnp.data.sim.lidar.LIDAR_PRESETS` (``hdl32``, ``hdl64``, ``vlp16``), which sets
+    #: ``beams``, ``fov_up`` and ``fov_down``.
+    lidar_model: str = "custom"
     beams: int = 32
     fov_up: float = 3.0
     fov_down: float = -25.0
@@ -98,6 +127,14 @@ class SimConfig:
     sensor_height: float = 1.8
 
     def __post_init__(self) -> None:
+        if self.lidar_model != "custom":
+            if self.lidar_model not in LIDAR_PRESETS:
+                raise ValueError(
+                    f"SimConfig: lidar_model={self.lidar_model!r}; allowed: custom, "
+                    + ", ".join(sorted(LIDAR_PRESETS))
+                )
+            p = LIDAR_PRESETS[self.lidar_model]
+            self.beams, self.fov_up, self.fov_down = p["beams"], p["fov_up"], p["fov_down"]
         try:
             self.ego_speed = tuple(float(v) for v in self.ego_speed)  # type: ignore[assignment]
         except TypeError as e:
@@ -116,7 +153,7 @@ class SimConfig:
                 raise ValueError(f"SimConfig: {name}={v!r} must be a positive integer")
         if self.num_sweeps > 256:
             raise ValueError(f"SimConfig: num_sweeps={self.num_sweeps!r} must be <= 256")
-        for name in ("num_pedestrians", "num_parked_cars"):
+        for name in ("num_pedestrians", "num_parked_cars", "num_moving_cars"):
             v = getattr(self, name)
             if int(v) != v or v < 0:
                 raise ValueError(f"SimConfig: {name}={v!r} must be a non-negative integer")
@@ -129,7 +166,15 @@ class SimConfig:
             raise ValueError(
                 f"SimConfig: horizon={self.horizon!r} must be a whole multiple of dt={self.dt!r}"
             )
-        for name in ("crossing_prob", "standing_prob", "ego_stop_prob"):
+        if self.spawn_rate < 0:
+            raise ValueError(f"SimConfig: spawn_rate={self.spawn_rate!r} must be >= 0")
+        for name in (
+            "crossing_prob",
+            "standing_prob",
+            "jaywalk_prob",
+            "group_prob",
+            "ego_stop_prob",
+        ):
             v = getattr(self, name)
             if not 0.0 <= v <= 1.0:
                 raise ValueError(f"SimConfig: {name}={v!r} must lie in [0, 1]")
@@ -171,6 +216,11 @@ class SimConfig:
             range_noise=self.range_noise,
             dropout=self.dropout,
             sensor_height=self.sensor_height,
+            elevations=(
+                LIDAR_PRESETS[self.lidar_model]["elevations"]
+                if self.lidar_model != "custom"
+                else None
+            ),
         )
 
 
@@ -205,20 +255,30 @@ def render_frames(
     ego: np.ndarray,
     rng: np.random.Generator,
     scene_id: int = 0,
+    cars: np.ndarray | None = None,
 ) -> list[RawFrame]:
-    """Frames from a world, pedestrian tracks and ego poses ``(steps, 3)`` (world frame)."""
+    """Frames from a world, pedestrian tracks, ego poses ``(steps, 3)`` and the moving cars' boxes
+    ``(steps, M, 6)`` (world frame; none if ``cars`` is None).
+
+    Each sweep time is ray-cast once per scene and shared by every frame whose history holds it
+    (with the default stride of 1 s and 5 sweeps at 0.1 s, sweeps are not shared; with a stride
+    below ``num_sweeps * sweep_dt`` they are).
+    """
     tl = timeline(cfg)
     grid, spec = cfg.grid, cfg.lidar
-    boxes = world.boxes
     n = peds.radius.shape[0]
+    if cars is None:
+        cars = np.zeros((tl.num_steps, 0, 6))
     sweeps: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     for s in np.unique(tl.sweeps):  # each sweep time once, shared across frames
         cyl, idx = peds.cylinders(int(s))
+        boxes = np.concatenate([world.boxes, cars[int(s)]], 0)
         pts, cnt = render_sweep(spec, ego[s], boxes, cyl, rng)
         counts = np.zeros(n, np.int32)
         counts[idx] = cnt
         sweeps[int(s)] = (pts, counts)
 
+    group_size = np.bincount(peds.leader, minlength=n)[peds.leader]
     frames = []
     for f, s0 in enumerate(tl.t0):
         e0 = ego[s0]
@@ -242,9 +302,35 @@ def render_frames(
         gt_boxes = np.stack([xy0[lab, 0], xy0[lab, 1], heading, size, size], -1)
         fut = world_to_ego(peds.xy[tl.future[f]][:, lab], e0)  # (T, N, 2)
         valid = peds.alive[tl.future[f]][:, lab]
+        # behaviour bits, and occlusion by geometry: segment sensor -> centroid vs footprints
+        beh = peds.behaviour[s0, lab].astype(np.uint8)
+        beh = beh | np.where(group_size[lab] > 1, 4, 0).astype(np.uint8)
+        sensor, cen = e0[:2], peds.xy[s0, lab]
+        for bit, bx in (
+            (B_BEHIND_PARKED, world.cars),
+            (B_BEHIND_MOVING, cars[int(s0)]),
+            (B_BEHIND_BUILDING, world.buildings),
+        ):
+            near = np.hypot(bx[:, 0] - sensor[0], bx[:, 1] - sensor[1]) < cfg.max_range + 30
+            hit = segment_hits_boxes(sensor, cen, bx[near]).any(1)
+            beh = beh | np.where(hit, bit, 0).astype(np.uint8)
+        occ = np.concatenate(
+            [
+                np.concatenate([world.cars, np.full((len(world.cars), 1), OCC_PARKED)], 1),
+                np.concatenate([cars[int(s0)], np.full((cars.shape[1], 1), OCC_MOVING)], 1),
+            ],
+            0,
+        )
+        occ[:, :6] = boxes_to_ego(occ[:, :6], e0)
+        keep = (
+            (occ[:, 0] > grid.x_min - 5)
+            & (occ[:, 0] < grid.x_max + 5)
+            & (occ[:, 1] > grid.y_min - 5)
+            & (occ[:, 1] < grid.y_max + 5)
+        )
         frame = RawFrame(
             points=points,
-            map=rasterize_map(world, grid, e0),
+            map=rasterize_map(world, grid, e0, t=float(s0) * SIM_DT),
             gt_boxes=gt_boxes.astype(np.float32).reshape(-1, 5),
             gt_future=np.ascontiguousarray(fut.transpose(1, 0, 2), np.float32),
             gt_future_valid=np.ascontiguousarray(valid.T, bool),
@@ -257,42 +343,68 @@ def render_frames(
                 "grid": [grid.x_min, grid.x_max, grid.y_min, grid.y_max, grid.resolution],
                 "ego_pose_world": [float(v) for v in e0],
             },
+            extras={
+                "behaviour": beh,
+                "track_id": lab.astype(np.int32),
+                "occluders": occ[keep].astype(np.float32).reshape(-1, 7),
+            },
         )
         frame.validate(f"simtown scene {scene_id} frame {f}")
         frames.append(frame)
     return frames
 
 
-def simulate_scene(cfg: SimConfig, seed: int) -> list[RawFrame]:
-    """The ``frames_per_scene`` frames of scene ``seed``; a pure function of ``(cfg, seed)``."""
+def crowd_params(cfg: SimConfig) -> CrowdParams:
+    """The agent knobs of ``cfg``."""
+    return CrowdParams(
+        num=cfg.num_pedestrians,
+        crossing_prob=cfg.crossing_prob,
+        standing_prob=cfg.standing_prob,
+        jaywalk_prob=cfg.jaywalk_prob,
+        group_prob=cfg.group_prob,
+        spawn_rate=cfg.spawn_rate,
+        num_cars=cfg.num_moving_cars,
+    )
+
+
+def simulate_world(cfg: SimConfig, seed: int):
+    """World, pedestrian tracks, ego poses, moving-car boxes and the rng (in its post-simulation
+    state) of scene ``seed``; :func:`simulate_scene` renders them."""
     rng = np.random.default_rng(seed)
     tl = timeline(cfg)
     t_end = (tl.num_steps - 1) * SIM_DT
     stopped = rng.random() < cfg.ego_stop_prob
     v = 0.0 if stopped else float(rng.uniform(*cfg.ego_speed))
-    reach = max(cfg.max_range, cfg.x_max, -cfg.x_min, cfg.y_max, -cfg.y_min) + 10.0
-    active = (cfg.x_min - 10.0, v * t_end + cfg.x_max + 10.0)
+    reach = max(cfg.max_range, cfg.x_max, -cfg.x_min, cfg.y_max, -cfg.y_min) + 10.0 + v * WARMUP
+    active = (cfg.x_min - 10.0 - v * WARMUP, v * t_end + cfg.x_max + 10.0)
+    y_active = max(cfg.y_max, -cfg.y_min) + 10.0
     world = make_world(
         rng,
         x_lo=-reach,
         x_hi=v * t_end + reach,
         num_parked_cars=cfg.num_parked_cars,
-        crosswalk_range=(cfg.x_min + 5.0, v * t_end + cfg.x_max - 5.0),
+        crosswalk_range=(cfg.x_min + 8.0, max(v * t_end * 0.7, 0.0) + cfg.x_max - 8.0),
         cars_range=active,
+        y_lim=reach,
+        keep_clear=0.0,
     )
-    peds, ego = simulate_pedestrians(
+    peds, ego, cars = simulate_agents(
         world,
         rng,
-        num=cfg.num_pedestrians,
+        crowd_params(cfg),
         steps=tl.num_steps,
-        x_lo=active[0],
-        x_hi=active[1],
-        crossing_prob=cfg.crossing_prob,
-        standing_prob=cfg.standing_prob,
-        ego_start=(0.0, -world.lane_width / 2),
+        region=(active[0], active[1], y_active),
+        ego_start=(-v * WARMUP, -world.lane_width / 2),
         ego_cruise=v,
+        warmup_steps=round(WARMUP / SIM_DT),
     )
-    return render_frames(cfg, world, peds, ego, rng, scene_id=seed)
+    return world, peds, ego, cars, rng
+
+
+def simulate_scene(cfg: SimConfig, seed: int) -> list[RawFrame]:
+    """The ``frames_per_scene`` frames of scene ``seed``; a pure function of ``(cfg, seed)``."""
+    world, peds, ego, cars, rng = simulate_world(cfg, seed)
+    return render_frames(cfg, world, peds, ego, rng, scene_id=seed, cars=cars)
 
 
 # ----------------------------------------------------------------------------- files
@@ -320,6 +432,10 @@ def _pack(frames: list[RawFrame]) -> dict[str, np.ndarray]:
         "gt_future_valid": np.concatenate([f.gt_future_valid for f in frames], 0),
         "gt_num_points": np.concatenate([f.gt_num_points for f in frames], 0),
         "actor_offsets": offsets([f.gt_boxes.shape[0] for f in frames]),
+        "behaviour": np.concatenate([f.extras["behaviour"] for f in frames]).astype(np.uint8),
+        "track_id": np.concatenate([f.extras["track_id"] for f in frames]).astype(np.int32),
+        "occluders": np.concatenate([f.extras["occluders"] for f in frames], 0).astype(np.float32),
+        "occluder_offsets": offsets([f.extras["occluders"].shape[0] for f in frames]),
     }
 
 
@@ -385,6 +501,9 @@ def load_scene(path: str | os.PathLike[str]) -> list[RawFrame]:
         (d["points_sweep"].shape == d["points"].shape[:1], "points_sweep does not match points"),
         (po[-1] == d["points"].shape[0] if nf else True, "points_offsets do not cover points"),
         (ao[-1] == d["gt_boxes"].shape[0] if nf else True, "actor_offsets do not cover actors"),
+        (d["behaviour"].shape == d["gt_num_points"].shape, "behaviour does not match actors"),
+        (d["track_id"].shape == d["gt_num_points"].shape, "track_id does not match actors"),
+        (d["occluder_offsets"].shape == (nf + 1,), "occluder_offsets do not match frames"),
     ]
     for ok, what in checks:
         if not ok:
@@ -392,6 +511,7 @@ def load_scene(path: str | os.PathLike[str]) -> list[RawFrame]:
     xyz = d["points"]
     xyz = _dequantise(xyz) if xyz.dtype == np.int16 else xyz.astype(np.float32)
     points = np.concatenate([xyz, d["points_sweep"][:, None].astype(np.float32)], 1)
+    oo = d["occluder_offsets"]
     frames = []
     for i in range(nf):
         a, b = int(ao[i]), int(ao[i + 1])
@@ -403,6 +523,11 @@ def load_scene(path: str | os.PathLike[str]) -> list[RawFrame]:
             gt_future_valid=d["gt_future_valid"][a:b],
             gt_num_points=d["gt_num_points"][a:b],
             meta=metas[i],
+            extras={
+                "behaviour": d["behaviour"][a:b],
+                "track_id": d["track_id"][a:b],
+                "occluders": d["occluders"][oo[i] : oo[i + 1]],
+            },
         )
         frame.validate(f"{path} frame {i}")
         frames.append(frame)
@@ -504,6 +629,7 @@ __all__ = [
     "save_scene",
     "sim_config_hash",
     "simulate_scene",
+    "simulate_world",
     "timeline",
     "write_split",
 ]

@@ -29,6 +29,32 @@ class LidarSpec:
     range_noise: float = 0.02
     dropout: float = 0.05
     sensor_height: float = 1.8
+    #: Explicit beam elevations (degrees, ascending); None = ``beams`` evenly over the fov.
+    elevations: tuple[float, ...] | None = None
+
+    def beam_elevations(self) -> np.ndarray:
+        """Beam elevation angles ``(beams,)`` in degrees."""
+        if self.elevations is not None:
+            return np.asarray(self.elevations, np.float64)
+        return np.linspace(self.fov_down, self.fov_up, self.beams)
+
+
+def _hdl64_elevations() -> tuple[float, ...]:
+    """HDL-64E (KITTI's sensor): upper block +2 to -8.33 deg at 1/3 deg, lower block -8.83 to
+    -24.33 deg at 1/2 deg (32 beams each)."""
+    upper = np.linspace(-8.33, 2.0, 32)
+    lower = np.linspace(-24.33, -8.83, 32)
+    return tuple(float(round(v, 4)) for v in np.concatenate([lower, upper]))
+
+
+#: Sensor presets for ``SimConfig.lidar_model``: beams, fov and (optionally) explicit elevations.
+#: ``hdl32``: Velodyne HDL-32E (nuScenes' sensor), +10.67 to -30.67 deg evenly; ``hdl64``:
+#: HDL-64E (KITTI), non-uniform; ``vlp16``: VLP-16, +-15 deg at 2 deg.
+LIDAR_PRESETS: dict[str, dict] = {
+    "hdl32": {"beams": 32, "fov_up": 10.67, "fov_down": -30.67, "elevations": None},
+    "hdl64": {"beams": 64, "fov_up": 2.0, "fov_down": -24.33, "elevations": _hdl64_elevations()},
+    "vlp16": {"beams": 16, "fov_up": 15.0, "fov_down": -15.0, "elevations": None},
+}
 
 
 def ray_directions(spec: LidarSpec, heading: float = 0.0, phase: float = 0.0) -> np.ndarray:
@@ -36,11 +62,11 @@ def ray_directions(spec: LidarSpec, heading: float = 0.0, phase: float = 0.0) ->
 
     ``phase`` (radians) offsets the azimuth of the first ray.
     """
-    elev = np.deg2rad(np.linspace(spec.fov_down, spec.fov_up, spec.beams))
+    elev = np.deg2rad(spec.beam_elevations())
     az = heading + phase + np.arange(spec.azimuth_steps) * (2 * np.pi / spec.azimuth_steps)
     ce, se = np.cos(elev)[:, None], np.sin(elev)[:, None]
     d = np.stack(
-        [ce * np.cos(az)[None], ce * np.sin(az)[None], np.broadcast_to(se, (spec.beams, az.size))],
+        [ce * np.cos(az)[None], ce * np.sin(az)[None], np.broadcast_to(se, (elev.size, az.size))],
         -1,
     )
     return d.reshape(-1, 3)
