@@ -9,7 +9,26 @@ import sys
 import torch
 import torch.distributed as dist
 
-from pedpnp.metrics import DetectionAP, MotionNLL, OccupancyAP
+from pedpnp.geometry import BEVGrid
+from pedpnp.metrics import (
+    DetectionAP,
+    MotionAtRecall,
+    MotionNLL,
+    OccupancyAP,
+    OccupancyCalibration,
+    UndetectedOccupancy,
+)
+
+GRID = BEVGrid.centred(6, 8, 0.5)
+
+
+def make_new():
+    """The new metrics, with their key prefixes (used by the test too)."""
+    return {
+        "cal_": OccupancyCalibration(2, 10),
+        "mar_": MotionAtRecall(3, GRID, recall=0.3, top_m=5),
+        "und_": UndetectedOccupancy(3, GRID),
+    }
 
 
 def main() -> None:
@@ -24,6 +43,13 @@ def main() -> None:
         occ.update(*data["occ"][rank])
         nll.update(*data["nll"][rank])
         out = {**det.compute(), **occ.compute(), **nll.compute()}
+        new = make_new()
+        new["cal_"].update(*data["occ"][rank])
+        for b in data["mar"][rank::2]:  # uneven: rank 0 gets 2 batches, rank 1 one
+            new["mar_"].update(*b)
+        new["und_"].update(*data["und"][rank])
+        for prefix, metric in new.items():
+            out.update({prefix + k: v for k, v in metric.compute().items()})
         with open(out_path, "w") as f:
             json.dump({k: v.tolist() for k, v in out.items()}, f)
     finally:

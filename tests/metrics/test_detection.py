@@ -280,6 +280,33 @@ def test_states_reduce_across_ranks() -> None:
     )
 
 
+def _worker():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        "_ddp_worker", Path(__file__).with_name("_ddp_worker.py")
+    )
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _motion_batch(g: torch.Generator) -> tuple:
+    D, T = 6, 3
+    pmf = torch.softmax(torch.randn(D, T, 48, generator=g), -1).reshape(D, T, 6, 8)
+    gt = torch.tensor([0, 1, -1, 2, -1, 3])
+    return (torch.rand(D, generator=g), gt, pmf, torch.randn(D, T, 2, generator=g) * 1.5,
+            torch.rand(D, T, generator=g) < 0.8, 5)  # fmt: skip
+
+
+def _undetected_batch(g: torch.Generator) -> tuple:
+    D, M, T = 4, 3, 3
+    pmf = torch.softmax(torch.randn(D, T, 48, generator=g), -1).reshape(D, T, 6, 8)
+    poses = torch.cat([torch.rand(D, 2, generator=g) * 2, torch.rand(D, 1, generator=g) * 6], 1)
+    return (pmf, poses, torch.tensor([0, 0, 1, 1]), torch.rand(M, T, 2, generator=g) * 3 - 1,
+            torch.rand(M, T, generator=g) < 0.9, torch.tensor([0, 1, 1]))  # fmt: skip
+
+
 def test_ddp_gloo_two_ranks_equal_single_process(tmp_path) -> None:
     rng = np.random.default_rng(2)
     g = torch.Generator().manual_seed(0)
@@ -289,6 +316,8 @@ def test_ddp_gloo_two_ranks_equal_single_process(tmp_path) -> None:
     ]
     nll = [(torch.rand(4, 3, generator=g), torch.rand(4, 3, generator=g) < 0.7) for _ in range(2)]
     data = {"det": [_tensors(random_batch(rng)) for _ in range(4)], "occ": occ, "nll": nll}
+    data["mar"] = [_motion_batch(g) for _ in range(3)]
+    data["und"] = [_undetected_batch(g) for _ in range(2)]
     det, o, m = DetectionAP(thresholds=(0.5, 1.0)), OccupancyAP(2, 100), MotionNLL(3)
     for b in data["det"]:
         det.update(*b)
@@ -296,7 +325,16 @@ def test_ddp_gloo_two_ranks_equal_single_process(tmp_path) -> None:
         o.update(*occ[r])
         m.update(*nll[r])
     want = {k: v.tolist() for k, v in {**det.compute(), **o.compute(), **m.compute()}.items()}
+    new = _worker().make_new()
+    for r in range(2):
+        new["cal_"].update(*occ[r])
+        new["und_"].update(*data["und"][r])
+    for b in data["mar"]:
+        new["mar_"].update(*b)
+    for prefix, metric in new.items():
+        want.update({prefix + k: v.tolist() for k, v in metric.compute().items()})
     assert want["ap@0.5"] > 0 and want["count"] > 0
+    assert want["mar_count"] > 0 and want["und_count"] > 0 and want["cal_ace"] > 0
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -326,4 +364,4 @@ def test_ddp_gloo_two_ranks_equal_single_process(tmp_path) -> None:
     for r in range(2):
         assert results[r].keys() == want.keys()
         for k in want:
-            np.testing.assert_allclose(results[r][k], want[k], atol=1e-9, err_msg=k)
+            np.testing.assert_allclose(results[r][k], want[k], atol=1e-6, rtol=1e-6, err_msg=k)

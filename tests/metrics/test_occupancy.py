@@ -124,3 +124,74 @@ def test_exact_average_precision_equals_sklearn() -> None:
         assert exact_average_precision(torch.tensor(s), torch.tensor(y)) == pytest.approx(
             want, abs=1e-9
         )
+
+
+@pytest.mark.parametrize("case", ["random", "tied", "all_negative", "all_positive", "zero_one"])
+def test_edge_cases_against_sklearn(case: str) -> None:
+    """Binned AP on scores already on bin edges equals sklearn exactly; the all-negative case is
+    defined as 0 (what sklearn >= 1.3 returns, with a warning), all-positive as 1."""
+    g = torch.Generator().manual_seed(7)
+    nb = 128  # k / 128 is exact in binary floating point: every score sits on its bin's edge
+    # (1.0 shares the top bin with 127/128, so it only appears in the zero_one case)
+    probs = torch.randint(0, nb, (2, 2, 16, 16), generator=g).double() / nb
+    target = torch.rand(2, 2, 16, 16, generator=g) < 0.3
+    if case == "tied":
+        probs = (probs * 4).floor() / 4  # four distinct values only
+    elif case == "all_negative":
+        target[:] = False
+    elif case == "all_positive":
+        target[:] = True
+    elif case == "zero_one":
+        probs = (probs > 0.5).double()  # only exactly 0 and 1
+    metric = OccupancyAP(2, nb)
+    metric.update(probs, target)
+    got = metric.compute()["ap_per_step"].numpy()
+    with pytest.warns(UserWarning) if case == "all_negative" else _NullContext():
+        want = _sk_per_step(probs, target)
+    np.testing.assert_allclose(got, want, atol=1e-12)
+    exact = [exact_average_precision(probs[:, t], target[:, t]) for t in range(2)]
+    np.testing.assert_allclose(exact, want, atol=1e-12)
+    if case == "all_negative":
+        assert got.tolist() == [0.0, 0.0]
+    if case == "all_positive":
+        assert got.tolist() == [1.0, 1.0]
+
+
+class _NullContext:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+
+def test_curves_match_sklearn_precision_recall_curve() -> None:
+    from sklearn.metrics import precision_recall_curve
+
+    probs, target = _data(8, T=2)
+    nb = 50
+    metric = OccupancyAP(2, nb)
+    metric.update(probs, target)
+    c = metric.curves()
+    quantised = torch.clamp(torch.floor(probs * nb), max=nb - 1) / nb
+    for t in range(2):
+        p, r, thr = precision_recall_curve(target[:, t].reshape(-1), quantised[:, t].reshape(-1))
+        k = np.round(thr * nb).astype(int)  # sklearn's thresholds are the occupied bins
+        np.testing.assert_allclose(c["precision"][t, k].numpy(), p[:-1], atol=1e-12)
+        np.testing.assert_allclose(c["recall"][t, k].numpy(), r[:-1], atol=1e-12)
+    assert c["recall"][:, 0].tolist() == [1.0, 1.0]  # threshold 0 predicts every pixel
+    assert c["thresholds"][1].item() == 1 / nb
+
+
+def test_nan_and_out_of_range_raise() -> None:
+    probs, target = _data(9, T=2)
+    metric = OccupancyAP(2, 100)
+    bad = probs.clone()
+    bad[0, 1, 3, 3] = float("nan")
+    with pytest.raises(ValueError, match="NaN"):
+        metric.update(bad, target)
+    with pytest.raises(ValueError, match=r"\[0, 1\]"):
+        metric.update(probs - 0.5, target)
+    assert metric.pos_hist.sum() == 0  # nothing was counted by the failed updates
+    metric.update(probs[:0], target[:0])  # empty batch: no crash, AP 0
+    assert metric.compute()["ap_per_step"].tolist() == [0.0, 0.0]

@@ -18,7 +18,7 @@ from torch import Tensor, nn
 from torchmetrics import MeanMetric
 
 from pedpnp.data.types import Batch
-from pedpnp.geometry import BEVGrid
+from pedpnp.geometry import BEVGrid, aggregate_occupancy, world_to_actor
 from pedpnp.lit.curriculum import Curriculum
 from pedpnp.losses import (
     LossWeights,
@@ -27,9 +27,39 @@ from pedpnp.losses import (
     motion_nll_loss,
     scene_occupancy_loss,
 )
-from pedpnp.metrics import DetectionAP, MotionNLL, OccupancyAP, greedy_match
+from pedpnp.metrics import (
+    DetectionAP,
+    MotionAtRecall,
+    MotionNLL,
+    OccupancyAP,
+    OccupancyCalibration,
+    UndetectedOccupancy,
+    greedy_match,
+)
 from pedpnp.models.detection import DetectionHeader, Detections, decode, encode_targets
 from pedpnp.models.heads.categorical import HeadOutput
+
+METRIC_DEFAULTS: dict[str, Any] = {
+    "ap_thresholds": (0.5,),  # detection AP centre distances (m)
+    "recall_point": 0.7,  # detection recall at which motion metrics are taken
+    "calibration_bins": 10,  # equal-width reliability bins
+    "ap_bins": 10000,  # score histogram bins of the scene AP (within 1e-3 of exact)
+    "min_rmse_top_m": 25,  # M of min_rmse@M
+    "figures_every_n_epochs": 0,  # N > 0 every N val epochs; 0 last epoch only; < 0 never
+    "num_panels": 2,  # qualitative BEV frames kept per figure epoch
+    "dt": None,  # seconds per step, for figure labels (None: steps)
+}
+
+
+def _panel_title(meta: dict[str, Any], frame: int) -> str:
+    """``"simtown scene 200000, t0 = 3.0 s"`` from a frame's ``meta`` (whatever keys it has)."""
+    parts = [
+        str(meta.get("dataset", "")),
+        f"scene {meta['scene_id']}" if "scene_id" in meta else "",
+    ]
+    if "t0" in meta:
+        parts.append(f"t0 = {meta['t0']:g} s")
+    return ", ".join(p for p in parts if p) or f"frame {frame}"
 
 
 class PnPModule(L.LightningModule):
@@ -45,6 +75,13 @@ class PnPModule(L.LightningModule):
             detection targets and not counted by detection AP), ``score_threshold``,
             ``nms_radius``, ``max_detections``, ``pre_nms_top_k``, ``box_size``, ``header_width``.
         match_radius: centre distance for detection-to-truth matching (motion targets, metrics).
+        ap_thresholds: detection-AP distance thresholds (kept for callers that pass no ``metrics``).
+        metrics: the config's ``metrics`` block (see :data:`METRIC_DEFAULTS`); wins over
+            ``ap_thresholds``.
+
+    Evaluation (val and test) logs the flat keys of :meth:`summary` under ``{stage}/`` and keeps
+    the last results in ``self.results[stage]`` (scalars, curves, qualitative panels) for
+    :mod:`pedpnp.evaluate`; figures go to MLflow every ``figures_every_n_epochs`` validation epochs.
     """
 
     def __init__(
@@ -63,6 +100,7 @@ class PnPModule(L.LightningModule):
         match_radius: float = 0.5,
         hard_negative_ratio: float = 3.0,
         ap_thresholds: tuple[float, ...] = (0.5,),
+        metrics: dict[str, Any] | None = None,
     ) -> None:
         super().__init__()
         self.backbone = backbone(lidar_channels=lidar_channels, map_channels=map_channels)
@@ -81,13 +119,22 @@ class PnPModule(L.LightningModule):
         self.weights, self.curriculum = loss, curriculum
         self.lr, self.match_radius, self.hn_ratio = lr, match_radius, hard_negative_ratio
         self.num_steps = num_steps
+        cfg = {**METRIC_DEFAULTS, "ap_thresholds": tuple(ap_thresholds), **(metrics or {})}
+        self.metric_cfg = cfg
         self.metrics = nn.ModuleDict(
             {
                 stage: nn.ModuleDict(
                     {
-                        "det": DetectionAP(thresholds=tuple(ap_thresholds)),
-                        "scene": OccupancyAP(num_steps=num_steps),
+                        "det": DetectionAP(thresholds=tuple(cfg["ap_thresholds"])),
+                        "scene": OccupancyAP(num_steps=num_steps, num_bins=cfg["ap_bins"]),
+                        # P_agg of the actor forecasts: the recall-vs-threshold comparison
+                        "agg": OccupancyAP(num_steps=num_steps, num_bins=cfg["ap_bins"]),
+                        "calib": OccupancyCalibration(num_steps, cfg["calibration_bins"]),
                         "motion": MotionNLL(num_steps=num_steps),
+                        "motion_at_recall": MotionAtRecall(
+                            num_steps, actor_grid, cfg["recall_point"], cfg["min_rmse_top_m"]
+                        ),
+                        "undetected": UndetectedOccupancy(num_steps, actor_grid),
                         # share of occupied pixels: the AP of an uninformed predictor
                         "occupied": MeanMetric(),
                     }
@@ -95,6 +142,9 @@ class PnPModule(L.LightningModule):
                 for stage in ("val", "test")
             }
         )
+        self.results: dict[str, dict[str, Any]] = {}
+        self.collect_panels: dict[str, bool] = {"val": False, "test": False}
+        self._panels: dict[str, list[dict[str, Any]]] = {"val": [], "test": []}
 
     # -- inference ---------------------------------------------------------------------------
     def detect(self, scores: Tensor, offsets: Tensor) -> Detections:
@@ -151,8 +201,8 @@ class PnPModule(L.LightningModule):
         }
         boxes, frame_of, future, valid = self._training_boxes(batch, scores, offsets)
         out = self.head(context, boxes, frame_of)
-        nll, inside = out.motion.nll_world(future, boxes[:, :3])
-        terms["pred"] = motion_nll_loss(nll, valid & inside)
+        per_step, applies = out.motion.loss_world(future, boxes[:, :3])
+        terms["pred"] = motion_nll_loss(per_step, valid & applies)
         terms["scene"] = scene_occupancy_loss(out.scene, batch.occupancy, self.hn_ratio)
         loss = self.weights.total(terms)
         self.log_dict({f"train/loss_{k}": v.detach() for k, v in terms.items()}, batch_size=b)
@@ -189,21 +239,112 @@ class PnPModule(L.LightningModule):
     def _eval_step(self, batch: Batch, stage: str) -> None:
         det, out = self(batch.lidar, batch.map)
         metrics = self.metrics[stage]
+        b = batch.num_frames
+        detectable = self._detectable(batch)
         metrics["det"].update(
             det.boxes[:, :2],
             det.scores,
             det.batch_idx,
             batch.gt_boxes[:, :2],
             batch.batch_idx,
-            gt_ignore=~self._detectable(batch),
+            gt_ignore=~detectable,
         )
         metrics["scene"].update(out.scene, batch.occupancy)
+        metrics["calib"].update(out.scene, batch.occupancy)
         metrics["occupied"].update(batch.occupancy.float().mean(), weight=batch.occupancy.numel())
-        match = self._match(det, batch)
-        tp = match >= 0
+        pmf, poses = out.motion.pmf(), det.boxes[:, :3]
+        agg = aggregate_occupancy(
+            pmf, self.actor_grid, poses, det.batch_idx, self.scene_grid, b
+        ).clamp(0.0, 1.0)
+        metrics["agg"].update(agg, batch.occupancy)
+
+        # Motion: true positives are detections matched to detectable truths (the positives of
+        # detection AP and of the recall point), futures taken into each detection's frame.
+        pos_idx = torch.nonzero(detectable)[:, 0]
+        m = greedy_match(
+            det.boxes[:, :2],
+            det.scores,
+            det.batch_idx,
+            batch.gt_boxes[pos_idx, :2],
+            batch.batch_idx[pos_idx],
+            self.match_radius,
+        )
+        gt_index = torch.where(m >= 0, pos_idx[m.clamp_min(0)] if pos_idx.numel() else m, -1)
+        tp = gt_index >= 0
+        truth = gt_index[tp]
+        targets = world_to_actor(poses[tp], batch.gt_future[truth])
+        valid = batch.gt_future_valid[truth]
+        metrics["motion_at_recall"].update(
+            det.scores, gt_index, pmf[tp], targets, valid, int(detectable.sum())
+        )
         if tp.any():
-            nll, inside = out.motion.nll_world(batch.gt_future[match[tp]], det.boxes[tp, :3])
-            metrics["motion"].update(nll, batch.gt_future_valid[match[tp]] & inside)
+            nll, inside = out.motion.nll(targets)
+            metrics["motion"].update(nll, valid & inside)
+
+        # Undetected occupancy: truths (seen by LiDAR or not) that no detection matched.
+        match_all = self._match(det, batch)
+        matched = torch.zeros(batch.gt_boxes.shape[0], dtype=torch.bool, device=poses.device)
+        matched[match_all[match_all >= 0]] = True
+        missed = ~matched
+        metrics["undetected"].update(
+            pmf,
+            poses,
+            det.batch_idx,
+            batch.gt_future[missed],
+            batch.gt_future_valid[missed],
+            batch.batch_idx[missed],
+        )
+        if self.collect_panels.get(stage) or self._figure_epoch(stage):
+            self._keep_panels(stage, batch, det, pmf, out.scene, agg, missed)
+
+    def _figure_epoch(self, stage: str) -> bool:
+        """Whether this validation epoch renders figures (``figures_every_n_epochs``: N > 0 every
+        N epochs, 0 only at the last epoch, < 0 never)."""
+        n = int(self.metric_cfg["figures_every_n_epochs"])
+        trainer = self._trainer
+        if stage != "val" or n < 0 or trainer is None or trainer.sanity_checking:
+            return False
+        epoch = self.current_epoch
+        if n == 0:
+            return trainer.max_epochs is not None and epoch == trainer.max_epochs - 1
+        return (epoch + 1) % n == 0
+
+    def _keep_panels(
+        self,
+        stage: str,
+        batch: Batch,
+        det: Detections,
+        pmf: Tensor,
+        scene: Tensor,
+        agg: Tensor,
+        missed: Tensor,
+    ) -> None:
+        """Keep CPU copies of the first ``num_panels`` frames for the qualitative BEV panels."""
+        panels = self._panels[stage]
+        for f in range(batch.num_frames):
+            if len(panels) >= int(self.metric_cfg["num_panels"]):
+                return
+            gt, dsel = batch.batch_idx == f, det.batch_idx == f
+            panels.append(
+                {
+                    "lidar": batch.lidar[f].amax(0).float().cpu().numpy(),
+                    "map": batch.map[f].float().cpu().numpy(),
+                    "gt_boxes": batch.gt_boxes[gt].cpu().numpy(),
+                    "gt_future": batch.gt_future[gt].cpu().numpy(),
+                    "gt_future_valid": batch.gt_future_valid[gt].cpu().numpy(),
+                    "missed": missed[gt].cpu().numpy(),
+                    "det_boxes": det.boxes[dsel].detach().cpu().numpy(),
+                    "det_scores": det.scores[dsel].detach().cpu().numpy(),
+                    "pmf": pmf[dsel].detach().float().cpu().numpy(),
+                    "scene": scene[f].detach().float().cpu().numpy(),
+                    "agg": agg[f].detach().float().cpu().numpy(),
+                    "occupancy": batch.occupancy[f].float().cpu().numpy(),
+                    "input_grid": self.input_grid,
+                    "scene_grid": self.scene_grid,
+                    "actor_grid": self.actor_grid,
+                    "title": _panel_title(batch.meta[f] if batch.meta else {}, f),
+                }
+            )
 
     def validation_step(self, batch: Batch, batch_idx: int) -> None:
         self._eval_step(batch, "val")
@@ -211,22 +352,83 @@ class PnPModule(L.LightningModule):
     def test_step(self, batch: Batch, batch_idx: int) -> None:
         self._eval_step(batch, "test")
 
-    def _log_epoch(self, stage: str) -> None:
+    def summary(self, stage: str) -> tuple[dict[str, float], dict[str, Any]]:
+        """Compute every metric of ``stage``: flat scalars (the logged keys, without the stage
+        prefix; see :mod:`pedpnp.evaluate` for the schema) and the curves for the figures."""
         metrics = self.metrics[stage]
-        values: dict[str, Tensor] = {}
+        T = self.num_steps
+        v: dict[str, float] = {}
         for key, val in metrics["det"].compute().items():  # MLflow refuses "@" in names
-            values[f"{stage}/det_{key.replace('@', '_')}"] = val
-        scene = metrics["scene"].compute()
-        values[f"{stage}/scene_avg_map"] = scene["avg_map"]
-        values[f"{stage}/scene_final_map"] = scene["final_map"]
-        values[f"{stage}/scene_base_rate"] = metrics["occupied"].compute()
-        motion = metrics["motion"].compute()
-        values[f"{stage}/motion_nll"] = motion["nll"]
-        values[f"{stage}/motion_nll_final"] = motion["nll_final"]
-        values[f"{stage}/motion_count"] = torch.as_tensor(motion["count"], dtype=torch.float32)
-        self.log_dict({k: torch.as_tensor(v, dtype=torch.float32) for k, v in values.items()})
-        for m in metrics.values():
+            v[f"det_{key.replace('@', '_')}"] = float(val)
+        scene, agg = metrics["scene"].compute(), metrics["agg"].compute()
+        curves = {"scene": metrics["scene"].curves(), "agg": metrics["agg"].curves()}
+        for name, res in (("scene", scene), ("agg", agg)):
+            v[f"{name}_avg_map"] = float(res["avg_map"])
+            v[f"{name}_final_map"] = float(res["final_map"])
+            for t in range(T):
+                v[f"{name}_ap_step{t + 1}"] = float(res["ap_per_step"][t])
+            # recall at the lowest non-zero threshold (1 / ap_bins), mean over steps
+            v[f"{name}_max_recall"] = float(curves[name]["recall"][:, 1].nanmean())
+        v["scene_base_rate"] = float(metrics["occupied"].compute())
+        calib = metrics["calib"].compute()
+        for key in ("ace", "mce", "ace_final", "mce_final"):
+            v[f"scene_{key}"] = float(calib[key])
+        curves["calibration"] = {
+            k: calib[k] for k in ("bin_accuracy", "bin_confidence", "bin_count")
+        }
+        mr = metrics["motion_at_recall"].compute()
+        m_top = int(self.metric_cfg["min_rmse_top_m"])
+        for key, name in (
+            ("nll", "nll"),
+            ("expected_rmse", "expected_rmse"),
+            ("argmax_rmse", "argmax_rmse"),
+            ("min_rmse", f"min_rmse_{m_top}"),
+        ):
+            v[f"motion_{name}"] = float(mr[key])
+            v[f"motion_{name}_final"] = float(mr[f"{key}_final"])
+            for t in range(T):
+                v[f"motion_{name}_step{t + 1}"] = float(mr[f"{key}_per_step"][t])
+        for key in ("count", "outside", "threshold", "recall", "precision"):
+            v[f"motion_{key}"] = float(mr[key])
+        all_tp = metrics["motion"].compute()
+        v["motion_nll_all_tp"] = float(all_tp["nll"])
+        v["motion_count_all_tp"] = float(all_tp["count"])
+        und = metrics["undetected"].compute()
+        v["undetected_occupancy"] = float(und["value"])
+        v["undetected_occupancy_final"] = float(und["value_final"])
+        for t in range(T):
+            v[f"undetected_occupancy_step{t + 1}"] = float(und["per_step"][t])
+        v["undetected_count"] = float(und["count"])
+        return v, curves
+
+    def _log_epoch(self, stage: str) -> None:
+        values, curves = self.summary(stage)
+        self.log_dict(
+            {f"{stage}/{k}": torch.tensor(x, dtype=torch.float32) for k, x in values.items()}
+        )
+        panels, self._panels[stage] = self._panels[stage], []
+        self.results[stage] = {"scalars": values, "curves": curves, "panels": panels}
+        if panels and stage == "val":
+            self._log_figures(stage)
+        for m in self.metrics[stage].values():
             m.reset()
+
+    def _log_figures(self, stage: str) -> None:
+        """Render the figures of ``self.results[stage]`` into the MLflow run, if there is one."""
+        from lightning.pytorch.loggers import MLFlowLogger
+
+        loggers = [lg for lg in (self.loggers or []) if isinstance(lg, MLFlowLogger)]
+        if not loggers or self.global_rank != 0:
+            return
+        import matplotlib.pyplot as plt
+
+        from pedpnp.visualize import evaluation_figures
+
+        dt = self.metric_cfg.get("dt")
+        for name, fig in evaluation_figures(self.results[stage], dt=dt).items():
+            path = f"figures/{stage}/epoch{self.current_epoch:03d}/{name}.png"
+            loggers[0].experiment.log_figure(loggers[0].run_id, fig, path)
+            plt.close(fig)
 
     def on_validation_epoch_end(self) -> None:
         self._log_epoch("val")

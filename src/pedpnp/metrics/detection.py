@@ -9,6 +9,7 @@ from torch import Tensor
 from torchmetrics import Metric
 from torchmetrics.utilities import dim_zero_cat
 
+from pedpnp.metrics._checks import check_finite
 from pedpnp.metrics.matching import greedy_match
 
 
@@ -63,7 +64,10 @@ class DetectionAP(Metric):
     COCO without the 101-point recall sampling); recall is relative to all non-ignored truths, so
     truths never matched cap the reachable recall. 0 when there is no non-ignored truth.
 
-    ``compute()`` returns ``{f"ap@{t:g}": scalar tensor}``, e.g. ``{"ap@0.5": ...}``.
+    ``compute()`` returns ``{f"ap@{t:g}": scalar tensor}``, e.g. ``{"ap@0.5": ...}``. Edge
+    cases: no truth, no detection, or nothing updated -> 0 (documented, no crash); any score
+    works (0 and 1 included; only the order matters); NaN / inf coordinates or scores raise
+    ``ValueError``.
     """
 
     is_differentiable = False
@@ -105,6 +109,8 @@ class DetectionAP(Metric):
             gt_ignore: optional ``(G,)`` bool, truths that are neither positives nor negatives.
         """
         D, G, K = int(pred_xy.shape[0]), int(gt_xy.shape[0]), len(self.thresholds)
+        for name, x in (("pred_xy", pred_xy), ("pred_scores", pred_scores), ("gt_xy", gt_xy)):
+            check_finite(f"DetectionAP {name}", x)
         if gt_ignore is None:
             gt_ignore = torch.zeros(G, dtype=torch.bool, device=gt_xy.device)
         gt_ignore = gt_ignore.reshape(G).bool()

@@ -1,10 +1,15 @@
-"""Actor-motion negative log likelihood per future step."""
+"""Actor-motion metrics: NLL per step over all true positives, and the full suite at a recall point."""
 
 from __future__ import annotations
+
+import math
 
 import torch
 from torch import Tensor
 from torchmetrics import Metric
+
+from pedpnp.geometry import BEVGrid
+from pedpnp.metrics._checks import check_finite
 
 
 class MotionNLL(Metric):
@@ -68,3 +73,214 @@ class MotionNLL(Metric):
             "nll_per_step": per_step,
             "count": self.actor_count.clone(),
         }
+
+
+def motion_errors(
+    pmf: Tensor, targets: Tensor, actor_grid: BEVGrid, top_m: int = 25, eps: float = 1e-30
+) -> dict[str, Tensor]:
+    """Per-actor, per-step forecast errors on the actor grid, all batched.
+
+    Args:
+        pmf: ``(N, T, h, w)`` probabilities over ``actor_grid`` cells (each actor's own frame).
+        targets: ``(N, T, 2)`` true positions in the same actor frames (metres).
+        actor_grid: the grid ``pmf`` lives on.
+        top_m: number of most probable cells for ``min_rmse``.
+        eps: NLL floor: ``nll = -log(max(p, eps))`` so a zero-probability cell stays finite.
+
+    Returns ``(N, T)`` float64 tensors: ``nll`` of the cell containing the truth,
+    ``expected_rmse = sum_c p_c d_c / sum_c p_c`` (``d_c`` the distance from cell ``c``'s centre to
+    the truth; the normalisation is a no-op for a categorical head, whose pmf sums to 1),
+    ``argmax_rmse`` (distance from the most probable cell's centre; ties: lowest flat index),
+    ``min_rmse`` (smallest distance among the ``top_m`` most probable cells; ties in probability
+    broken by the lower flat index) and bool ``inside`` (truth on the grid). Where ``inside`` is
+    False the NLL is meaningless (it is set to NaN); distances are still computed.
+    """
+    n, t, h, w = pmf.shape
+    if targets.shape != (n, t, 2):
+        raise ValueError(f"motion_errors: targets {tuple(targets.shape)} != ({n}, {t}, 2)")
+    if (h, w) != actor_grid.shape:
+        raise ValueError(f"motion_errors: pmf cells {(h, w)} != actor grid {actor_grid.shape}")
+    p = pmf.detach().double().reshape(n, t, h * w)
+    xy = targets.detach().double()
+    centres = actor_grid.cell_centres(pmf.device).double().reshape(1, 1, h * w, 2)
+    dist = torch.linalg.vector_norm(centres - xy[:, :, None, :], dim=-1)  # (N, T, hw)
+    inside = actor_grid.contains(xy)
+    rc = actor_grid.pixel_index(xy)
+    flat = (rc[..., 0].clamp(0, h - 1) * w + rc[..., 1].clamp(0, w - 1)).long()
+    p_true = p.gather(2, flat[..., None])[..., 0]
+    nll = torch.where(inside, -torch.log(p_true.clamp_min(eps)), torch.full_like(p_true, math.nan))
+    mass = p.sum(-1)
+    expected = (p * dist).sum(-1) / mass.clamp_min(eps)
+    argmax = dist.gather(2, p.argmax(-1, keepdim=True))[..., 0]
+    m = min(int(top_m), h * w)
+    order = torch.sort(p, dim=-1, descending=True, stable=True).indices[..., :m]
+    min_rmse = dist.gather(2, order).amin(-1)
+    return {
+        "nll": nll,
+        "expected_rmse": expected,
+        "argmax_rmse": argmax,
+        "min_rmse": min_rmse,
+        "inside": inside,
+    }
+
+
+def recall_threshold(tp_scores: Tensor, num_gt: int, recall: float) -> float:
+    """The score threshold at which detection recall first reaches ``recall``.
+
+    ``recall(tau) = #{true positives with score >= tau} / num_gt``. Returns the largest ``tau`` with
+    ``recall(tau) >= recall``: the score of the ``ceil(recall * num_gt)``-th best true positive
+    (ties included, so slightly more may pass). NaN when ``num_gt == 0`` or the recall is never
+    reached (too few true positives).
+    """
+    k = math.ceil(recall * num_gt - 1e-9)
+    if num_gt <= 0 or tp_scores.numel() < max(k, 1):
+        return math.nan
+    if k == 0:
+        return math.inf
+    return float(torch.sort(tp_scores.double(), descending=True).values[k - 1])
+
+
+class MotionAtRecall(Metric):
+    """Actor-motion metrics on true-positive detections at a common detection-recall point.
+
+    One pass over the evaluation set. :meth:`update` keeps, per detection, its score and whether it
+    is a true positive (``gt_index >= 0``, which truth it matched is kept too), and per true
+    positive its per-step errors from :func:`motion_errors` (NLL, expected / argmax / min-of-top-M
+    distance) with their evaluability (step valid and truth on the actor grid). All states are 1-D
+    float lists (``cat``) or ``sum`` counters, so they gather under DDP.
+
+    ``compute()`` finds the score threshold ``tau`` at which detection recall over the whole set is
+    ``recall`` (:func:`recall_threshold`; recall is relative to ``num_gt``, the truths the caller
+    counts as positives, e.g. pedestrians with LiDAR points), then averages over the true positives
+    with ``score >= tau``:
+
+    * ``nll``, ``expected_rmse``, ``argmax_rmse``, ``min_rmse``: mean over evaluable (actor, step)
+      pairs; ``*_final`` at the last step; ``*_per_step`` ``(T,)``. The "RMSE"s are the paper's
+      names for per-actor Euclidean errors (metres), averaged (not a root of a mean square).
+    * ``count`` true positives at or above ``tau``; ``outside`` how many of them had their truth
+      off the actor grid at a valid step (those pairs are excluded from every mean);
+      ``count_per_step`` / ``outside_per_step`` ``(T,)`` evaluable / off-grid pairs per step.
+    * ``threshold`` (``tau``), ``recall`` (achieved, >= the target), ``precision`` at ``tau``
+      (over all detections kept), ``num_gt``.
+
+    Edge cases: no truth, or the target recall never reached -> ``threshold`` NaN, every mean NaN,
+    counts 0 (the comparison point does not exist; it is not silently moved). A mean over no pair
+    is NaN. NaN scores, pmfs or targets of true positives raise ``ValueError``.
+    """
+
+    is_differentiable = False
+    higher_is_better = False
+    full_state_update = False
+
+    def __init__(
+        self,
+        num_steps: int,
+        actor_grid: BEVGrid,
+        recall: float = 0.7,
+        top_m: int = 25,
+        **kwargs,
+    ) -> None:
+        super().__init__(**kwargs)
+        if num_steps < 1 or not 0.0 < recall <= 1.0 or top_m < 1:
+            raise ValueError("MotionAtRecall: num_steps, top_m >= 1 and recall in (0, 1] needed")
+        self.num_steps, self.actor_grid = int(num_steps), actor_grid
+        self.recall, self.top_m = float(recall), int(top_m)
+        for name in ("det_score", "det_tp", "tp_score", "tp_gt", "nll", "exp", "arg", "mmin"):
+            self.add_state(name, default=[], dist_reduce_fx="cat")
+        self.add_state("evaluable", default=[], dist_reduce_fx="cat")
+        self.add_state("outside", default=[], dist_reduce_fx="cat")
+        self.add_state("num_gt", default=torch.zeros((), dtype=torch.long), dist_reduce_fx="sum")
+
+    def update(
+        self,
+        scores: Tensor,
+        gt_index: Tensor,
+        pmf: Tensor,
+        targets: Tensor,
+        valid: Tensor,
+        num_gt: int | Tensor,
+    ) -> None:
+        """Add one batch.
+
+        Args:
+            scores: ``(D,)`` detection scores.
+            gt_index: ``(D,)`` index of the matched truth, ``-1`` for a false positive (each truth
+                matched at most once, e.g. by :func:`~pedpnp.metrics.greedy_match`).
+            pmf: ``(D, T, h, w)`` forecasts (or ``(P, T, h, w)`` for the ``P`` true positives only,
+                in detection order); targets ``(D or P, T, 2)`` the matched truths' future
+                positions in each detection's actor frame; valid ``(D or P, T)`` bool.
+            num_gt: positives (truths) of this batch, for the recall.
+        """
+        D, T = int(scores.shape[0]), self.num_steps
+        check_finite("MotionAtRecall scores", scores)
+        tp = gt_index.reshape(D) >= 0
+        P = int(tp.sum())
+        if pmf.shape[0] == D and P != D:
+            pmf, targets, valid = pmf[tp], targets[tp], valid[tp]
+        if pmf.shape[0] != P or pmf.shape[1] != T:
+            raise ValueError(f"MotionAtRecall: pmf {tuple(pmf.shape)} for {P} TPs, {T} steps")
+        check_finite("MotionAtRecall pmf", pmf)
+        check_finite("MotionAtRecall targets", targets)
+        dev = self.num_gt.device
+        self.det_score.append(scores.detach().float().reshape(D).to(dev))
+        self.det_tp.append(tp.float().to(dev))
+        self.tp_score.append(scores.detach().float().reshape(D)[tp].to(dev))
+        self.tp_gt.append(gt_index.reshape(D)[tp].float().to(dev))
+        err = motion_errors(pmf, targets, self.actor_grid, self.top_m)
+        ok = valid.bool() & err["inside"]
+        for name, key in (("nll", "nll"), ("exp", "expected_rmse"), ("arg", "argmax_rmse")):
+            getattr(self, name).append(err[key].float().reshape(-1).to(dev))
+        self.mmin.append(err["min_rmse"].float().reshape(-1).to(dev))
+        self.evaluable.append(ok.float().reshape(-1).to(dev))
+        self.outside.append((valid.bool() & ~err["inside"]).float().reshape(-1).to(dev))
+        self.num_gt += int(num_gt)
+
+    def _cat(self, name: str) -> Tensor:
+        value = getattr(self, name)
+        if isinstance(value, list):
+            return torch.cat(value) if value else torch.zeros(0, device=self.num_gt.device)
+        return value
+
+    def compute(self) -> dict[str, Tensor]:
+        """See the class docstring; float64 values."""
+        T = self.num_steps
+        num_gt = int(self.num_gt)
+        tp_score = self._cat("tp_score").double()
+        tau = recall_threshold(tp_score, num_gt, self.recall)
+        keep = (
+            tp_score >= tau if not math.isnan(tau) else torch.zeros_like(tp_score, dtype=torch.bool)
+        )
+        ok = self._cat("evaluable").reshape(-1, T).bool() & keep[:, None]
+        off = self._cat("outside").reshape(-1, T).bool() & keep[:, None]
+        n_step = ok.sum(0)
+        out: dict[str, Tensor] = {}
+        for name, key in (("nll", "nll"), ("exp", "expected_rmse"), ("arg", "argmax_rmse"),
+                          ("mmin", "min_rmse")):  # fmt: skip
+            v = self._cat(name).double().reshape(-1, T)
+            v = torch.where(ok, v, torch.zeros_like(v))
+            per_step = torch.where(n_step > 0, v.sum(0) / n_step.clamp_min(1), math.nan)
+            total = n_step.sum()
+            out[key] = v.sum() / total if total > 0 else torch.tensor(math.nan, dtype=v.dtype)
+            out[f"{key}_final"] = per_step[-1]
+            out[f"{key}_per_step"] = per_step
+        det_score, det_tp = self._cat("det_score").double(), self._cat("det_tp")
+        kept = (
+            det_score >= tau
+            if not math.isnan(tau)
+            else torch.zeros_like(det_score, dtype=torch.bool)
+        )
+        n_keep = int(keep.sum())
+        f64 = {"dtype": torch.float64}
+        out.update(
+            count=torch.tensor(n_keep),
+            outside=off.any(1).sum(),
+            count_per_step=n_step,
+            outside_per_step=off.sum(0),
+            threshold=torch.tensor(tau, **f64),
+            recall=torch.tensor(n_keep / num_gt if num_gt and n_keep else math.nan, **f64),
+            precision=torch.tensor(
+                float(det_tp[kept].sum()) / int(kept.sum()) if int(kept.sum()) else math.nan, **f64
+            ),
+            num_gt=self.num_gt.clone(),
+        )
+        return out

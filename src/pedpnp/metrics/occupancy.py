@@ -7,6 +7,8 @@ import torch
 from torch import Tensor
 from torchmetrics import Metric
 
+from pedpnp.metrics._checks import bin_index, check_probabilities
+
 
 def exact_average_precision(scores: np.ndarray | Tensor, labels: np.ndarray | Tensor) -> float:
     """Exact (un-interpolated) AP, scikit-learn's ``average_precision_score`` definition.
@@ -71,7 +73,10 @@ class OccupancyAP(Metric):
     e.g. 11 bins can be off by several points.
 
     ``compute()`` returns ``{"ap_per_step": (T,), "avg_map": mean over steps,
-    "final_map": last step}`` (float64; a step without positives has AP 0, like scikit-learn).
+    "final_map": last step}`` (float64; a step without positives has AP 0, like scikit-learn
+    >= 1.3; all pixels positive gives 1). :meth:`curves` gives the PR and recall-vs-threshold
+    curves. Probabilities of exactly 0 and 1 land in the bottom and top bins; NaN or values outside
+    [0, 1] raise ``ValueError``. Nothing updated: every AP is 0.
     """
 
     is_differentiable = False
@@ -110,20 +115,46 @@ class OccupancyAP(Metric):
             )
         if target.shape != probs.shape:
             raise ValueError(f"OccupancyAP: target {tuple(target.shape)} != {tuple(probs.shape)}")
+        check_probabilities("OccupancyAP", probs)
         T, nb = self.num_steps, self.num_bins
         dev = self.pos_hist.device
-        probs = probs.detach().to(dev)
-        bins = (probs.double() * nb).floor().long().clamp_(0, nb - 1)
-        flat = bins + torch.arange(T, device=dev).view(1, T, 1, 1) * nb  # step-major bin id
-        positive = target.detach().to(dev).bool()
-        if valid_mask is None:
-            valid = torch.ones_like(positive)
-        else:
-            valid = torch.broadcast_to(valid_mask.detach().to(dev).bool(), probs.shape)
-        self.pos_hist += torch.bincount(flat[valid & positive], minlength=T * nb).view(T, nb)
-        self.neg_hist += torch.bincount(flat[valid & ~positive], minlength=T * nb).view(T, nb)
+        # One bincount over (label, step, bin): id = label * T * nb + step * nb + bin (int32).
+        idx = bin_index(probs.detach().to(dev), nb)
+        idx += (torch.arange(T, device=dev, dtype=torch.int32) * nb).view(1, T, 1, 1)
+        idx.add_(target.detach().to(dev).to(torch.int32), alpha=T * nb)
+        if valid_mask is not None:
+            idx = idx[torch.broadcast_to(valid_mask.detach().to(dev).bool(), probs.shape)]
+        hist = torch.bincount(idx.reshape(-1), minlength=2 * T * nb).view(2, T, nb)
+        self.neg_hist += hist[0]
+        self.pos_hist += hist[1]
 
     def compute(self) -> dict[str, Tensor]:
         """``{"ap_per_step": (T,), "avg_map": (), "final_map": ()}``."""
         ap = binned_average_precision(self.pos_hist, self.neg_hist)
         return {"ap_per_step": ap, "avg_map": ap.mean(), "final_map": ap[-1]}
+
+    def curves(self) -> dict[str, Tensor]:
+        """Precision-recall and recall-vs-threshold curves per step, from the histograms.
+
+        Returns float64 ``thresholds (nb,)`` (the bin lower edges ``k / nb``, ascending; a pixel is
+        predicted positive at ``thresholds[k]`` when its score is at least that, so
+        ``thresholds[0] = 0`` predicts everything), ``precision (T, nb)``, ``recall (T, nb)``
+        (NaN for a step without positives), ``num_pos (T,)`` and ``num_neg (T,)``. Precision is
+        1 where nothing is predicted positive (the curve's left end, as scikit-learn does).
+        """
+        pos, neg = self.pos_hist.double(), self.neg_hist.double()
+        tp = torch.flip(torch.cumsum(torch.flip(pos, [-1]), -1), [-1])  # pixels with bin >= k
+        fp = torch.flip(torch.cumsum(torch.flip(neg, [-1]), -1), [-1])
+        num_pos, num_neg = pos.sum(-1), neg.sum(-1)
+        denom = tp + fp
+        precision = torch.where(denom > 0, tp / denom.clamp_min(1.0), torch.ones_like(tp))
+        nan = torch.full_like(tp, float("nan"))
+        recall = torch.where(num_pos[:, None] > 0, tp / num_pos[:, None].clamp_min(1.0), nan)
+        thresholds = torch.arange(self.num_bins, dtype=torch.float64, device=pos.device)
+        return {
+            "thresholds": thresholds / self.num_bins,
+            "precision": precision,
+            "recall": recall,
+            "num_pos": num_pos,
+            "num_neg": num_neg,
+        }

@@ -1,0 +1,19 @@
+# `python -m pedpnp.evaluate ckpt=<checkpoint path or MLflow run id>`: the training config plus
+# what evaluation needs. Architecture keys (grid, actor_grid, backbone, model, detection.header_width)
+# are taken from the run's saved config.yaml when one is found, so the weights always fit.
+defaults:
+  - config
+  - _self_
+
+ckpt: ???
+# With a run id: which of the run's checkpoints ("best": the monitored one, "last").
+ckpt_select: best
+# Where metrics.json and the PNGs go (default: the Hydra output dir).
+out_dir: null
+# Log metrics and figures to MLflow (the given run, or a new "evaluate" run for a path).
+log_mlflow: true
+num_panels: 4
+
+hydra:
+  run:
+    dir: outputs/evaluate/${now:%Y-%m-%d_%H-%M-%S.%f}
