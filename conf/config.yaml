@@ -34,7 +34,14 @@ detection:
   header_width: 64
 
 metrics:
-  ap_thresholds: [0.5]
+  ap_thresholds: [0.3, 0.5]   # detection AP centre distances (m); nuScenes: [0.5, 1.0, 2.0, 4.0]
+  recall_point: 0.7           # motion metrics on true positives above the score giving this recall
+  calibration_bins: 10        # equal-width bins of the reliability diagram (ACE, MCE)
+  ap_bins: 10000              # score-histogram bins of the scene AP (within 1e-3 of exact)
+  min_rmse_top_m: 25          # M of min_rmse@M
+  figures_every_n_epochs: 0   # figures to MLflow every N val epochs; 0: last epoch only; -1: never
+  num_panels: 2               # qualitative BEV frames per figure set
+  dt: ${grid.dt}              # seconds per future step (figure labels)
 
 hydra:
   run:
@@ -44,3 +51,6 @@ hydra:
     subdir: ${hydra.job.num}
   job:
     chdir: false
+  callbacks:
+    mlflow_sweep:  # one parent MLflow run per multirun; creates the store before jobs start
+      _target_: pedpnp.tracking.MlflowSweepCallback

@@ -9,19 +9,30 @@ from __future__ import annotations
 
 import logging
 import math
+import sys
 from pathlib import Path
 from typing import Any
 
 import hydra
 import lightning as L
+from hydra import compose, initialize_config_dir
 from hydra.core.hydra_config import HydraConfig
+from hydra.errors import (
+    ConfigCompositionException,
+    InstantiationException,
+    MissingConfigException,
+    OverrideParseException,
+)
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
+from pedpnp.config import ConfigError, check_config
 from pedpnp.geometry import BEVGrid
 from pedpnp.lit.module import PnPModule
+from pedpnp.tracking import run_name, run_tags
 
 log = logging.getLogger(__name__)
+CONF_DIR = Path(__file__).resolve().parents[2] / "conf"
 
 
 def flatten(cfg: dict[str, Any], prefix: str = "") -> dict[str, Any]:
@@ -55,7 +66,7 @@ def build(cfg: DictConfig) -> tuple[L.LightningDataModule, PnPModule]:
         lr=cfg.optim.lr,
         match_radius=cfg.match_radius,
         hard_negative_ratio=cfg.loss.hard_negative_ratio,
-        ap_thresholds=tuple(cfg.metrics.ap_thresholds),
+        metrics=OmegaConf.to_container(cfg.metrics, resolve=True),
     )
     if module.scene_grid != datamodule.scene_grid:
         raise ValueError(
@@ -69,8 +80,14 @@ def run(cfg: DictConfig) -> float:
     """Fit, validate and test as ``cfg`` says; returns the best ``cfg.optimized_metric``."""
     L.seed_everything(cfg.seed, workers=True)
     out_dir = Path(HydraConfig.get().runtime.output_dir)
-    datamodule, module = build(cfg)
-    logger = instantiate(cfg.logger)
+    try:
+        datamodule, module = build(cfg)
+    except (ValueError, InstantiationException) as err:  # constructors validate their ranges
+        cause = err.__cause__ if isinstance(err, InstantiationException) and err.__cause__ else err
+        where = getattr(err, "full_key", None)
+        log.error("config error: %s%s", f"{where}: " if where else "", cause)
+        sys.exit(2)
+    logger = instantiate(cfg.logger, tags=run_tags(cfg), run_name=run_name(cfg))
     logger.log_hyperparams(flatten(OmegaConf.to_container(cfg, resolve=True)))
     config_path = out_dir / "config.yaml"
     config_path.write_text(OmegaConf.to_yaml(cfg, resolve=True))
@@ -96,8 +113,27 @@ def run(cfg: DictConfig) -> float:
 
 @hydra.main(version_base="1.3", config_path="../../conf", config_name="config")
 def main(cfg: DictConfig) -> float:
+    try:
+        check_config(cfg)
+    except ConfigError as err:
+        log.error("config error: %s", err)
+        sys.exit(2)
     return run(cfg)
 
 
-if __name__ == "__main__":
+def cli() -> None:
+    """Entry point: composition errors (unknown option, key or override) exit with status 2 and
+    one message, like every other config error; then Hydra runs as usual."""
+    args = sys.argv[1:]
+    if not any(a.startswith("-") for a in args):  # a single run (sweeps compose per job)
+        try:
+            with initialize_config_dir(version_base="1.3", config_dir=str(CONF_DIR)):
+                compose("config", overrides=args)
+        except (ConfigCompositionException, MissingConfigException, OverrideParseException) as err:
+            print(f"config error: {err}", file=sys.stderr)
+            sys.exit(2)
     main()
+
+
+if __name__ == "__main__":
+    cli()

@@ -1,0 +1,6 @@
+# @package _global_
+# The paper's scheduled-sampling table: with (paper schedule) and without (detections from the start).
+hydra:
+  sweeper:
+    params:
+      curriculum: paper,none

@@ -1,0 +1,65 @@
+"""Hydra multirun: one MLflow parent run per sweep with a nested child run per job."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import mlflow
+from hydra import compose, initialize_config_dir
+
+CONF = Path(__file__).resolve().parents[1] / "conf"
+
+
+def test_sweep_configs_compose():
+    expected = {
+        "ablation": ("model", 5),
+        "lambdas": ("loss", 5),
+        "scheduled_sampling": ("curriculum", 2),
+        "seeds": ("seed", 3),
+    }
+    for name, (key, count) in expected.items():
+        with initialize_config_dir(version_base="1.3", config_dir=str(CONF)):
+            cfg = compose("config", overrides=[f"+sweep={name}"], return_hydra_config=True)
+        values = str(cfg.hydra.sweeper.params[key]).split(",")
+        assert len(values) == count, name
+        for value in values:  # every option the sweep names exists
+            with initialize_config_dir(version_base="1.3", config_dir=str(CONF)):
+                compose("config", overrides=[f"{key}={value}"])
+
+
+def test_multirun_nests_jobs_under_one_parent_run(tmp_path):
+    env = dict(os.environ, PEDPNP_CACHE=str(tmp_path / "cache"), PEDPNP_MLFLOW_DIR=str(tmp_path))
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pedpnp.train",
+            "-m",
+            "+sweep=scheduled_sampling",
+            "scale=smoke",
+            "trainer.max_epochs=1",
+        ],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=400,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    client = mlflow.MlflowClient(tracking_uri=f"sqlite:///{tmp_path}/mlflow.db")
+    exp = client.get_experiment_by_name("pedpnp")
+    runs = client.search_runs([exp.experiment_id])
+    parents = [r for r in runs if r.data.tags.get("kind") == "sweep-parent"]
+    assert len(parents) == 1
+    parent = parents[0]
+    assert parent.info.status == "FINISHED"
+    assert parent.data.tags["sweep"] == "scheduled_sampling"
+    children = [r for r in runs if r.data.tags.get("mlflow.parentRunId") == parent.info.run_id]
+    assert sorted(r.data.tags["curriculum"] for r in children) == ["none", "paper"]
+    for child in children:
+        tags = child.data.tags
+        assert tags["model"] == "sagnn" and tags["scale"] == "smoke" and tags["seed"] == "0"
+        assert tags["lambdas"] == "1.0,1.0,1.0,0.5"
+        assert tags["git_commit"]
+        assert "val/scene_avg_map" in child.data.metrics
