@@ -19,8 +19,6 @@ from __future__ import annotations
 import argparse
 import datetime as dt
 import json
-import os
-import platform
 import resource
 import socket
 import subprocess
@@ -28,18 +26,8 @@ import sys
 import time
 from pathlib import Path
 
-
-def machine_info() -> dict:
-    import torch
-
-    return {
-        "python": platform.python_version(),
-        "torch": torch.__version__,
-        "cpu": platform.processor() or platform.machine(),
-        "cores": os.cpu_count(),
-        "threads": torch.get_num_threads(),
-        "device": "cpu",
-    }
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _machine import machine_info
 
 
 def _rss_mb() -> float:

@@ -13,27 +13,17 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import platform
+import sys
 import tempfile
 import time
 from datetime import datetime, timezone
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _machine import machine_info
+
 HERE = Path(__file__).resolve().parent
-
-
-def machine_info() -> dict:
-    import torch
-
-    return {
-        "python": platform.python_version(),
-        "torch": torch.__version__,
-        "cpu": platform.processor() or platform.machine(),
-        "cores": os.cpu_count(),
-        "threads": torch.get_num_threads(),
-        "load_average_1m": os.getloadavg()[0],
-    }
 
 
 def main() -> None:
