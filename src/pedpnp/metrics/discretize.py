@@ -1,0 +1,216 @@
+"""Densities and samples -> probability mass over the actor grid (paper appendix, "Baselines").
+
+Every output type is scored on the same grid:
+
+* **Gaussians and Gaussian mixtures** (SpAGNN, Social-STGCNN, MultiPath): the density is evaluated at
+  ``subsample x subsample`` points inside each cell (midpoint rule: sub-cell centres), averaged, and
+  multiplied by the cell area (the paper: "sample a denser grid ... average the likelihood of the
+  sampling points within a grid cell, and multiply by its area").
+* **Samples** (STGAT): a Gaussian kernel density estimate per step, i.e. an equal-weight mixture of
+  Gaussians centred on the samples with one bandwidth matrix, discretised the same way.
+
+Bandwidth (:func:`kde_covariance`): like ``scipy.stats.gaussian_kde``, the kernel covariance is
+``factor**2`` times the unbiased sample covariance, with ``factor = n**(-1/(d+4))`` (Scott's rule;
+in 2-D Silverman's rule ``(n (d+2) / 4)**(-1/(d+4))`` is the same number) or a given scalar; an
+optional ``min_std`` (metres) is added in quadrature so that a collapsed sample set still has a
+kernel wider than the sub-sampling spacing.
+
+Guarantee: the returned mass per distribution is at most 1 (sub-sampling can overshoot for a
+density much narrower than the sub-cell spacing; the pmf is then scaled down to total 1).
+The grid convention (row with y, column with x) comes from :class:`~pedpnp.geometry.BEVGrid`.
+Scene occupancy from any pmf is :func:`pedpnp.geometry.aggregate_occupancy` (re-exported here).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+from pedpnp.geometry import BEVGrid, aggregate_occupancy
+
+__all__ = [
+    "aggregate_occupancy",
+    "cell_nll",
+    "covariance",
+    "gaussian_mixture_pmf",
+    "gaussian_pmf",
+    "kde_covariance",
+    "kde_pmf",
+    "subcell_axes",
+]
+
+DEFAULT_SUBSAMPLE = 5
+_CHUNK_ELEMENTS = 1 << 22  # density evaluations held in memory at once
+TRUNCATE = 5.0  # kernel windows: +- this many standard deviations
+
+
+def covariance(std: Tensor, rho: Tensor) -> Tensor:
+    """``std (..., 2)`` (sigma_x, sigma_y) and correlation ``rho (...)`` -> ``(..., 2, 2)``."""
+    sx, sy = std[..., 0], std[..., 1]
+    off = rho * sx * sy
+    return torch.stack([torch.stack([sx * sx, off], -1), torch.stack([off, sy * sy], -1)], -2)
+
+
+def subcell_axes(grid: BEVGrid, subsample: int, device: torch.device | None = None) -> Tensor:
+    """Metric ``x`` of the ``w * s`` sub-columns and ``y`` of the ``h * s`` sub-rows.
+
+    Returns ``(xs (w*s,), ys (h*s,))``: sub-cell centres, cell ``[r, c]`` holding sub-rows
+    ``r*s .. r*s+s-1`` and sub-columns ``c*s .. c*s+s-1``.
+    """
+    s = int(subsample)
+    if s < 1:
+        raise ValueError(f"subsample must be >= 1, got {subsample}")
+    h, w = grid.shape
+    rows = (torch.arange(h * s, device=device, dtype=torch.float32) + 0.5) / s
+    cols = (torch.arange(w * s, device=device, dtype=torch.float32) + 0.5) / s
+    xs = grid.pixel_to_world(torch.stack([torch.zeros_like(cols), cols], -1))[:, 0]
+    ys = grid.pixel_to_world(torch.stack([rows, torch.zeros_like(rows)], -1))[:, 1]
+    return xs, ys
+
+
+def _cap_mass(pmf: Tensor) -> Tensor:
+    """Scale each ``(..., h, w)`` pmf down to total 1 where it exceeds 1."""
+    mass = pmf.flatten(-2).sum(-1)
+    return pmf / mass.clamp_min(1.0)[..., None, None]
+
+
+def gaussian_mixture_pmf(
+    weights: Tensor,
+    mean: Tensor,
+    cov: Tensor,
+    grid: BEVGrid,
+    subsample: int = DEFAULT_SUBSAMPLE,
+    truncate: float = TRUNCATE,
+) -> Tensor:
+    """Cell masses of Gaussian mixtures on ``grid``.
+
+    Args:
+        weights: ``(..., K)`` mixture weights (summing to 1 over K).
+        mean: ``(..., K, 2)`` component means in the grid's frame (metres).
+        cov: ``(..., K, 2, 2)`` component covariances (positive definite).
+        subsample: sub-points per cell along each axis.
+        truncate: each component is evaluated on the sub-points of a square window of
+            ``+- truncate`` standard deviations (the largest of its chunk of rows, rows sorted by
+            width) around its mean, or the whole grid when that is smaller; 5 sigma leaves out
+            under 1e-5 of the mass.
+
+    Returns ``(..., h, w)``; batched over the leading dims in chunks of at most 64 rows.
+    """
+    lead, k = weights.shape[:-1], weights.shape[-1]
+    h, w = grid.shape
+    s = int(subsample)
+    hf, wf = h * s, w * s
+    m = math.prod(lead)
+    if m == 0 or k == 0:
+        return mean.new_zeros(*lead, h, w)
+    xs, ys = subcell_axes(grid, s, mean.device)
+    xs, ys = xs.to(mean.dtype), ys.to(mean.dtype)
+    delta = grid.resolution / s
+    mu = mean.reshape(m, k, 2)
+    cv = cov.reshape(m, k, 2, 2)
+    det = (cv[..., 0, 0] * cv[..., 1, 1] - cv[..., 0, 1] * cv[..., 1, 0]).clamp_min(1e-20)
+    a, b, c = cv[..., 1, 1] / det, -cv[..., 0, 1] / det, cv[..., 0, 0] / det  # precision
+    wts = weights.reshape(m, k)
+    log_norm = torch.log(wts.clamp_min(1e-30)) - math.log(2 * math.pi) - 0.5 * torch.log(det)
+    # rows sorted by their widest component, so each chunk gets a window that fits its rows
+    sd_row = torch.maximum(cv[..., 0, 0], cv[..., 1, 1]).detach().amax(1).sqrt()  # (m,)
+    order = torch.argsort(sd_row)
+    pmf_rows = mean.new_zeros(m, h, w)
+    i = 0
+    while i < m:
+        sd_last = float(sd_row[order[min(m, i + 64) - 1]])
+        win = math.ceil(2 * truncate * sd_last / delta) + 2
+        wy, wx = min(win, hf), min(win, wf)
+        chunk = max(1, min(64, _CHUNK_ELEMENTS // (k * wy * wx)))
+        sel = order[i : i + chunk]
+        sd_chunk = float(sd_row[sel[-1]])
+        win = math.ceil(2 * truncate * sd_chunk / delta) + 2
+        wy, wx = min(win, hf), min(win, wf)
+        mu_c = mu[sel]
+        # window start (sub-index) of every component, kept inside the grid
+        x0 = torch.floor((mu_c[..., 0].detach() - float(xs[0])) / delta).long() - wx // 2
+        y0 = torch.floor((mu_c[..., 1].detach() - float(ys[0])) / delta).long() - wy // 2
+        cols = x0.clamp(0, wf - wx)[..., None] + torch.arange(wx, device=mu.device)
+        rows = y0.clamp(0, hf - wy)[..., None] + torch.arange(wy, device=mu.device)
+        dx = xs[cols] - mu_c[..., 0, None]  # (m', K, wx)
+        dy = ys[rows] - mu_c[..., 1, None]  # (m', K, wy)
+        q = (
+            (a[sel, :, None] * dx * dx)[:, :, None, :]
+            + (c[sel, :, None] * dy * dy)[:, :, :, None]
+            + 2 * b[sel, :, None, None] * dy[:, :, :, None] * dx[:, :, None, :]
+        )
+        val = torch.exp(log_norm[sel, :, None, None] - 0.5 * q)  # (m', K, wy, wx)
+        idx = rows[:, :, :, None] * wf + cols[:, :, None, :]
+        dens = val.new_zeros(val.shape[0], hf * wf).scatter_add(1, idx.flatten(1), val.flatten(1))
+        pmf_rows = pmf_rows.index_copy(0, sel, dens.reshape(-1, h, s, w, s).mean((2, 4)))
+        i += chunk
+    out = [pmf_rows]
+    pmf = torch.cat(out).reshape(*lead, h, w) * grid.resolution**2
+    return _cap_mass(pmf)
+
+
+def gaussian_pmf(
+    mean: Tensor, cov: Tensor, grid: BEVGrid, subsample: int = DEFAULT_SUBSAMPLE
+) -> Tensor:
+    """Cell masses of single Gaussians: ``mean (..., 2)``, ``cov (..., 2, 2)`` -> ``(..., h, w)``."""
+    weights = mean.new_ones(*mean.shape[:-1], 1)
+    return gaussian_mixture_pmf(weights, mean[..., None, :], cov[..., None, :, :], grid, subsample)
+
+
+def kde_covariance(
+    samples: Tensor, bandwidth: str | float = "scott", min_std: float = 0.0
+) -> Tensor:
+    """Kernel covariance of ``samples (..., S, 2)`` -> ``(..., 2, 2)`` (see the module docstring).
+
+    ``bandwidth``: ``"scott"``, ``"silverman"`` or a scalar factor (as ``gaussian_kde``'s
+    ``bw_method``); ``min_std`` metres are added in quadrature on the diagonal.
+    """
+    n, d = samples.shape[-2], samples.shape[-1]
+    if n < 2:
+        raise ValueError("kde_covariance: need at least 2 samples")
+    if bandwidth == "scott":
+        factor = n ** (-1.0 / (d + 4))
+    elif bandwidth == "silverman":
+        factor = (n * (d + 2) / 4.0) ** (-1.0 / (d + 4))
+    elif isinstance(bandwidth, int | float):
+        factor = float(bandwidth)
+    else:
+        raise ValueError(f"kde_covariance: unknown bandwidth {bandwidth!r}")
+    centred = samples - samples.mean(-2, keepdim=True)
+    cov = centred.transpose(-1, -2) @ centred / (n - 1)
+    eye = torch.eye(d, device=samples.device, dtype=samples.dtype)
+    return factor**2 * cov + min_std**2 * eye
+
+
+def kde_pmf(
+    samples: Tensor,
+    grid: BEVGrid,
+    subsample: int = DEFAULT_SUBSAMPLE,
+    bandwidth: str | float = "scott",
+    min_std: float = 0.0,
+) -> Tensor:
+    """KDE of ``samples (..., S, 2)`` discretised on ``grid`` -> ``(..., h, w)``."""
+    cov = kde_covariance(samples, bandwidth, min_std)
+    s = samples.shape[-2]
+    weights = samples.new_full((*samples.shape[:-1],), 1.0 / s)
+    covs = cov[..., None, :, :].expand(*samples.shape[:-1], 2, 2)
+    return gaussian_mixture_pmf(weights, samples, covs, grid, subsample)
+
+
+def cell_nll(
+    pmf: Tensor, grid: BEVGrid, targets: Tensor, eps: float = 1e-30
+) -> tuple[Tensor, Tensor]:
+    """NLL of the cell holding each target, as :meth:`CategoricalMotion.nll` scores it.
+
+    ``pmf (N, T, h, w)``, ``targets (N, T, 2)`` in the actor frame -> ``(nll (N, T), inside (N, T))``
+    with ``nll = -log(max(p, eps))`` inside the grid and 0 outside.
+    """
+    n, t, h, w = pmf.shape
+    rc = grid.pixel_index(targets)
+    inside = grid.contains(targets)
+    flat = (rc[..., 0].clamp(0, h - 1) * w + rc[..., 1].clamp(0, w - 1)).long()
+    p = pmf.reshape(n, t, h * w).gather(2, flat[..., None])[..., 0]
+    nll = -torch.log(p.clamp_min(eps))
+    return torch.where(inside, nll, torch.zeros_like(nll)), inside

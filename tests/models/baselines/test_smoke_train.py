@@ -1,0 +1,24 @@
+"""End to end: `python -m pedpnp.train model=<baseline> scale=smoke` finishes for every baseline."""
+
+import os
+import subprocess
+import sys
+
+import pytest
+
+BASELINES = ["spagnn", "multipath", "drfnet", "stgat", "social_stgcnn"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", BASELINES)
+def test_smoke_training_runs(name, tmp_path):
+    env = dict(os.environ, PEDPNP_CACHE=str(tmp_path / "cache"), PEDPNP_MLFLOW_DIR=str(tmp_path))
+    proc = subprocess.run(
+        [sys.executable, "-m", "pedpnp.train", f"model={name}", "scale=smoke"],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr[-4000:]
