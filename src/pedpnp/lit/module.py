@@ -277,9 +277,11 @@ class PnPModule(L.LightningModule):
         metrics["motion_at_recall"].update(
             det.scores, gt_index, pmf[tp], targets, valid, int(detectable.sum())
         )
-        if tp.any():
-            nll, inside = out.motion.nll(targets)
-            metrics["motion"].update(nll, valid & inside)
+        if tp.any():  # the motion covers every detection: place the targets at the TP rows
+            full = targets.new_zeros(tp.shape[0], *targets.shape[1:])
+            full[tp] = targets
+            nll, inside = out.motion.nll(full)
+            metrics["motion"].update(nll[tp], valid & inside[tp])
 
         # Undetected occupancy: truths (seen by LiDAR or not) that no detection matched.
         match_all = self._match(det, batch)
