@@ -1,5 +1,5 @@
 # Shared by the five SA-GNN ablation configs: one head, switches decide what runs.
-# Sizes here are `scale=cpu`'s; scale files override them.
+# Default sizes; every scale file (smoke, cpu, paper) overrides them.
 _target_: pedpnp.models.sagnn.SAGNNHead
 _partial_: true
 state_channels: 32    # D_s, actor node state width

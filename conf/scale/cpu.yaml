@@ -12,9 +12,9 @@ grid:
   num_sweeps: 5
   horizon: 3.0
   dt: 0.5
-actor_grid:
-  height: 32
-  width: 32
+actor_grid:        # 12 m: a 3 s horizon at 1.8 m/s stays inside it
+  height: 24
+  width: 24
   resolution: 0.5
   offset_x: 0.0
 backbone:
@@ -24,5 +24,10 @@ backbone:
   map_layers: [1, 1, 2, 2]
   header_width: 64
   header_layers: 3
+model:             # per-actor work dominates at ~24 pedestrians per frame: keep the head narrow
+  state_channels: 16
+  emb_channels: 8
+  message_channels: 32
+  scene_channels: 16
 trainer:
-  max_epochs: 12
+  max_epochs: 10
