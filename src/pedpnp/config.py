@@ -41,8 +41,6 @@ TOP_LEVEL = {
     "metrics",
     "grid",
     "actor_grid",
-    "resume",
-    "nan_policy",
 }
 SECTIONS: dict[str, dict[str, type | tuple[type, ...]]] = {
     "optim": {"lr": float},
@@ -236,5 +234,3 @@ def _check_ranges(cfg: DictConfig) -> None:
     for t in m.get("ap_thresholds", []):
         if t <= 0:
             _fail("metrics.ap_thresholds", list(m.ap_thresholds), "every threshold must be > 0 m")
-    if cfg.get("nan_policy", "stop") not in ("stop", "skip"):
-        _fail("nan_policy", cfg.nan_policy, "allowed: stop, skip")
