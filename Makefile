@@ -34,8 +34,10 @@ format: $(STAMP)
 	$(BIN)/ruff format src tests benchmarks
 	$(BIN)/ruff check --fix src tests benchmarks
 
-bench: $(STAMP)
-	$(BIN)/python benchmarks/train_step.py
+bench: $(STAMP)  # each writes JSON with machine info into benchmarks/results/
+	$(BIN)/python benchmarks/simulate.py --scale cpu
+	$(BIN)/python benchmarks/metrics.py
+	$(BIN)/python benchmarks/forward_backward.py --scale cpu --models fcn sagnn --actors 10 30
 
 clean:
 	rm -rf $(VENV) .cache outputs multirun mlflow.db mlartifacts .pytest_cache .ruff_cache
