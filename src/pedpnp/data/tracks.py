@@ -44,6 +44,7 @@ from pedpnp.data.sim.generate import (
     _sha256,
     load_scene,
     save_scene,
+    write_json_atomic,
 )
 from pedpnp.data.sim.lidar import render_sweep
 from pedpnp.data.sim.world import (
@@ -356,7 +357,5 @@ def write_track_split(
         "map_channels": list(MAP_CHANNELS),
         "files": names,
     }
-    tmp = folder / f".manifest.json.tmp-{os.getpid()}"
-    tmp.write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
-    os.replace(tmp, folder / "manifest.json")
+    write_json_atomic(folder / "manifest.json", manifest)
     return folder

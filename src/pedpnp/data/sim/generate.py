@@ -615,10 +615,16 @@ def write_split(
         "map_channels": list(MAP_CHANNELS),
         "files": files,
     }
-    tmp = folder / f".manifest.json.tmp-{os.getpid()}"
-    tmp.write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
-    os.replace(tmp, folder / "manifest.json")
+    write_json_atomic(folder / "manifest.json", manifest)
     return folder
+
+
+def write_json_atomic(path: Path, obj: Any) -> None:
+    """Write ``obj`` as sorted JSON to ``path`` via a temp file and rename: a kill leaves the old
+    file or the new one, never half of one."""
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
+    os.replace(tmp, path)
 
 
 __all__ = [
@@ -631,5 +637,6 @@ __all__ = [
     "simulate_scene",
     "simulate_world",
     "timeline",
+    "write_json_atomic",
     "write_split",
 ]
