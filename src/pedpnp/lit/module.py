@@ -18,7 +18,7 @@ from torch import Tensor, nn
 from torchmetrics import MeanMetric
 
 from pedpnp.data.types import Batch
-from pedpnp.geometry import BEVGrid, aggregate_occupancy, world_to_actor
+from pedpnp.geometry import BEVGrid, world_to_actor
 from pedpnp.lit.curriculum import Curriculum
 from pedpnp.losses import (
     LossWeights,
@@ -239,7 +239,6 @@ class PnPModule(L.LightningModule):
     def _eval_step(self, batch: Batch, stage: str) -> None:
         det, out = self(batch.lidar, batch.map)
         metrics = self.metrics[stage]
-        b = batch.num_frames
         detectable = self._detectable(batch)
         metrics["det"].update(
             det.boxes[:, :2],
@@ -253,9 +252,7 @@ class PnPModule(L.LightningModule):
         metrics["calib"].update(out.scene, batch.occupancy)
         metrics["occupied"].update(batch.occupancy.float().mean(), weight=batch.occupancy.numel())
         pmf, poses = out.motion.pmf(), det.boxes[:, :3]
-        agg = aggregate_occupancy(
-            pmf, self.actor_grid, poses, det.batch_idx, self.scene_grid, b
-        ).clamp(0.0, 1.0)
+        agg = out.p_agg.clamp(0.0, 1.0)
         metrics["agg"].update(agg, batch.occupancy)
 
         # Motion: true positives are detections matched to detectable truths (the positives of

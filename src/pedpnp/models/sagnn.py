@@ -251,6 +251,6 @@ class SAGNNHead(nn.Module):
             motion.pmf(), self.actor_grid, poses, batch_idx, self.scene_grid, b
         )
         if not self.actor_scene:
-            return HeadOutput(motion=motion, scene=p_agg)
+            return HeadOutput(motion=motion, scene=p_agg, p_agg=p_agg)
         scene = torch.sigmoid(self.o_scene(torch.cat([h_s, p_agg], 1)))
-        return HeadOutput(motion=motion, scene=scene)
+        return HeadOutput(motion=motion, scene=scene, p_agg=p_agg)

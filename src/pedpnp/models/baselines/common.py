@@ -176,9 +176,8 @@ class BaselineHead(nn.Module):
         poses = boxes[:, :3]
         fmap, vec = self.encoder(context, poses, batch_idx)
         motion = self.predict(fmap, vec, poses, batch_idx)
-        return HeadOutput(
-            motion=motion, scene=self.scene(motion, poses, batch_idx, context.shape[0])
-        )
+        p_agg = self.scene(motion, poses, batch_idx, context.shape[0])
+        return HeadOutput(motion=motion, scene=p_agg, p_agg=p_agg)
 
     def scene(self, motion, poses: Tensor, batch_idx: Tensor, num_frames: int) -> Tensor:
         """``P_agg (B, T, H_s, W_s)`` of ``motion``'s pmf (see the module docstring)."""

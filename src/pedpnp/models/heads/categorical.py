@@ -61,11 +61,14 @@ class CategoricalMotion:
 
 @dataclass
 class HeadOutput:
-    """What every prediction head returns: ``motion`` (with ``pmf``/``nll``) and ``scene``
-    occupancy probabilities ``(B, T, H_s, W_s)``."""
+    """What every prediction head returns: ``motion`` (with ``pmf``/``nll``), ``scene``
+    occupancy probabilities ``(B, T, H_s, W_s)``, and ``p_agg``, the aggregation of the actor pmfs
+    into the scene grid (the same tensor as ``scene`` for heads without a scene node), so that
+    evaluation never recomputes it."""
 
     motion: CategoricalMotion
     scene: Tensor
+    p_agg: Tensor
 
 
 def coord_channels(actor_grid: BEVGrid, n: int, device: torch.device) -> Tensor:
