@@ -4,6 +4,7 @@ Runs the test split through :class:`~pedpnp.lit.module.PnPModule`'s evaluation a
 ``out_dir`` (default: the Hydra output dir ``outputs/evaluate/<time>/``):
 
 * ``metrics.json``: one flat object (the schema below) that the tables stage reads;
+* ``curves.npz``: the PR and reliability curves behind the figures (:func:`write_curves`);
 * ``figures/``: ``pr_scene.png`` and ``pr_agg.png`` (precision-recall per future step of the scene
   occupancy and of the aggregated actor forecasts), ``reliability.png``,
   ``recall_vs_threshold.png`` and ``bev_00.png`` ... (qualitative BEV panels, see
@@ -155,8 +156,27 @@ def _json_value(x: Any) -> Any:
 def write_metrics(path: Path, meta: dict[str, Any], scalars: dict[str, float]) -> dict[str, Any]:
     """Write ``metrics.json`` (the module docstring's schema); returns what was written."""
     out = {"schema": SCHEMA, **meta, **{k: _json_value(float(v)) for k, v in scalars.items()}}
-    path.write_text(json.dumps(out, indent=1, sort_keys=False, allow_nan=False) + "\n")
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(out, indent=1, sort_keys=False, allow_nan=False) + "\n")
+    tmp.replace(path)
     return out
+
+
+def write_curves(path: Path, curves: dict[str, Any]) -> None:
+    """Write ``curves.npz``: every curve of :meth:`PnPModule.summary` as ``<group>.<name>`` arrays
+    (``scene.precision (T, nb)``, ``scene.recall``, ``scene.thresholds (nb,)``, the same for
+    ``agg``, and ``calibration.bin_accuracy / bin_confidence / bin_count``), for the figures stage.
+    """
+    import numpy as np
+
+    arrays = {
+        f"{group}.{name}": torch.as_tensor(value).detach().cpu().numpy()
+        for group, values in curves.items()
+        for name, value in values.items()
+    }
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez_compressed(tmp, **arrays)
+    tmp.replace(path)
 
 
 def log_to_mlflow(cfg: DictConfig, run_id: str | None, out_dir: Path, scalars: dict) -> str:
@@ -227,6 +247,7 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
         "recall_point": module.metric_cfg["recall_point"],
     }
     written = write_metrics(out_dir / "metrics.json", meta, result["scalars"])
+    write_curves(out_dir / "curves.npz", result["curves"])
     paths = save_figures(evaluation_figures(result, dt=meta["dt"]), out_dir / "figures")
     log.info("wrote %s and %d figures to %s", out_dir / "metrics.json", len(paths), out_dir)
     if cfg.log_mlflow:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import math
+import shutil
 import sys
 from pathlib import Path
 from typing import Any
@@ -76,6 +77,32 @@ def build(cfg: DictConfig) -> tuple[L.LightningDataModule, PnPModule]:
     return datamodule, module
 
 
+def write_outputs(
+    out_dir: Path, checkpoint: L.pytorch.callbacks.ModelCheckpoint, module: PnPModule, run_id: str
+) -> None:
+    """The run's fixed-name outputs (what the DVC ``train`` stage declares): ``model.ckpt``, a
+    copy of the checkpoint that was tested (best, else last), and ``metrics.json``, the test
+    metrics in :mod:`pedpnp.evaluate`'s schema."""
+    from pedpnp.evaluate import write_metrics
+
+    source = checkpoint.best_model_path or checkpoint.last_model_path
+    if source:
+        tmp = out_dir / "model.ckpt.tmp"
+        shutil.copyfile(source, tmp)
+        tmp.replace(out_dir / "model.ckpt")
+    result = module.results.get("test")
+    if result is not None:
+        meta = {
+            "split": "test",
+            "ckpt": source,
+            "run_id": run_id,
+            "num_steps": module.num_steps,
+            "dt": module.metric_cfg.get("dt"),
+            "recall_point": module.metric_cfg["recall_point"],
+        }
+        write_metrics(out_dir / "metrics.json", meta, result["scalars"])
+
+
 def run(cfg: DictConfig) -> float:
     """Fit, validate and test as ``cfg`` says; returns the best ``cfg.optimized_metric``."""
     L.seed_everything(cfg.seed, workers=True)
@@ -104,6 +131,8 @@ def run(cfg: DictConfig) -> float:
     best = checkpoint.best_model_score
     ckpt = "best" if checkpoint.best_model_path else None
     trainer.test(module, datamodule=datamodule, ckpt_path=ckpt)
+    if trainer.is_global_zero:
+        write_outputs(out_dir, checkpoint, module, logger.run_id)
     value = float(best) if best is not None else float("nan")
     if math.isnan(value):
         value = float(trainer.callback_metrics.get(cfg.optimized_metric, float("nan")))

@@ -1,0 +1,7 @@
+# @package _global_
+# The paper's main comparison: the five baselines and SA-GNN over one backbone and detector.
+# python -m pedpnp.train -m +sweep=baselines [any override]
+hydra:
+  sweeper:
+    params:
+      model: spagnn,multipath,drfnet,stgat,social_stgcnn,sagnn
