@@ -1,0 +1,27 @@
+"""Shared fixtures of tests/data: a tiny nuScenes-format database (``nuscenes_fixture.py``)."""
+
+from __future__ import annotations
+
+import importlib.util
+import shutil
+from pathlib import Path
+
+import pytest
+
+_spec = importlib.util.spec_from_file_location(
+    "_nuscenes_fixture", Path(__file__).with_name("nuscenes_fixture.py")
+)
+nuscenes_fixture = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(nuscenes_fixture)
+
+
+@pytest.fixture(scope="session")
+def nuscenes_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A tiny nuScenes ``v1.0-mini`` database, written once per session; do not modify it."""
+    return nuscenes_fixture.write_tiny_nuscenes(tmp_path_factory.mktemp("nuscenes"))
+
+
+@pytest.fixture
+def nuscenes_copy(nuscenes_root: Path, tmp_path: Path) -> Path:
+    """A private copy of the tiny database, for tests that corrupt it."""
+    return Path(shutil.copytree(nuscenes_root, tmp_path / "nuscenes"))
