@@ -12,6 +12,7 @@ origin="lower", extent=(x_min, x_max, y_min, y_max))`` puts x (forward) right an
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +22,7 @@ matplotlib.use("Agg")
 
 import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib.axes import Axes
 from matplotlib.colors import to_rgba
 from matplotlib.figure import Figure
 from matplotlib.patches import Polygon
@@ -51,17 +53,25 @@ def pr_curves(curves: dict[str, Any], title: str, dt: float | None = None) -> Fi
     return fig
 
 
-def reliability_diagram(calibration: dict[str, Any], ace: float, mce: float) -> Figure:
+def reliability_diagram(
+    calibration: dict[str, Any], ace: float, mce: float, axes: Sequence[Axes] | None = None
+) -> Figure:
     """Observed occupancy frequency vs mean predicted probability per equal-width bin, pooled over
-    steps, with the bins' pixel counts below (log scale)."""
+    steps, with the bins' pixel counts below (log scale). ``axes`` (diagram, counts): draw into
+    those, e.g. one column of a comparison grid (``pedpnp.report.figures``), instead of a new
+    figure."""
     acc, conf = _np(calibration["bin_accuracy"]), _np(calibration["bin_confidence"])
     count = _np(calibration["bin_count"]).astype(float)
     nb = acc.shape[0]
     edges = np.linspace(0, 1, nb + 1)
     centres = (edges[:-1] + edges[1:]) / 2
-    fig, (ax, ax2) = plt.subplots(
-        2, 1, figsize=(4.5, 5.5), dpi=100, sharex=True, gridspec_kw={"height_ratios": [3, 1]}
-    )
+    if axes is None:
+        fig, (ax, ax2) = plt.subplots(
+            2, 1, figsize=(4.5, 5.5), dpi=100, sharex=True, gridspec_kw={"height_ratios": [3, 1]}
+        )
+    else:
+        ax, ax2 = axes
+        fig = ax.figure
     filled = count > 0
     ax.bar(centres[filled], acc[filled], width=1 / nb, edgecolor="k", color="tab:blue",
            alpha=0.8, label="observed frequency")  # fmt: skip
@@ -73,7 +83,8 @@ def reliability_diagram(calibration: dict[str, Any], ace: float, mce: float) -> 
     ax.legend(fontsize=7, loc="upper left")
     ax2.bar(centres, np.maximum(count, 1e-1), width=1 / nb, color="grey", edgecolor="k")
     ax2.set(yscale="log", xlabel="predicted probability (bin)", ylabel="pixels")
-    fig.tight_layout()
+    if axes is None:
+        fig.tight_layout()
     return fig
 
 

@@ -1,0 +1,166 @@
+"""The paper's four ATG4D tables as data: which evaluation variant fills each row, which
+``metrics.json`` key fills each column, and which row every other row is tested against.
+
+Variant names are the folders of ``eval/`` (``eval/<variant>/seed<k>/``): the model names for the
+main and ablation tables (default loss and curriculum), ``sagnn_w<λ1>-<λ2>-<λ3>-<λ4>`` for the
+loss rows (``conf/loss/w*.yaml``; the paper's (1, 1, 1, 0.5) row is plain ``sagnn``, whose
+``conf/loss/default.yaml`` is that row), and for scheduled sampling ``sagnn_ss``
+(``curriculum=paper``) against ``sagnn_no_ss`` (``curriculum=none``: detections from the first
+step, which ``conf/curriculum/none.yaml`` and ``sweeps/scheduled_sampling.yaml`` take as the
+paper's "w/o SS"). Plain ``sagnn`` trains on ground-truth boxes only (``curriculum=gt_only``, the
+repository default), a different "without": it fills the "w/o SS" row only when ``sagnn_no_ss``
+was not evaluated, and the table's footnote then says so.
+
+Motion columns are the final-step values (``motion_*_final``): the paper reports "the final time
+step predictions (7 s)". ACE and MCE are the steps-pooled ``scene_ace`` / ``scene_mce``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Column:
+    """One metric column: ``key`` in ``metrics.json``, shown times ``scale`` (100: AP in %)."""
+
+    key: str
+    header: str
+    latex: str
+    paper: str  # column of paper_tables.csv
+    scale: float = 1.0
+    higher_is_better: bool = False
+
+
+@dataclass(frozen=True)
+class Row:
+    """One paper row: filled by the first of ``variants`` found in ``eval/``."""
+
+    label: str
+    latex: str
+    variants: tuple[str, ...]
+    paper_model: str
+    lambdas: tuple[float, float, float, float] | None = None
+
+
+@dataclass(frozen=True)
+class TableSpec:
+    """A paper table: rows in the paper's order; ``reference`` indexes the row the others are
+    tested against."""
+
+    name: str
+    caption: str
+    rows: tuple[Row, ...]
+    columns: tuple[Column, ...]
+    reference: int
+
+    @property
+    def key_headers(self) -> tuple[str, ...]:
+        """Leading label columns: the four λ for the loss table, the model otherwise."""
+        return ("λ1", "λ2", "λ3", "λ4") if self.rows[0].lambdas else ("Model",)
+
+
+def _c(
+    key: str, header: str, latex: str, paper: str, scale: float = 1.0, up: bool = False
+) -> Column:
+    return Column(key, header, latex, paper, scale, up)
+
+
+AVG_MAP = _c("scene_avg_map", "Avg. mAP", r"Avg. mAP$\uparrow$", "avg_map", 100.0, True)
+FINAL_MAP = _c("scene_final_map", "Final mAP", r"Final mAP$\uparrow$", "final_map", 100.0, True)
+ACE = _c("scene_ace", "ACE", r"ACE$\downarrow$", "ace")
+MCE = _c("scene_mce", "MCE", r"MCE$\downarrow$", "mce")
+NLL = _c("motion_nll_final", "NLL", r"NLL$\downarrow$", "nll")
+EXP_RMSE = _c("motion_expected_rmse_final", "Exp. RMSE", r"Exp. RMSE$\downarrow$", "expected_rmse")
+ARGMAX_RMSE = _c(
+    "motion_argmax_rmse_final", "Argmax RMSE", r"Argmax RMSE$\downarrow$", "argmax_rmse"
+)
+MIN_RMSE = _c("motion_min_rmse_25_final", "MinRMSE@25", r"MinRMSE@25$\downarrow$", "min_rmse_25")
+DET_03 = _c("det_ap_0.3", "det mAP@0.3m", r"mAP@0.3m$\uparrow$", "det_map_0.3m", 100.0, True)
+DET_05 = _c("det_ap_0.5", "det mAP@0.5m", r"mAP@0.5m$\uparrow$", "det_map_0.5m", 100.0, True)
+
+FULL = (AVG_MAP, FINAL_MAP, ACE, MCE, NLL, EXP_RMSE, ARGMAX_RMSE, MIN_RMSE)
+OURS = Row("SA-GNN (Ours)", r"\textsc{SA-GNN} (Ours)", ("sagnn",), "sagnn")
+
+
+def _lam(l1: float, l2: float, l3: float, l4: float, variant: str) -> Row:
+    lam = f"λ=({l1:g}, {l2:g}, {l3:g}, {l4:g})"
+    return Row(lam, lam.replace("λ", r"$\lambda$"), (variant,), "sagnn", (l1, l2, l3, l4))
+
+
+TABLES: tuple[TableSpec, ...] = (
+    TableSpec(
+        "main",
+        "Scene occupancy and motion forecasting evaluation (paper Table: ATG4D comparison)",
+        (
+            Row("STGAT", "STGAT", ("stgat",), "stgat"),
+            Row("SocialSTGCNN", "SocialSTGCNN", ("social_stgcnn",), "social_stgcnn"),
+            Row("SpAGNN", "SpAGNN", ("spagnn",), "spagnn"),
+            Row("MultiPath", "MultiPath", ("multipath",), "multipath"),
+            Row("DRF-Net", "DRF-Net", ("drfnet",), "drfnet"),
+            OURS,
+        ),
+        FULL,
+        reference=5,
+    ),
+    TableSpec(
+        "ablation",
+        "Ablation study for scene occupancy and instance-level motion forecasting",
+        (
+            Row("FCN", "FCN", ("fcn",), "fcn"),
+            Row("FCN+CoordConv", "FCN+CoordConv", ("fcn_coordconv",), "fcn_coordconv"),
+            Row(
+                "SA-GNN w/o scene",
+                r"\textsc{SA-GNN} w/o scene",
+                ("sagnn_no_scene",),
+                "sagnn_no_scene",
+            ),
+            Row("SA-GNN w/o s2a", r"\textsc{SA-GNN} w/o s2a", ("sagnn_no_s2a",), "sagnn_no_s2a"),
+            OURS,
+        ),
+        FULL,
+        reference=4,
+    ),
+    TableSpec(
+        "lambdas",
+        "Ablation study of the multi-task learning coefficients",
+        (
+            _lam(1.0, 1.0, 1.0, 1.0, "sagnn_w1-1-1-1"),
+            _lam(1.0, 1.0, 0.5, 1.0, "sagnn_w1-1-0.5-1"),
+            _lam(1.0, 1.0, 1.0, 0.5, "sagnn"),
+            _lam(1.0, 1.0, 2.0, 1.0, "sagnn_w1-1-2-1"),
+            _lam(1.0, 1.0, 1.0, 2.0, "sagnn_w1-1-1-2"),
+        ),
+        (AVG_MAP, ACE, NLL, EXP_RMSE, ARGMAX_RMSE, DET_03, DET_05),
+        reference=2,
+    ),
+    TableSpec(
+        "scheduled_sampling",
+        "Ablation study for scheduled sampling (SS) of ground-truth vs. detection boxes",
+        (
+            Row(
+                "SA-GNN w/o SS",
+                r"\textsc{SA-GNN} w/o SS",
+                ("sagnn_no_ss", "sagnn"),
+                "sagnn_without_ss",
+            ),
+            Row("SA-GNN with SS (Ours)", r"\textsc{SA-GNN} with SS (Ours)", ("sagnn_ss",), "sagnn"),
+        ),
+        FULL,
+        reference=1,
+    ),
+)
+
+#: Why a row was filled by a fallback variant (the footnote's wording).
+FALLBACK_NOTES: dict[str, str] = {
+    "sagnn": "curriculum=gt_only: trained on ground-truth boxes only, not on detections from the "
+    "start (`sagnn_no_ss`, curriculum=none) as the paper's w/o SS row",
+}
+
+
+def table(name: str) -> TableSpec:
+    """The spec called ``name`` (``main``, ``ablation``, ``lambdas``, ``scheduled_sampling``)."""
+    for spec in TABLES:
+        if spec.name == name:
+            return spec
+    raise KeyError(f"no table {name!r}; known: {[s.name for s in TABLES]}")

@@ -1,0 +1,101 @@
+"""Seed statistics: mean ± sample std over seeds, and a seed-level test of a row against the
+table's reference row.
+
+The test (:func:`compare`): a two-sided paired t-test (``scipy.stats.ttest_rel``) over the seeds
+both rows were evaluated with, when there are at least two (and the differences vary: a constant
+difference has no t statistic); otherwise Welch's t-test
+(``scipy.stats.ttest_ind(equal_var=False)``) when each row has at least two seeds; otherwise none
+("n/a: one seed"). Seeds are the unit of replication: each is a full training run, so the test
+asks whether the difference is larger than seed-to-seed variation, not whether it is larger than
+test-set noise. With 2-3 seeds it has little power; "not significant" then means "not shown".
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import stats
+
+ALPHA = 0.05
+
+
+@dataclass(frozen=True)
+class Summary:
+    """Mean and sample standard deviation (ddof=1; NaN when n < 2) of the finite values."""
+
+    mean: float
+    std: float
+    n: int
+    n_total: int
+
+    def format(self, scale: float = 1.0, digits: int = 2) -> str:
+        """``"m ± s"``; ``"m"`` with one seed; ``" (n=k)"`` when seeds were NaN; ``"n/a"`` when
+        every seed was NaN; ``"—"`` without seeds."""
+        if self.n == 0:
+            return "n/a" if self.n_total else "—"
+        text = f"{self.mean * scale:.{digits}f}"
+        if self.n > 1:
+            text += f" ± {self.std * scale:.{digits}f}"
+        if self.n < self.n_total:
+            text += f" (n={self.n})"
+        return text
+
+
+def summarize(values: dict[int, float]) -> Summary:
+    """Summary of ``{seed: value}`` over its finite values."""
+    finite = np.array([v for v in values.values() if math.isfinite(v)], dtype=float)
+    n = finite.size
+    mean = float(finite.mean()) if n else math.nan
+    std = float(finite.std(ddof=1)) if n > 1 else math.nan
+    return Summary(mean, std, n, len(values))
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """``row - reference``: the method used, the seeds it used, the mean difference, t and p."""
+
+    method: str
+    n: int
+    delta: float
+    statistic: float
+    p: float
+
+    @property
+    def significant(self) -> bool:
+        """``p < ALPHA`` (False when no test was possible)."""
+        return math.isfinite(self.p) and self.p < ALPHA
+
+    def format(self, scale: float = 1.0, digits: int = 2) -> str:
+        """``"Δ +1.23, p=0.012"``, or the reason there is no p-value."""
+        if not math.isfinite(self.delta):
+            return self.method
+        text = f"Δ {self.delta * scale:+.{digits}f}"
+        if not math.isfinite(self.p):
+            return f"{text}, {self.method}"
+        return f"{text}, p={self.p:.3g}{'' if self.significant else ' (n.s.)'}"
+
+
+def compare(row: dict[int, float], reference: dict[int, float]) -> Comparison:
+    """Test ``row`` against ``reference`` (both ``{seed: value}``); see the module docstring."""
+    a = {s: v for s, v in row.items() if math.isfinite(v)}
+    b = {s: v for s, v in reference.items() if math.isfinite(v)}
+    common = sorted(set(a) & set(b))
+    if len(common) >= 2:
+        x, y = np.array([a[s] for s in common]), np.array([b[s] for s in common])
+        delta = float((x - y).mean())
+        if np.ptp(x - y) <= 1e-12 * max(1.0, np.abs(x).max(), np.abs(y).max()):
+            return Comparison("n/a: no seed-to-seed variation", len(common), delta, *[math.nan] * 2)
+        res = stats.ttest_rel(x, y)
+        method = "paired t"
+        return Comparison(method, len(common), delta, float(res.statistic), float(res.pvalue))
+    if not a or not b:
+        return Comparison("n/a: no results", 0, math.nan, math.nan, math.nan)
+    delta = float(np.mean(list(a.values())) - np.mean(list(b.values())))
+    if len(a) >= 2 and len(b) >= 2:
+        res = stats.ttest_ind(list(a.values()), list(b.values()), equal_var=False)
+        return Comparison(
+            "Welch t", len(a) + len(b), delta, float(res.statistic), float(res.pvalue)
+        )
+    return Comparison("n/a: one seed", len(a) + len(b), delta, math.nan, math.nan)

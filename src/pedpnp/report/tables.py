@@ -1,0 +1,438 @@
+"""``python -m pedpnp.report.tables --eval eval --out tables [--paper CSV] [--metrics JSON]``.
+
+Reads ``eval/<variant>/seed<k>/metrics.json`` and writes, for each table of
+:data:`pedpnp.report.spec.TABLES` (``main``, ``ablation``, ``lambdas``, ``scheduled_sampling``),
+``<out>/<name>.md``, ``<name>.tex`` and ``<name>.csv``, and a flat metrics file for
+``dvc metrics show`` (``--metrics PATH``, default ``<out>/metrics.json``; outside ``<out>`` when
+``<out>`` is itself a DVC output).
+
+Each table has the paper's rows in the paper's order. A cell is the mean ± sample std (ddof=1)
+over the seeds found (one seed: the mean alone; the ``n`` column says how many), in the paper's
+units: APs in percent, ACE / MCE in percent, NLL in nats, RMSE in metres. Beside our columns is
+the paper's ATG4D block from ``paper_tables.csv`` (a different dataset than ours: compare trends,
+not values). A row whose variant was not evaluated shows "—" and is listed in a footnote. Every
+row is tested against the table's reference row (:mod:`pedpnp.report.stats`) and the
+differences and p-values form a second table below the first.
+
+``metrics.json`` is flat: ``<table>/<variant>/<key>_mean``, ``_std``, ``_n``, ``_delta``, ``_p``
+and ``<table>/<variant>/n_seeds``, in the tables' units (AP in percent); undefined values (std of
+one seed, p without a test) are left out. The CSV has the same numbers, one row per paper row.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import json
+import math
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from pedpnp.report.evaldir import (
+    ReportError,
+    atomic_write_text,
+    discover,
+    load_metrics,
+    metric,
+    progress,
+)
+from pedpnp.report.spec import FALLBACK_NOTES, TABLES, Row, TableSpec
+from pedpnp.report.stats import ALPHA, Comparison, Summary, compare, summarize
+
+REPO_ROOT = Path(__file__).resolve().parents[3]
+DEFAULT_PAPER = REPO_ROOT.parent / "shared" / "paper" / "paper_tables.csv"
+PAPER_DATASET = "atg4d"
+LAMBDA_COLUMNS = ("lambda1", "lambda2", "lambda3", "lambda4")
+
+
+@dataclass
+class RowResult:
+    """One row's numbers: the variant that filled it (None: not evaluated), per column the
+    ``{seed: value}`` found, their summary, the paper's value and the test against the reference
+    row (None for the reference itself)."""
+
+    row: Row
+    variant: str | None
+    values: dict[str, dict[int, float]]
+    summaries: dict[str, Summary]
+    paper: dict[str, float]
+    tests: dict[str, Comparison] | None = None
+
+    @property
+    def n_seeds(self) -> int:
+        """Seeds evaluated for this row's variant."""
+        return max((len(v) for v in self.values.values()), default=0)
+
+
+@dataclass
+class TableResult:
+    """A built table: its spec and one :class:`RowResult` per paper row."""
+
+    spec: TableSpec
+    rows: list[RowResult]
+
+    @property
+    def reference(self) -> RowResult:
+        """The row the others are tested against."""
+        return self.rows[self.spec.reference]
+
+
+def load_paper(path: Path) -> list[dict[str, str]]:
+    """The rows of ``paper_tables.csv``; a missing file or column is an error naming it."""
+    if not path.is_file():
+        raise ReportError(f"paper tables {path} do not exist (pass --paper PATH)")
+    with path.open(newline="", encoding="utf-8") as f:
+        rows = list(csv.DictReader(f))
+    need = {"table", "dataset", "model", *LAMBDA_COLUMNS}
+    need |= {c.paper for spec in TABLES for c in spec.columns}
+    missing = need - set(rows[0] if rows else ())
+    if missing:
+        raise ReportError(f"{path}: missing columns {sorted(missing)}")
+    return rows
+
+
+def _float(text: str) -> float:
+    return float(text) if text.strip() else math.nan
+
+
+def paper_values(paper: list[dict[str, str]], spec: TableSpec, row: Row, path: Path) -> dict:
+    """``{column key: paper value}`` (NaN where the paper has none) for ``row`` of ``spec``."""
+    hits = [
+        r
+        for r in paper
+        if r["table"] == spec.name
+        and r["dataset"] == PAPER_DATASET
+        and r["model"] == row.paper_model
+        and (
+            row.lambdas is None
+            or tuple(_float(r[c]) for c in LAMBDA_COLUMNS) == tuple(map(float, row.lambdas))
+        )
+    ]
+    if len(hits) != 1:
+        raise ReportError(
+            f"{path}: expected one {PAPER_DATASET} row for table {spec.name!r}, model "
+            f"{row.paper_model!r}{f', λ={row.lambdas}' if row.lambdas else ''}; found {len(hits)}"
+        )
+    return {c.key: _float(hits[0][c.paper]) for c in spec.columns}
+
+
+def build_table(
+    spec: TableSpec,
+    found: dict[str, dict[int, Path]],
+    metrics: dict[Path, dict[str, Any]],
+    paper: list[dict[str, str]],
+    paper_path: Path,
+) -> TableResult:
+    """Fill ``spec`` from the evaluations ``found`` (:func:`~pedpnp.report.evaldir.discover`),
+    whose ``metrics.json`` contents are ``metrics[seed folder]``, and test each row against the
+    reference row, column by column."""
+    rows = []
+    for row in spec.rows:
+        variant = next((v for v in row.variants if v in found), None)
+        seeds = found.get(variant, {}) if variant else {}
+        values = {
+            c.key: {s: metric(metrics[d], c.key, d / "metrics.json") for s, d in seeds.items()}
+            for c in spec.columns
+        }
+        summaries = {k: summarize(v) for k, v in values.items()}
+        rows.append(
+            RowResult(row, variant, values, summaries, paper_values(paper, spec, row, paper_path))
+        )
+    ref = rows[spec.reference]
+    for i, r in enumerate(rows):
+        if i != spec.reference:
+            r.tests = {k: compare(v, ref.values[k]) for k, v in r.values.items()}
+    return TableResult(spec, rows)
+
+
+# ---------------------------------------------------------------------------------- rendering
+
+
+def _num(x: float, scale: float = 1.0) -> str:
+    return "—" if not math.isfinite(x) else f"{x * scale:.2f}"
+
+
+def _key_cells(r: RowResult) -> list[str]:
+    return [f"{x:g}" for x in r.row.lambdas] if r.row.lambdas else [r.row.label]
+
+
+def _cells(res: TableResult, r: RowResult) -> list[str]:
+    """Key cells, variant, n, ours, paper: the cells of one row of the main table."""
+    ours = [r.summaries[c.key].format(c.scale) for c in res.spec.columns]
+    ref = [_num(r.paper[c.key]) for c in res.spec.columns]
+    n = str(r.n_seeds) if r.variant else "—"
+    return [*_key_cells(r), r.variant or "—", n, *ours, *ref]
+
+
+def _tested(res: TableResult) -> list[RowResult]:
+    return [r for r in res.rows if r.tests is not None and r.variant is not None]
+
+
+def notes(res: TableResult) -> list[str]:
+    """The footnotes: units, seeds, the test and what it found, fallbacks, missing rows."""
+    spec, ref = res.spec, res.reference
+    out = [
+        "Ours: mean ± sample std (ddof=1) over the seeds found (n; one seed: the mean alone); "
+        "APs and ACE/MCE in percent, NLL in nats, RMSE in metres, motion metrics at the final "
+        "step, ACE/MCE pooled over steps; (n=k): k seeds gave a number, n/a: none did (the motion "
+        "metrics are undefined when the 70 % recall point is never reached). Paper: its ATG4D "
+        "numbers (a different dataset).",
+        f"Significance: each row vs {ref.row.label} (`{ref.variant or ref.row.variants[0]}`), "
+        "per column: two-sided paired t-test over the seeds both rows have (scipy.stats."
+        "ttest_rel), Welch's t-test (ttest_ind, equal_var=False) when they share fewer than two "
+        "seeds, none with one seed; Δ = row - reference in the table's units; "
+        f"(n.s.) = not significant at α={ALPHA:g}, uncorrected for the number of comparisons.",
+    ]
+    tested = [(r, c) for r in _tested(res) for c in spec.columns]
+    valid = [(r, c) for r, c in tested if math.isfinite(r.tests[c.key].p)]
+    sig = [(r, c) for r, c in valid if r.tests[c.key].significant]
+    if not tested:
+        out.append("No comparison: the reference row or every other row lacks results.")
+    elif not valid:
+        out.append("No p-value: one seed per row, or no seed-to-seed variation.")
+    elif not sig:
+        out.append(f"None of the {len(valid)} tested differences is significant at α={ALPHA:g}.")
+    else:
+        listed = "; ".join(f"{r.row.label} {c.header} (p={r.tests[c.key].p:.3g})" for r, c in sig)
+        out.append(f"Significant at α={ALPHA:g}: {len(sig)} of {len(valid)} tested: {listed}.")
+    for r in res.rows:
+        if r.variant and r.variant != r.row.variants[0]:
+            why = FALLBACK_NOTES.get(r.variant, "a fallback variant")
+            out.append(
+                f"Row {r.row.label} is filled by `{r.variant}` ({why}); "
+                f"`{r.row.variants[0]}` was not evaluated."
+            )
+    missing = [r for r in res.rows if r.variant is None]
+    if missing:
+        names = ", ".join(f"{r.row.label} (`{'`/`'.join(r.row.variants)}`)" for r in missing)
+        out.append(f"Not evaluated (no eval/<variant>/seed<k>/metrics.json), shown as —: {names}.")
+    return out
+
+
+def _md_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def render_markdown(res: TableResult) -> str:
+    """The table, the significance table and the footnotes as Markdown."""
+    spec = res.spec
+    header = [
+        *spec.key_headers,
+        "variant",
+        "n",
+        *(c.header for c in spec.columns),
+        *(f"paper {c.header}" for c in spec.columns),
+    ]
+    parts = [f"## {spec.caption}", "", _md_table(header, [_cells(res, r) for r in res.rows])]
+    tested = _tested(res)
+    if tested:
+        ref = res.reference
+        parts += ["", f"Difference to {ref.row.label} (`{ref.variant}`) and p-value:", ""]
+        sig_rows = [
+            [r.row.label, *(r.tests[c.key].format(c.scale) for c in spec.columns)] for r in tested
+        ]
+        parts.append(_md_table(["row", *(c.header for c in spec.columns)], sig_rows))
+    parts += ["", *(f"{i}. {n}" for i, n in enumerate(notes(res), 1)), ""]
+    return "\n".join(parts)
+
+
+_LATEX_ESCAPES = {"_": r"\_", "%": r"\%", "&": r"\&", "#": r"\#", "—": "--", "±": r"$\pm$"}
+_LATEX_ESCAPES |= {
+    "Δ": r"$\Delta$",
+    "α": r"$\alpha$",
+    "λ": r"$\lambda$",
+    "`": "",
+    "<": "$<$",
+    ">": "$>$",
+}
+
+
+def latex_escape(text: str) -> str:
+    """Escape ``text`` for LaTeX (underscores, percent, the Unicode signs used here)."""
+    return "".join(_LATEX_ESCAPES.get(ch, ch) for ch in text)
+
+
+def _latex_tabular(colspec: str, head: list[str], rows: list[list[str]]) -> list[str]:
+    out = [rf"\begin{{tabular}}{{{colspec}}}", r"\toprule", *head, r"\midrule"]
+    out += [" & ".join(r) + r" \\" for r in rows]
+    return [*out, r"\bottomrule", r"\end{tabular}"]
+
+
+def render_latex(res: TableResult) -> str:
+    """The table (booktabs; needs ``booktabs`` and ``graphicx``) with footnotes, and the
+    significance table, as two ``table*`` floats."""
+    spec = res.spec
+    k, m = len(spec.key_headers), len(spec.columns)
+    colspec = "c" * k + "|l|r|" + "c" * m + "|" + "c" * m
+    lead = [r"$\lambda_" + str(i + 1) + "$" for i in range(k)] if k > 1 else ["Model"]
+    head = [
+        " & ".join([""] * (k + 2))
+        + rf" & \multicolumn{{{m}}}{{c|}}{{Ours (mean $\pm$ std over seeds)}}"
+        + rf" & \multicolumn{{{m}}}{{c}}{{Paper (ATG4D)}} \\",
+        " & ".join([*lead, "Variant", "$n$", *[c.latex for c in spec.columns] * 2]) + r" \\",
+    ]
+    body = []
+    for r in res.rows:
+        cells = [latex_escape(x) for x in _cells(res, r)]
+        if not r.row.lambdas:
+            cells[0] = r.row.latex
+        cells[k] = rf"\texttt{{{cells[k]}}}" if r.variant else cells[k]
+        body.append(cells)
+    out = [
+        f"% generated by python -m pedpnp.report.tables ({spec.name}); do not edit",
+        r"\begin{table*}[t]",
+        r"\centering",
+        r"\resizebox{\textwidth}{!}{%",
+        *_latex_tabular(colspec, head, body),
+        "}",
+        rf"\caption{{{latex_escape(spec.caption)}.}}",
+        rf"\label{{tab:pedpnp_{spec.name}}}",
+        r"\par\footnotesize",
+        *(rf"({i}) {latex_escape(n)}\par" for i, n in enumerate(notes(res), 1)),
+        r"\end{table*}",
+    ]
+    tested = _tested(res)
+    if tested:
+        sig_head = [" & ".join(["Row", *(c.latex for c in spec.columns)]) + r" \\"]
+        sig_rows = [
+            [latex_escape(r.row.label)]
+            + [latex_escape(r.tests[c.key].format(c.scale)) for c in spec.columns]
+            for r in tested
+        ]
+        out += [
+            "",
+            r"\begin{table*}[t]",
+            r"\centering",
+            r"\resizebox{\textwidth}{!}{%",
+            *_latex_tabular("l|" + "c" * m, sig_head, sig_rows),
+            "}",
+            rf"\caption{{Difference to {latex_escape(res.reference.row.label)} and p-value "
+            r"(two-sided, seed-level; see the footnotes above).}",
+            rf"\label{{tab:pedpnp_{spec.name}_significance}}",
+            r"\end{table*}",
+        ]
+    return "\n".join(out) + "\n"
+
+
+CSV_FIELDS = ("mean", "std", "n", "paper", "delta", "p")
+
+
+def _row_numbers(res: TableResult, r: RowResult) -> dict[str, float]:
+    """``{<key>_<field>: value}`` of one row in display units (NaN: undefined)."""
+    out: dict[str, float] = {}
+    for c in res.spec.columns:
+        s, t = r.summaries[c.key], (r.tests or {}).get(c.key)
+        out[f"{c.key}_mean"] = s.mean * c.scale
+        out[f"{c.key}_std"] = s.std * c.scale
+        out[f"{c.key}_n"] = float(s.n)
+        out[f"{c.key}_paper"] = r.paper[c.key]
+        out[f"{c.key}_delta"] = t.delta * c.scale if t else math.nan
+        out[f"{c.key}_p"] = t.p if t else math.nan
+    return out
+
+
+def render_csv(res: TableResult) -> str:
+    """One line per paper row: label, λ (loss table), variant, n_seeds, then per column
+    ``<key>_mean, _std, _n, _paper, _delta, _p`` (empty: undefined or not evaluated)."""
+    lam = list(LAMBDA_COLUMNS) if res.spec.rows[0].lambdas else []
+    fields = ["row", *lam, "variant", "n_seeds"]
+    fields += [f"{c.key}_{f}" for c in res.spec.columns for f in CSV_FIELDS]
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=fields, lineterminator="\n")
+    w.writeheader()
+    for r in res.rows:
+        line: dict[str, Any] = {"row": r.row.label, "variant": r.variant or ""}
+        line |= dict(zip(lam, r.row.lambdas or (), strict=False))
+        line["n_seeds"] = r.n_seeds
+        line |= {k: repr(v) if math.isfinite(v) else "" for k, v in _row_numbers(res, r).items()}
+        w.writerow(line)
+    return buf.getvalue()
+
+
+def flat_metrics(results: Sequence[TableResult]) -> dict[str, float]:
+    """``{"<table>/<variant>/<key>_<field>": value}`` over the evaluated rows, finite values only."""
+    out: dict[str, float] = {}
+    for res in results:
+        for r in res.rows:
+            if r.variant is None:
+                continue
+            prefix = f"{res.spec.name}/{r.variant}"
+            out[f"{prefix}/n_seeds"] = float(r.n_seeds)
+            for k, v in _row_numbers(res, r).items():
+                if math.isfinite(v) and not k.endswith("_paper"):
+                    out[f"{prefix}/{k}"] = v
+    return out
+
+
+def make_tables(
+    eval_dir: Path,
+    out_dir: Path,
+    paper_path: Path = DEFAULT_PAPER,
+    metrics_path: Path | None = None,
+) -> list[TableResult]:
+    """Build and write every table of :data:`TABLES`, and the flat metrics to ``metrics_path``
+    (default ``<out_dir>/metrics.json``); returns the :class:`TableResult` list."""
+    paper = load_paper(paper_path)
+    found = discover(eval_dir)
+    n_seeds = sum(len(s) for s in found.values())
+    progress(f"tables: {len(found)} variants, {n_seeds} seed folders in {eval_dir}")
+    known = {v for spec in TABLES for row in spec.rows for v in row.variants}
+    for extra in sorted(set(found) - known):
+        progress(f"tables: {eval_dir / extra} is in no table; ignored")
+    metrics = {
+        d: load_metrics(d / "metrics.json") for seeds in found.values() for d in seeds.values()
+    }
+    results = []
+    for spec in TABLES:
+        res = build_table(spec, found, metrics, paper, paper_path)
+        for suffix, text in (
+            ("md", render_markdown(res)),
+            ("tex", render_latex(res)),
+            ("csv", render_csv(res)),
+        ):
+            atomic_write_text(out_dir / f"{spec.name}.{suffix}", text)
+        done = sum(r.variant is not None for r in res.rows)
+        progress(
+            f"tables: {spec.name}: {done} of {len(res.rows)} rows evaluated -> "
+            f"{out_dir / spec.name}.{{md,tex,csv}}"
+        )
+        results.append(res)
+    flat = flat_metrics(results)
+    metrics_path = metrics_path or out_dir / "metrics.json"
+    atomic_write_text(metrics_path, json.dumps(flat, indent=1, sort_keys=True) + "\n")
+    progress(f"tables: {len(flat)} values -> {metrics_path}")
+    return results
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """The command line; returns the exit status (2 on a missing or malformed input)."""
+    parser = argparse.ArgumentParser(
+        prog="python -m pedpnp.report.tables",
+        description="The paper's tables (Markdown, LaTeX, CSV) and metrics.json from "
+        "eval/<variant>/seed<k>/metrics.json.",
+    )
+    parser.add_argument("--eval", type=Path, default=Path("eval"), help="evaluation tree (eval)")
+    parser.add_argument("--out", type=Path, default=Path("tables"), help="output folder (tables)")
+    parser.add_argument(
+        "--paper", type=Path, default=DEFAULT_PAPER, help=f"paper tables CSV ({DEFAULT_PAPER})"
+    )
+    parser.add_argument(
+        "--metrics", type=Path, default=None, help="flat metrics JSON (<out>/metrics.json)"
+    )
+    args = parser.parse_args(argv)
+    try:
+        make_tables(args.eval, args.out, args.paper, args.metrics)
+    except ReportError as err:
+        print(f"tables: error: {err}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

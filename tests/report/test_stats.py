@@ -1,0 +1,51 @@
+"""Seed summaries and the significance test against scipy computed here."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy import stats as sps
+
+from pedpnp.report.stats import compare, summarize
+
+
+def test_summary_format() -> None:
+    s = summarize({0: 0.30, 1: 0.32, 2: 0.34})
+    assert (s.mean, s.n) == (pytest.approx(0.32), 3)
+    assert s.std == pytest.approx(np.std([0.30, 0.32, 0.34], ddof=1))
+    assert s.format(100) == "32.00 ± 2.00"
+    assert summarize({5: 4.0}).format() == "4.00"  # one seed: no ±
+    assert summarize({0: math.nan, 1: 1.0, 2: 2.0}).format() == "1.50 ± 0.71 (n=2)"
+    assert summarize({0: math.nan}).format() == "n/a"  # evaluated, undefined
+    assert summarize({}).format() == "—"  # not evaluated
+
+
+def test_paired_t_matches_scipy() -> None:
+    row, ref = {0: 1.0, 1: 2.5, 2: 2.0, 7: 9.0}, {0: 0.5, 1: 1.0, 2: 1.9, 3: 4.0}
+    c = compare(row, ref)  # seeds 0, 1, 2 are common; 7 and 3 are unpaired and left out
+    expect = sps.ttest_rel([1.0, 2.5, 2.0], [0.5, 1.0, 1.9])
+    assert (c.method, c.n) == ("paired t", 3)
+    assert c.p == pytest.approx(expect.pvalue, rel=1e-12)
+    assert c.statistic == pytest.approx(expect.statistic, rel=1e-12)
+    assert c.delta == pytest.approx(np.mean([0.5, 1.5, 0.1]))
+    assert expect.pvalue > 0.05 and not c.significant
+    assert c.format() == f"Δ +0.70, p={expect.pvalue:.3g} (n.s.)"
+
+
+def test_welch_when_no_seed_is_shared() -> None:
+    c = compare({3: 1.0, 4: 1.2, 5: 1.1}, {0: 2.0, 1: 2.4})
+    expect = sps.ttest_ind([1.0, 1.2, 1.1], [2.0, 2.4], equal_var=False)
+    assert c.method == "Welch t"
+    assert c.p == pytest.approx(expect.pvalue, rel=1e-12)
+    assert c.delta == pytest.approx(1.1 - 2.2)
+
+
+def test_no_test_without_replication() -> None:
+    one = compare({0: 1.0}, {0: 2.0, 1: 3.0})
+    assert one.method == "n/a: one seed" and math.isnan(one.p) and one.delta == -1.5
+    assert not one.significant and one.format() == "Δ -1.50, n/a: one seed"
+    flat = compare({0: 1.0, 1: 2.0}, {0: 0.5, 1: 1.5})  # the same difference at every seed
+    assert flat.method.startswith("n/a: no seed-to-seed") and math.isnan(flat.p)
+    assert compare({}, {0: 1.0}).format() == "n/a: no results"
