@@ -8,17 +8,23 @@ PIP_C := $(if $(CONSTRAINTS),-c $(CONSTRAINTS),)
 STAMP := $(VENV)/.installed
 ARGS ?=
 
-.PHONY: install train test test-slow lint format clean bench
+.PHONY: install train test test-slow lint format clean bench repro mlflow-ui
 
 $(STAMP): pyproject.toml $(CONSTRAINTS)
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet --disable-pip-version-check $(PIP_C) -e '.[dev]'
+	$(BIN)/python -m pip install --quiet --disable-pip-version-check $(PIP_C) -e '.[dev,pipeline]'
 	touch $(STAMP)
 
 install: $(STAMP)
 
 train: $(STAMP)
 	$(BIN)/python -m pedpnp.train $(ARGS)
+
+repro: $(STAMP)  # the paper-tables pipeline (dvc.yaml, params.yaml); stages find python in .venv
+	PATH=$(CURDIR)/$(BIN):$$PATH $(BIN)/dvc repro $(ARGS)
+
+mlflow-ui: $(STAMP)
+	$(BIN)/mlflow ui --backend-store-uri sqlite:///$(CURDIR)/mlflow.db $(ARGS)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q $(ARGS)

@@ -50,3 +50,6 @@ data:
 trainer:
   max_epochs: 2
   log_every_n_steps: 1
+curriculum:
+  warmup_steps: 1
+  step_every: 1

@@ -12,8 +12,8 @@ Runs the test split through :class:`~pedpnp.lit.module.PnPModule`'s evaluation a
 
 With a run id, the run's checkpoint (``ckpt_select=best|last``) and its ``config.yaml`` are
 fetched from MLflow, metrics are logged to that run as ``eval/<key>`` and the files as artifacts
-under ``evaluation/``. With a path, the training config is looked for at
-``<ckpt>/../../config.yaml`` (the Hydra output dir of ``pedpnp.train``), and a new MLflow run named
+under ``evaluation/``. With a path, the training config is looked for beside the checkpoint and one folder up (the
+Hydra output dir of ``pedpnp.train`` holds ``model.ckpt`` and ``checkpoints/``), and a new MLflow run named
 ``evaluate`` receives the metrics and files (``log_mlflow=false`` turns MLflow off). Architecture
 keys (``grid``, ``actor_grid``, ``backbone``, ``model``, ``detection.header_width``) come from the
 training config when found, so the weights always fit; data and metric keys are this command's.
@@ -92,8 +92,10 @@ def resolve_checkpoint(cfg: DictConfig, work: Path) -> tuple[Path, str | None, P
     ckpt = str(cfg.ckpt)
     path = Path(ckpt)
     if path.is_file():
-        train_cfg = path.resolve().parent.parent / "config.yaml"
-        return path, None, train_cfg if train_cfg.is_file() else None
+        # run_dir/model.ckpt (train's copy) or run_dir/checkpoints/<name>.ckpt
+        here = path.resolve().parent
+        found = [d / "config.yaml" for d in (here, here.parent) if (d / "config.yaml").is_file()]
+        return path, None, found[0] if found else None
     if path.suffix == ".ckpt" or "/" in ckpt:
         raise FileNotFoundError(f"evaluate: checkpoint {ckpt!r} does not exist")
     import mlflow

@@ -1,0 +1,4 @@
+# @package _global_
+# Pipeline variant fcn: model=fcn, default loss and curriculum.
+defaults:
+  - override /model: fcn

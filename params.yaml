@@ -1,0 +1,32 @@
+# The paper-tables pipeline (dvc.yaml). `dvc repro` reads these; change one and only the stages
+# that depend on it rerun. See README "Reproducing the paper's tables".
+#
+# scale: a conf/scale option. `cpu` trains each run for `epochs` on a 2-core CPU; `smoke` is the
+# same pipeline in minutes (the test suite runs it with two variants and two seeds).
+scale: cpu
+epochs: 3
+# The paper's numbers, for the reference columns of every table.
+paper_tables: ../shared/paper/paper_tables.csv
+seeds: [0, 1, 2]
+# conf/variant options; each is one row of one of the paper's tables (tables may share a row).
+variants:
+  # ablation ladder (sagnn also closes the main table)
+  - fcn
+  - fcn_coordconv
+  - sagnn_no_scene
+  - sagnn_no_s2a
+  - sagnn
+  # the five baselines over the same backbone and detector
+  - spagnn
+  - multipath
+  - drfnet
+  - stgat
+  - social_stgcnn
+  # multi-task weights (λ1..λ4); the default (1, 1, 1, 0.5) is `sagnn`
+  - sagnn_w1-1-1-1
+  - sagnn_w1-1-0.5-1
+  - sagnn_w1-1-2-1
+  - sagnn_w1-1-1-2
+  # scheduled sampling: with (curriculum=paper) and without (detections from the start)
+  - sagnn_ss
+  - sagnn_no_ss
