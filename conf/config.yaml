@@ -14,6 +14,12 @@ defaults:
 
 seed: 0
 experiment_name: pedpnp
+# Failure and recovery (README): `resume=true` continues the newest run of this config from its
+# checkpoints/last.ckpt, written every `ckpt_every_n_steps` optimiser steps (0: after validation
+# only); a NaN/Inf loss term stops the run (`stop`) or drops that update with a warning (`skip`).
+resume: false
+ckpt_every_n_steps: 50
+nan_policy: stop
 # What `train` returns (for sweepers) and what ModelCheckpoint keeps the best of.
 optimized_metric: val/scene_avg_map
 optimized_mode: max

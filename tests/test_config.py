@@ -40,6 +40,9 @@ BAD = [
     (["loss.hard_negative_ratio=0"], "loss.hard_negative_ratio = 0: must be > 0"),
     (["+oops=1"], "oops = 1: unknown top-level key"),
     (["actor_grid.height=0"], "height, width >= 1"),
+    (["resume=maybe"], "resume = 'maybe': expected bool"),
+    (["ckpt_every_n_steps=-1"], "ckpt_every_n_steps = -1: expected an int >= 0"),
+    (["nan_policy=ignore"], "nan_policy = 'ignore': allowed: stop, skip"),
 ]
 # Range errors the classes themselves raise when built (still one named message).
 BAD_AT_BUILD = [

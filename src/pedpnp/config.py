@@ -41,6 +41,9 @@ TOP_LEVEL = {
     "metrics",
     "grid",
     "actor_grid",
+    "resume",
+    "ckpt_every_n_steps",
+    "nan_policy",
 }
 SECTIONS: dict[str, dict[str, type | tuple[type, ...]]] = {
     "optim": {"lr": float},
@@ -186,6 +189,48 @@ def check_config(cfg: DictConfig) -> None:
                 f"loss.{name}", cfg.loss[name], "unknown key; allowed: weights, hard_negative_ratio"
             )
     _check_ranges(cfg)
+    _check_trainer(cfg.trainer)
+
+
+def _check_trainer(t: DictConfig) -> None:
+    """Multi-process settings that cannot work (``trainer=ddp`` / ``ddp_spawn``)."""
+    import os
+
+    strategy = t.get("strategy", "auto")
+    name = str(strategy.get("_target_", "")) if isinstance(strategy, DictConfig) else str(strategy)
+    if "ddp" not in name.lower():
+        return
+    devices, nodes = t.get("devices", 1), int(t.get("num_nodes", 1))
+    count = len(devices) if isinstance(devices, ListConfig) else devices
+    if isinstance(count, int) and count > 0 and count * nodes < 2:
+        _fail(
+            "trainer.devices",
+            devices,
+            "DDP needs at least 2 processes (devices x num_nodes); use trainer=default for one",
+        )
+    spawn = "spawn" in name.lower()
+    if not spawn and str(t.get("accelerator", "auto")) in ("gpu", "cuda"):
+        import torch
+
+        have = torch.cuda.device_count()
+        if isinstance(count, int) and have < count:
+            _fail(
+                "trainer.devices",
+                devices,
+                f"trainer=ddp needs {count} CUDA GPUs per node, this machine has {have}; for "
+                "processes on CPU use trainer=ddp_spawn trainer.accelerator=cpu",
+            )
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
+
+    multirun = HydraConfig.initialized() and HydraConfig.get().mode == RunMode.MULTIRUN
+    if not spawn and multirun and "SLURM_NTASKS" not in os.environ:
+        _fail(
+            "trainer.strategy",
+            name,
+            "trainer=ddp re-launches the command per rank, which a local multirun cannot do; "
+            "use hydra/launcher=slurm_ddp (one SLURM task per device) or trainer=ddp_spawn",
+        )
 
 
 def _check_ranges(cfg: DictConfig) -> None:
@@ -214,6 +259,13 @@ def _check_ranges(cfg: DictConfig) -> None:
         _fail("optim.lr", cfg.optim.lr, "must be > 0")
     if cfg.match_radius <= 0:
         _fail("match_radius", cfg.match_radius, "must be > 0 metres")
+    if not isinstance(cfg.get("resume", False), bool):
+        _fail("resume", cfg.resume, "expected bool (true: continue the newest run of this config)")
+    every = cfg.get("ckpt_every_n_steps", 0)
+    if not isinstance(every, int) or isinstance(every, bool) or every < 0:
+        _fail("ckpt_every_n_steps", every, "expected an int >= 0 (0: after validation only)")
+    if cfg.get("nan_policy", "stop") not in ("stop", "skip"):
+        _fail("nan_policy", cfg.nan_policy, "allowed: stop, skip")
     if cfg.optimized_mode not in ("min", "max"):
         _fail("optimized_mode", cfg.optimized_mode, "allowed: min, max")
     d = cfg.detection

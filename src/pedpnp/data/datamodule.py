@@ -7,14 +7,14 @@ contents) so a changed config never reads stale frames.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
 import lightning as L
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 
 from pedpnp.data.types import Frame, RawFrame, collate
 from pedpnp.data.voxelize import Voxelizer
@@ -60,6 +60,60 @@ class FrameDataset(Dataset):
         )
 
 
+class EpochSampler(DistributedSampler):
+    """Training order as a function of ``(seed, epoch)`` only, resumable mid-epoch.
+
+    The default ``shuffle=True`` draws its permutation from the global RNG, whose state after a
+    restore differs from an uninterrupted run's; this sampler draws from a generator seeded with
+    ``(seed, epoch)`` instead. ``skip`` samples at the start of the next iteration are left out
+    (the batches a resumed epoch already trained on); ``skip`` of a whole epoch or more starts
+    the next epoch. Under ``torch.distributed`` each rank takes every ``world_size``-th index of
+    the permutation (padded by wrapping, as ``DistributedSampler`` does). It subclasses
+    ``DistributedSampler`` only so that Lightning keeps it instead of wrapping it in a second
+    sharding sampler; none of the parent's state is used.
+    """
+
+    def __init__(self, num_samples: int, seed: int = 0, shuffle: bool = True) -> None:
+        Sampler.__init__(self)  # not DistributedSampler's: it needs a process group
+        self.num_samples, self.seed, self.shuffle = int(num_samples), int(seed), shuffle
+        self.epoch, self.skip = 0, 0
+
+    def set_epoch(self, epoch: int) -> None:
+        """Called by Lightning before each epoch."""
+        self.epoch = int(epoch)
+
+    def _shard(self) -> tuple[int, int]:
+        dist = torch.distributed
+        if dist.is_available() and dist.is_initialized():
+            return dist.get_rank(), dist.get_world_size()
+        return 0, 1
+
+    def __len__(self) -> int:
+        _, world = self._shard()
+        return -(-self.num_samples // world)
+
+    def order(self, epoch: int) -> list[int]:
+        """This rank's sample indices of ``epoch``."""
+        if self.shuffle:
+            seq = np.random.SeedSequence([self.seed & 0xFFFFFFFF, int(epoch)])
+            g = torch.Generator().manual_seed(int(seq.generate_state(1)[0]))
+            perm = torch.randperm(self.num_samples, generator=g).tolist()
+        else:
+            perm = list(range(self.num_samples))
+        rank, world = self._shard()
+        total = len(self) * world
+        perm = (perm * (total // max(len(perm), 1) + 1))[:total] if perm else perm
+        return perm[rank::world]
+
+    def __iter__(self) -> Iterator[int]:
+        epoch, skip = self.epoch, self.skip
+        self.skip = 0
+        if skip >= len(self) > 0:  # resumed after the epoch's last batch: the next epoch
+            epoch, skip = epoch + 1, 0
+            self.epoch = epoch
+        yield from self.order(epoch)[skip:]
+
+
 class _CachedDataModule(L.LightningDataModule):
     """Shared machinery: grids, voxelizer, in-memory splits and loaders over cached scene files.
 
@@ -91,6 +145,10 @@ class _CachedDataModule(L.LightningDataModule):
         self.datasets: dict[str, FrameDataset] = {}
         self.splits: dict[str, Any] = {}
         self.root = Path(".")
+        #: seed of the training order (:class:`EpochSampler`); ``pedpnp.train`` sets ``cfg.seed``
+        self.seed = 0
+        self.resumable_order = True
+        self._resume: tuple[int, int] | None = None
 
     @property
     def num_steps(self) -> int:
@@ -123,10 +181,23 @@ class _CachedDataModule(L.LightningDataModule):
             self.load(split)
 
     def _loader(self, split: str, shuffle: bool) -> DataLoader:
+        dataset, sampler = self.load(split), None
+        if not shuffle and torch.distributed.is_available() and torch.distributed.is_initialized():
+            # Evaluation under DDP: every frame once over the ranks. Lightning's default
+            # DistributedSampler pads with repeated frames, which the metrics would count twice.
+            from lightning.pytorch.overrides.distributed import UnrepeatedDistributedSampler
+
+            sampler = UnrepeatedDistributedSampler(dataset, shuffle=False)
+        if shuffle:  # training: an order that depends on (seed, epoch) only, resumable
+            sampler = EpochSampler(len(dataset), self.seed, shuffle=True)
+            if self._resume is not None:
+                sampler.epoch, batches = self._resume
+                sampler.skip = batches * self.batch_size
+                self._resume = None
         return DataLoader(
-            self.load(split),
+            dataset,
             batch_size=self.batch_size,
-            shuffle=shuffle,
+            sampler=sampler,
             num_workers=self.num_workers,
             collate_fn=collate,
             persistent_workers=self.num_workers > 0,
@@ -134,6 +205,20 @@ class _CachedDataModule(L.LightningDataModule):
 
     def train_dataloader(self) -> DataLoader:
         return self._loader("train", shuffle=True)
+
+    def state_dict(self) -> dict[str, Any]:
+        """Where training is in the data: ``epoch`` and the ``batches`` of it already trained on
+        (saved in every checkpoint, so a resumed run continues the same order)."""
+        trainer = self.trainer
+        if trainer is None:
+            return {}
+        progress = trainer.fit_loop.epoch_loop.batch_progress.current
+        return {"epoch": int(trainer.current_epoch), "batches": int(progress.processed)}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        """Restore the training order of a checkpoint (used by the next ``train_dataloader``)."""
+        if "epoch" in state_dict:
+            self._resume = (int(state_dict["epoch"]), int(state_dict["batches"]))
 
     def val_dataloader(self) -> DataLoader:
         return self._loader("val", shuffle=False)

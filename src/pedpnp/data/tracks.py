@@ -39,6 +39,7 @@ from pedpnp.data.sim.generate import (
     B_BEHIND_PARKED,
     OCC_PARKED,
     POINT_QUANTUM,
+    DataFileError,
     SimConfig,
     _dequantise,
     _sha256,
@@ -60,35 +61,42 @@ TRACKS_VERSION = 1
 PED_RADIUS = 0.3
 
 
+_FIX = "; fix or remove that row (nothing was written to the cache)"
+
+
 def read_tracks(path: str | os.PathLike[str]) -> np.ndarray:
     """Rows ``(R, 4)`` float64 ``frame_id, ped_id, x, y`` of an ETH/UCY file; blank lines skipped.
 
-    A malformed row (not 4 fields, not numbers, not finite) raises ``ValueError`` naming the file
-    and the 1-based line number.
+    A malformed row (not 4 fields, not numbers, not finite) raises
+    :class:`~pedpnp.data.sim.generate.DataFileError` naming the file and the 1-based line number;
+    it is raised before anything is written to the cache.
     """
     path = Path(path)
     try:
         text = path.read_text()
-    except OSError as e:
-        raise ValueError(f"{path}: cannot read track file ({e})") from e
+    except (OSError, UnicodeDecodeError) as e:  # missing, unreadable, or not a text file
+        raise DataFileError(
+            f"{path}: cannot read as an ETH/UCY text file ({type(e).__name__}: {e})"
+        ) from e
     rows = []
     for i, line in enumerate(text.splitlines(), 1):
         parts = line.split()
         if not parts:
             continue
         if len(parts) != 4:
-            raise ValueError(
+            raise DataFileError(
                 f"{path}:{i}: expected 4 fields 'frame ped_id x y', got {len(parts)}: {line!r}"
+                f"{_FIX}"
             )
         try:
             vals = [float(p) for p in parts]
         except ValueError as e:
-            raise ValueError(f"{path}:{i}: not a number in {line!r}") from e
+            raise DataFileError(f"{path}:{i}: not a number in {line!r}{_FIX}") from e
         if not np.isfinite(vals).all():
-            raise ValueError(f"{path}:{i}: non-finite value in {line!r}")
+            raise DataFileError(f"{path}:{i}: non-finite value in {line!r}{_FIX}")
         rows.append(vals)
     if not rows:
-        raise ValueError(f"{path}: no observations")
+        raise DataFileError(f"{path}: no observations")
     return np.asarray(rows, np.float64)
 
 

@@ -468,10 +468,25 @@ def save_scene(frames: list[RawFrame], path: Path) -> None:
             tmp.unlink()
 
 
+class DataFileError(ValueError):
+    """A data file that cannot be used: truncated, corrupt, the wrong format, a malformed row.
+    The message names the file (and the row) and says what to do; nothing is overwritten."""
+
+
 def load_scene(path: str | os.PathLike[str]) -> list[RawFrame]:
-    """Read a scene file written by :func:`write_split`; ``ValueError`` naming the file if it is
-    truncated, corrupt or not a SimTown scene."""
-    path = Path(path)
+    """Read a scene file written by :func:`write_split`; :class:`DataFileError` naming the file if it
+    is truncated, corrupt or not a SimTown scene (the file is left in place for inspection)."""
+    try:
+        return _load_scene(Path(path))
+    except DataFileError:
+        raise
+    except ValueError as e:
+        raise DataFileError(
+            f"{e}; kept for inspection: delete {path} to have it regenerated"
+        ) from e
+
+
+def _load_scene(path: Path) -> list[RawFrame]:
     try:
         with np.load(path, allow_pickle=False) as z:
             missing = [k for k in ("format", "meta", *_ARRAYS) if k not in z.files]
@@ -599,7 +614,10 @@ def write_split(
             with np.load(p, allow_pickle=False) as z:
                 ao = z["actor_offsets"]
         except (OSError, EOFError, KeyError, ValueError, zipfile.BadZipFile, zlib.error) as e:
-            raise ValueError(f"{p}: not a readable SimTown scene file ({e})") from e
+            raise DataFileError(
+                f"{p}: not a readable SimTown scene file ({type(e).__name__}: {e}); kept for "
+                f"inspection: delete it to have it regenerated"
+            ) from e
         frames += len(ao) - 1
         peds += int(ao[-1])
         files[p.name] = _sha256(p)
@@ -629,6 +647,7 @@ def write_json_atomic(path: Path, obj: Any) -> None:
 
 __all__ = [
     "GENERATOR_VERSION",
+    "DataFileError",
     "SimConfig",
     "load_scene",
     "render_frames",

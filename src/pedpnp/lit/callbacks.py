@@ -1,0 +1,156 @@
+"""Reliability callbacks: per-step seeds, frequent atomic ``last.ckpt`` saves, SIGTERM, NaN stops.
+
+Why each exists:
+
+* :class:`StepSeeds` reseeds the global RNGs (torch, numpy, random) before every train, validation
+  and test batch from ``(seed, stage, epoch, batch index)``. Anything random inside a step
+  (scheduled-sampling draws, STGAT's noise) is then a function of where the step is in training,
+  not of what ran before, so a resumed run draws exactly what an uninterrupted one draws.
+* :class:`ResumeCheckpoint` writes ``last.ckpt`` every ``every_n_steps`` optimiser steps and when
+  SIGTERM arrived (SLURM pre-emption): Lightning then stops after the batch and ``train`` exits with
+  status :data:`SIGTERM_EXIT`. It never saves on an epoch's last batch: Lightning would resume
+  such a checkpoint past that epoch's validation; the epoch-end checkpoint (written after
+  validation by the best-model ``ModelCheckpoint``) covers it. On a :class:`NonFiniteLossError` it
+  saves ``nonfinite-step<k>.ckpt``, the last good weights and optimiser state.
+* :class:`AtomicCheckpointIO` makes every checkpoint write go to a temporary file that is renamed
+  into place, so a kill never leaves a half-written ``last.ckpt``.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import random
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+import numpy as np
+import torch
+from lightning.fabric.plugins.io.torch_io import TorchCheckpointIO
+
+log = logging.getLogger(__name__)
+
+#: ``python -m pedpnp.train`` exit status after SIGTERM (128 + 15, the shell's convention): a
+#: checkpoint was written and ``resume=true`` continues the run.
+SIGTERM_EXIT = 143
+_STAGES = {"train": 0, "val": 1, "test": 2}
+
+
+class NonFiniteLossError(RuntimeError):
+    """A loss term was NaN or infinite under ``nan_policy=stop``; the message names term and step."""
+
+    def __init__(self, message: str, global_step: int) -> None:
+        super().__init__(message)
+        self.global_step = global_step
+
+
+def step_seed(seed: int, stage: str, epoch: int, batch_idx: int) -> int:
+    """A 32-bit seed that depends only on ``(seed, stage, epoch, batch_idx)``."""
+    seq = np.random.SeedSequence(
+        [int(seed) & 0xFFFFFFFF, _STAGES[stage], int(epoch), int(batch_idx)]
+    )
+    return int(seq.generate_state(1)[0])
+
+
+def seed_all(value: int) -> None:
+    """Seed torch (every device), numpy and ``random`` with ``value``."""
+    torch.manual_seed(value)
+    np.random.seed(value)
+    random.seed(value)
+
+
+class StepSeeds(L.Callback):
+    """Reseed the global RNGs before each batch from ``(seed, stage, epoch, batch_idx)``."""
+
+    def __init__(self, seed: int) -> None:
+        self.seed = int(seed)
+
+    def on_train_batch_start(
+        self, trainer: L.Trainer, pl_module: Any, batch: Any, batch_idx: int
+    ) -> None:
+        seed_all(step_seed(self.seed, "train", trainer.current_epoch, batch_idx))
+
+    def on_validation_batch_start(
+        self,
+        trainer: L.Trainer,
+        pl_module: Any,
+        batch: Any,
+        batch_idx: int,
+        dataloader_idx: int = 0,
+    ) -> None:
+        seed_all(step_seed(self.seed, "val", trainer.current_epoch, batch_idx))
+
+    def on_test_batch_start(
+        self,
+        trainer: L.Trainer,
+        pl_module: Any,
+        batch: Any,
+        batch_idx: int,
+        dataloader_idx: int = 0,
+    ) -> None:
+        seed_all(step_seed(self.seed, "test", 0, batch_idx))
+
+
+class ResumeCheckpoint(L.Callback):
+    """``dirpath/last.ckpt`` every ``every_n_steps`` optimiser steps (0: never) and on SIGTERM;
+    ``dirpath/nonfinite-step<k>.ckpt`` when a :class:`NonFiniteLossError` stops the run."""
+
+    def __init__(self, dirpath: str | os.PathLike[str], every_n_steps: int) -> None:
+        if every_n_steps < 0:
+            raise ValueError(
+                f"ckpt_every_n_steps must be >= 0 (0: epoch ends only), got {every_n_steps}"
+            )
+        self.dirpath, self.every_n_steps = Path(dirpath), int(every_n_steps)
+        self._saved_at = -1
+        self.sigterm_saved = False
+
+    @property
+    def last_path(self) -> Path:
+        return self.dirpath / "last.ckpt"
+
+    def on_train_batch_end(
+        self, trainer: L.Trainer, pl_module: Any, outputs: Any, batch: Any, batch_idx: int
+    ) -> None:
+        if batch_idx + 1 >= trainer.num_training_batches:
+            return  # the epoch-end checkpoint, after validation, covers this batch
+        step = trainer.global_step
+        due = self.every_n_steps > 0 and step % self.every_n_steps == 0
+        if (trainer.received_sigterm or due) and step != self._saved_at:
+            trainer.save_checkpoint(self.last_path)
+            self._saved_at = step
+            if trainer.received_sigterm:
+                self.sigterm_saved = True
+                log.warning("SIGTERM: saved %s at global step %d", self.last_path, step)
+
+    def on_exception(self, trainer: L.Trainer, pl_module: Any, exception: BaseException) -> None:
+        if isinstance(exception, NonFiniteLossError):
+            path = self.dirpath / f"nonfinite-step{exception.global_step}.ckpt"
+            trainer.save_checkpoint(path)
+            log.error(
+                "last good state (before global step %d) saved to %s", exception.global_step, path
+            )
+
+
+class AtomicCheckpointIO(TorchCheckpointIO):
+    """``torch.save`` to ``.<name>.tmp-<pid>`` beside the target, fsync, then ``os.replace``: a kill
+    leaves the previous checkpoint or the new one, never part of one. Remote paths (``s3://``...)
+    fall back to Lightning's own writer."""
+
+    def save_checkpoint(
+        self, checkpoint: dict[str, Any], path: str | os.PathLike[str], storage_options: Any = None
+    ) -> None:
+        if "://" in str(path):
+            super().save_checkpoint(checkpoint, path, storage_options)
+            return
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+        try:
+            with open(tmp, "wb") as fh:
+                torch.save(checkpoint, fh)
+                fh.flush()
+                os.fsync(fh.fileno())
+            os.replace(tmp, path)
+        finally:
+            tmp.unlink(missing_ok=True)
