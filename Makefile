@@ -12,7 +12,7 @@ ARGS ?=
 
 $(STAMP): pyproject.toml $(CONSTRAINTS)
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet --disable-pip-version-check $(PIP_C) -e '.[dev,pipeline]'
+	$(BIN)/python -m pip install --quiet --disable-pip-version-check $(PIP_C) -e '.[dev,pipeline,sweep]'
 	touch $(STAMP)
 
 install: $(STAMP)
@@ -44,6 +44,9 @@ bench: $(STAMP)  # each writes JSON with machine info into benchmarks/results/
 	$(BIN)/python benchmarks/simulate.py --scale cpu
 	$(BIN)/python benchmarks/metrics.py
 	$(BIN)/python benchmarks/forward_backward.py --scale cpu --models fcn sagnn --actors 10 30
+	$(BIN)/python benchmarks/train_step.py --scale cpu --loader
+	$(BIN)/python benchmarks/scaling.py --scale cpu
+	$(BIN)/python benchmarks/collect.py
 
 clean:
 	rm -rf $(VENV) .cache outputs multirun mlflow.db mlartifacts .pytest_cache .ruff_cache

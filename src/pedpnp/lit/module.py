@@ -9,6 +9,8 @@ model never reads a ``gt_*`` field to make its predictions there.
 
 from __future__ import annotations
 
+import logging
+import math
 from collections.abc import Callable
 from typing import Any
 
@@ -19,6 +21,7 @@ from torchmetrics import MeanMetric
 
 from pedpnp.data.types import Batch
 from pedpnp.geometry import BEVGrid, world_to_actor
+from pedpnp.lit.callbacks import NonFiniteLossError
 from pedpnp.lit.curriculum import Curriculum
 from pedpnp.losses import (
     LossWeights,
@@ -38,6 +41,9 @@ from pedpnp.metrics import (
 )
 from pedpnp.models.detection import DetectionHeader, Detections, decode, encode_targets
 from pedpnp.models.heads.categorical import HeadOutput
+
+log = logging.getLogger(__name__)
+NAN_POLICIES = ("stop", "skip")
 
 METRIC_DEFAULTS: dict[str, Any] = {
     "ap_thresholds": (0.5,),  # detection AP centre distances (m)
@@ -78,6 +84,10 @@ class PnPModule(L.LightningModule):
         ap_thresholds: detection-AP distance thresholds (kept for callers that pass no ``metrics``).
         metrics: the config's ``metrics`` block (see :data:`METRIC_DEFAULTS`); wins over
             ``ap_thresholds``.
+        nan_policy: what a NaN or infinite loss term does: ``stop`` raises
+            :class:`~pedpnp.lit.callbacks.NonFiniteLossError` naming the term and the global step
+            (before any update, so the weights are the last good ones); ``skip`` drops that
+            step's update with a warning and counts it in ``train/skipped_steps``.
 
     Evaluation (val and test) logs the flat keys of :meth:`summary` under ``{stage}/`` and keeps
     the last results in ``self.results[stage]`` (scalars, curves, qualitative panels) for
@@ -101,8 +111,13 @@ class PnPModule(L.LightningModule):
         hard_negative_ratio: float = 3.0,
         ap_thresholds: tuple[float, ...] = (0.5,),
         metrics: dict[str, Any] | None = None,
+        nan_policy: str = "stop",
     ) -> None:
         super().__init__()
+        if nan_policy not in NAN_POLICIES:
+            raise ValueError(f"nan_policy = {nan_policy!r}: allowed: {', '.join(NAN_POLICIES)}")
+        self.nan_policy = nan_policy
+        self.skipped_steps = 0
         self.backbone = backbone(lidar_channels=lidar_channels, map_channels=map_channels)
         self.scene_grid = input_grid.scaled(self.backbone.stride)
         self.input_grid, self.actor_grid = input_grid, actor_grid
@@ -183,7 +198,9 @@ class PnPModule(L.LightningModule):
             self.match_radius,
         )
 
-    def training_step(self, batch: Batch, batch_idx: int) -> Tensor:
+    def training_step(self, batch: Batch, batch_idx: int) -> Tensor | None:
+        """The weighted loss of one batch; ``None`` (no update) for a non-finite loss under
+        ``nan_policy=skip``."""
         b = batch.num_frames
         context = self.backbone(batch.lidar, batch.map)
         scores, offsets = self.detector(context)
@@ -205,10 +222,34 @@ class PnPModule(L.LightningModule):
         terms["pred"] = motion_nll_loss(per_step, valid & applies)
         terms["scene"] = scene_occupancy_loss(out.scene, batch.occupancy, self.hn_ratio)
         loss = self.weights.total(terms)
+        bad = self._first_nonfinite({**terms, "total": loss})
+        if bad is not None:
+            name, value = bad
+            where = (
+                f"non-finite loss: term {name!r} = {value} at global step {self.global_step} "
+                f"(epoch {self.current_epoch}, batch {batch_idx})"
+            )
+            if self.nan_policy == "stop":
+                raise NonFiniteLossError(f"{where}; stopped (nan_policy=stop)", self.global_step)
+            self.skipped_steps += 1
+            log.warning("%s; update skipped (nan_policy=skip)", where)
+            self.log("train/skipped_steps", float(self.skipped_steps), batch_size=b)
+            return None
         self.log_dict({f"train/loss_{k}": v.detach() for k, v in terms.items()}, batch_size=b)
         self.log("train/loss", loss.detach(), prog_bar=True, batch_size=b)
         self.log("train/gt_share", self.curriculum.gt_share(self.global_step), batch_size=b)
         return loss
+
+    @staticmethod
+    def _first_nonfinite(terms: dict[str, Tensor]) -> tuple[str, float] | None:
+        """``(name, value)`` of the first NaN or infinite term, else ``None``."""
+        values = torch.stack([v.detach().float().reshape(()) for v in terms.values()])
+        if bool(torch.isfinite(values).all()):  # one device sync per step
+            return None
+        for name, v in zip(terms, values.tolist(), strict=True):
+            if not math.isfinite(v):
+                return name, v
+        return None
 
     def _training_boxes(
         self, batch: Batch, scores: Tensor, offsets: Tensor
@@ -228,11 +269,15 @@ class PnPModule(L.LightningModule):
             det = Detections(det.boxes[keep], det.scores[keep], det.batch_idx[keep])
             match = self._match(det, batch)
             matched = match >= 0
-            safe = match.clamp_min(0)
             boxes.append(det.boxes)
             frames.append(det.batch_idx)
-            futures.append(batch.gt_future[safe])
-            valids.append(batch.gt_future_valid[safe] & matched[:, None])
+            if batch.gt_future.shape[0]:
+                safe = match.clamp_min(0)
+                futures.append(batch.gt_future[safe])
+                valids.append(batch.gt_future_valid[safe] & matched[:, None])
+            else:  # no truth in the batch: detections are graph nodes without motion targets
+                futures.append(batch.gt_future.new_zeros(len(match), *batch.gt_future.shape[1:]))
+                valids.append(matched.new_zeros(len(match), batch.gt_future_valid.shape[1]))
         return torch.cat(boxes), torch.cat(frames), torch.cat(futures), torch.cat(valids)
 
     # -- evaluation --------------------------------------------------------------------------
@@ -293,7 +338,8 @@ class PnPModule(L.LightningModule):
             batch.gt_future_valid[missed],
             batch.batch_idx[missed],
         )
-        if self.collect_panels.get(stage) or self._figure_epoch(stage):
+        wants_panels = self.collect_panels.get(stage) or self._figure_epoch(stage)
+        if wants_panels and self.global_rank == 0:  # only rank 0 draws figures
             self._keep_panels(stage, batch, det, pmf, out.scene, agg, missed)
 
     def _figure_epoch(self, stage: str) -> bool:
@@ -360,7 +406,10 @@ class PnPModule(L.LightningModule):
         for key, val in metrics["det"].compute().items():  # MLflow refuses "@" in names
             v[f"det_{key.replace('@', '_')}"] = float(val)
         scene, agg = metrics["scene"].compute(), metrics["agg"].compute()
-        curves = {"scene": metrics["scene"].curves(), "agg": metrics["agg"].curves()}
+        curves = {}
+        for name in ("scene", "agg"):  # curves() is no compute(): reduce its states explicitly
+            with metrics[name].sync_context():  # a no-op without a process group
+                curves[name] = metrics[name].curves()
         for name, res in (("scene", scene), ("agg", agg)):
             v[f"{name}_avg_map"] = float(res["avg_map"])
             v[f"{name}_final_map"] = float(res["final_map"])
@@ -402,8 +451,10 @@ class PnPModule(L.LightningModule):
 
     def _log_epoch(self, stage: str) -> None:
         values, curves = self.summary(stage)
-        self.log_dict(
-            {f"{stage}/{k}": torch.tensor(x, dtype=torch.float32) for k, x in values.items()}
+        self.log_dict(  # values are already reduced over DDP ranks (torchmetrics states), so
+            # sync_dist only averages equal numbers; it keeps Lightning from warning per key
+            {f"{stage}/{k}": torch.tensor(x, dtype=torch.float32) for k, x in values.items()},
+            sync_dist=True,
         )
         panels, self._panels[stage] = self._panels[stage], []
         self.results[stage] = {"scalars": values, "curves": curves, "panels": panels}
