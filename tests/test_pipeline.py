@@ -48,6 +48,7 @@ def _dvc(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
 
 
 @pytest.mark.skipif(not PAPER.is_file(), reason="needs ../shared/paper/paper_tables.csv")
+@pytest.mark.timeout(900)  # 8 trainings + evaluations: ~3 min on 2 cores, more when shared
 def test_dvc_repro_at_smoke_params(tmp_path: Path) -> None:
     """The shipped dvc.yaml over a copy of conf/ and src/ with smoke params: 2 variants x 2 seeds."""
     work = tmp_path / "pipe"
@@ -76,6 +77,16 @@ def test_dvc_repro_at_smoke_params(tmp_path: Path) -> None:
     for name in ("main", "ablation", "lambdas", "scheduled_sampling"):
         for ext in ("md", "tex", "csv"):
             assert (work / "tables" / f"{name}.{ext}").is_file()
+
+    import mlflow
+
+    client = mlflow.MlflowClient(tracking_uri=f"sqlite:///{work / 'mlflow.db'}")
+    exp = client.get_experiment_by_name("pipeline-smoke")
+    tags = sorted(
+        (r.data.tags["variant"], r.data.tags["seed"])
+        for r in client.search_runs([exp.experiment_id])
+    )
+    assert tags == [("fcn", "0"), ("fcn", "1"), ("sagnn", "0"), ("sagnn", "1")]
 
     second = _dvc(["repro"], work)
     assert second.returncode == 0 and "Data and pipelines are up to date" in second.stdout

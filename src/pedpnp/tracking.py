@@ -53,7 +53,7 @@ def run_tags(cfg: DictConfig) -> dict[str, str]:
     w = cfg.loss.weights
     tags = {
         "model": choices.get("model", "?"),
-        "variant": choices.get("model", "?"),
+        "variant": choices.get("variant") or choices.get("model", "?"),  # +variant=<row>
         "lambdas": f"{w.class_},{w.reg},{w.pred},{w.scene}",
         "curriculum": choices.get("curriculum", "?"),
         "seed": str(cfg.seed),
