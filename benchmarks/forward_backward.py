@@ -20,21 +20,33 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _instrument as ins
 from _machine import machine_info
 
 HERE = Path(__file__).resolve().parent
 
 
-def run_case(scale: str, model: str, actors: int, repeats: int, device: str) -> dict:
-    """One case in this process: build from the composed config, time fwd+bwd."""
+def run_case(
+    scale: str,
+    model: str,
+    actors: int,
+    repeats: int,
+    device: str,
+    warmup: int = 1,
+    overrides: list[str] | None = None,
+) -> dict:
+    """One case in this process: build from the composed config, time fwd+bwd; the timed steps run
+    under the profiler (CPU) for the component split and conv FLOP/s (``_instrument``)."""
     import torch
     from hydra import compose, initialize_config_dir
 
     from pedpnp.train import build
 
     with initialize_config_dir(version_base="1.3", config_dir=str(HERE.parent / "conf")):
-        cfg = compose("config", overrides=[f"scale={scale}", f"model={model}"])
+        cfg = compose("config", overrides=[f"scale={scale}", f"model={model}", *(overrides or [])])
     _, module = build(cfg)
+    ins.label_components(module)
+    counter = ins.FlopCounter(module)
     module = module.to(device).train()
     grid = module.input_grid
     g = torch.Generator().manual_seed(0)
@@ -57,8 +69,9 @@ def run_case(scale: str, model: str, actors: int, repeats: int, device: str) -> 
         scores, offsets = module.detector(context)
         t1 = time.perf_counter()
         out = module.head(context, boxes, batch_idx)
-        nll, _ = out.motion.nll_world(target, boxes[:, :3])
-        loss = nll.mean() + out.scene.mean() + scores.mean() + offsets.mean()
+        with ins.region("losses"):
+            nll, _ = out.motion.nll_world(target, boxes[:, :3])
+            loss = nll.mean() + out.scene.mean() + scores.mean() + offsets.mean()
         t2 = time.perf_counter()
         loss.backward()
         if device.startswith("cuda"):
@@ -70,11 +83,42 @@ def run_case(scale: str, model: str, actors: int, repeats: int, device: str) -> 
         module.zero_grad(set_to_none=True)
         return times
 
-    step()  # warm-up
-    runs = [step() for _ in range(repeats)]
-    best = min(runs, key=lambda r: r["total_s"])
+    for _ in range(warmup):
+        step()
+    runs, profs = [], []
+    for _ in range(repeats):
+        counter.reset()
+        counter.enabled = True
+        r, prof = ins.profiled(step)
+        counter.enabled = False
+        runs.append(r)
+        profs.append(prof)
+    i = min(range(repeats), key=lambda j: runs[j]["total_s"])
+    best = runs[i]
+    att = ins.attribute(profs[i])
+    comps = sorted(set(att["fwd"]) | set(att["bwd"]))
+    secs = {c: att["fwd"].get(c, 0.0) + att["bwd"].get(c, 0.0) for c in comps}
+    share = {c: v / sum(secs.values()) for c, v in secs.items()}
+    flops = {c: counter.fwd[c] + counter.bwd[c] for c in counter.fwd}
+    gflops = {
+        c: flops[c] / (share[c] * best["total_s"]) / 1e9 for c in flops if share.get(c, 0) > 0
+    }
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    out = {"scale": scale, "model": model, "actors": actors, **best, "peak_rss_mb": peak_mb}
+    out = {
+        "scale": scale,
+        "model": model,
+        "actors": actors,
+        "overrides": overrides or [],
+        "warmup_steps": warmup,
+        **best,
+        "peak_rss_mb": peak_mb,
+        "split_share": share,
+        "flops": flops,
+        "gflop_per_s": gflops,
+        "top_ops": ins.top_ops(profs[i], 8),
+    }
+    if "graph" in gflops:
+        out["graph_vs_backbone_flops_per_s"] = gflops["graph"] / gflops["backbone"]
     if device.startswith("cuda"):
         out["peak_cuda_mb"] = torch.cuda.max_memory_allocated() / 2**20
     return out
@@ -87,11 +131,14 @@ def main() -> None:
     parser.add_argument("--actors", nargs="+", type=int, default=[30])
     parser.add_argument("--repeats", type=int, default=1)
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--warmup", type=int, default=1, help="untimed steps first")
     parser.add_argument("--case", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--out", default=str(HERE / "results"))
     args = parser.parse_args()
     if args.case:
-        res = run_case(args.scale, args.models[0], args.actors[0], args.repeats, args.device)
+        res = run_case(
+            args.scale, args.models[0], args.actors[0], args.repeats, args.device, args.warmup
+        )
         print(json.dumps(res))
         return
     results = []
@@ -99,6 +146,7 @@ def main() -> None:
         for n in args.actors:
             cmd = [sys.executable, __file__, "--case", "--scale", args.scale, "--models", model]
             cmd += ["--actors", str(n), "--repeats", str(args.repeats), "--device", args.device]
+            cmd += ["--warmup", str(args.warmup)]
             proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
             if proc.returncode != 0:
                 print(proc.stderr[-3000:], file=sys.stderr)
@@ -107,7 +155,12 @@ def main() -> None:
             print(
                 f"{model:16s} actors={n:3d}  total {res['total_s']:.2f} s  (backbone fwd "
                 f"{res['backbone_fwd_s']:.2f}, head fwd {res['head_fwd_s']:.2f}, backward "
-                f"{res['backward_s']:.2f})  peak RSS {res['peak_rss_mb']:.0f} MB",
+                f"{res['backward_s']:.2f})  peak RSS {res['peak_rss_mb']:.0f} MB"
+                + (
+                    f"  graph/backbone FLOP/s {res['graph_vs_backbone_flops_per_s']:.2f}"
+                    if "graph_vs_backbone_flops_per_s" in res
+                    else ""
+                ),
                 flush=True,
             )
             results.append(res)

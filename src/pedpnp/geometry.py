@@ -274,7 +274,9 @@ def aggregate_occupancy(
     its pmf mass whose cell centres fall inside the scene. Returns ``(B, T, H_s, W_s)``.
     """
     t = pmf.shape[1]
-    out_log = pmf.new_zeros(num_frames, t, *scene_grid.shape)
+    # accumulate the log-survival in at least fp32 (under bf16 autocast pmf may be bf16)
+    acc = torch.promote_types(pmf.dtype, torch.float32)
+    out_log = pmf.new_zeros(num_frames, t, *scene_grid.shape, dtype=acc)
     if pmf.shape[0] == 0:
         return out_log
     density = pmf / actor_grid.resolution**2
@@ -285,7 +287,7 @@ def aggregate_occupancy(
     resampled = p.flatten(2).sum(-1)
     scale = torch.where(resampled > eps, mass_inside / resampled.clamp_min(eps), 0.0)
     p = (p * scale[..., None, None]).clamp(0.0, 1.0 - eps)
-    out_log.index_add_(0, batch_idx, torch.log1p(-p))
+    out_log.index_add_(0, batch_idx, torch.log1p(-p).to(acc))
     return 1.0 - torch.exp(out_log)
 
 

@@ -1,0 +1,240 @@
+"""Benchmark instrumentation: component labels, conv FLOP counts, profile attribution, roofline.
+
+Nothing here changes the model: labels are ``torch.profiler.record_function`` ranges entered by
+module hooks and instance-method wrappers the benchmark installs on its own model object.
+
+* :func:`label_components` labels ``backbone``, ``detector``, ``head`` (with ``graph``, the message
+  passing, nested inside it) and the loss functions of :mod:`pedpnp.lit.module` (``losses``).
+* :class:`FlopCounter` counts ``2 * C_in/groups * C_out * k_h * k_w * H_out * W_out`` per sample for
+  every ``Conv1d/2d``, ``ConvTranspose2d`` and ``Linear`` call, under the innermost active label.
+  Backward is counted as 1x forward (weight gradient) plus 1x forward when the input needs a
+  gradient. Warps (``grid_sample``), norms and element-wise ops are not counted.
+* :func:`attribute` turns one ``torch.profiler`` run into seconds per label, forward and backward:
+  a backward node is charged to the label of the forward op with the same sequence number.
+* :func:`conv_microbench` times the recorded conv shapes alone (forward + backward) in this process.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import statistics
+import time
+from collections import Counter, defaultdict
+from collections.abc import Callable, Iterator
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+from torch.profiler import ProfilerActivity, profile, record_function
+
+LABELS = ("backbone", "detector", "head", "graph", "losses", "optimizer")
+_STACK: list[str] = []  # the active labels, innermost last (FLOP attribution)
+GRAPH_BASELINES = ("SpAGNNHead", "STGATHead", "SocialSTGCNNHead")
+
+
+@contextlib.contextmanager
+def region(name: str) -> Iterator[None]:
+    """A labelled profiler range that the FLOP counter also sees."""
+    _STACK.append(name)
+    try:
+        with record_function(name):
+            yield
+    finally:
+        _STACK.pop()
+
+
+def _wrap(fn: Callable, name: str) -> Callable:
+    @functools.wraps(fn)
+    def inner(*args: Any, **kwargs: Any) -> Any:
+        with region(name):
+            return fn(*args, **kwargs)
+
+    return inner
+
+
+def _label_module(mod: nn.Module, name: str) -> None:
+    mod.forward = _wrap(mod.forward, name)  # instance attribute: this object only
+
+
+def label_components(module: nn.Module) -> None:
+    """Install the labels on ``module`` (a :class:`~pedpnp.lit.module.PnPModule`) and wrap the loss
+    functions that :mod:`pedpnp.lit.module` calls (module globals, restored by nobody: benchmarks
+    are their own processes)."""
+    import pedpnp.lit.module as lm
+
+    _label_module(module.backbone, "backbone")
+    _label_module(module.detector, "detector")
+    _label_module(module.head, "head")
+    head = module.head
+    for meth in ("_actor_to_actor", "_actor_to_scene", "_scene_to_actor"):
+        if hasattr(head, meth):
+            setattr(head, meth, _wrap(getattr(head, meth), "graph"))
+    if type(head).__name__ in GRAPH_BASELINES:
+        head.predict = _wrap(head.predict, "graph")
+    for fn in (
+        "encode_targets",
+        "detection_class_loss",
+        "detection_reg_loss",
+        "motion_nll_loss",
+        "scene_occupancy_loss",
+    ):
+        if hasattr(lm, fn) and not getattr(getattr(lm, fn), "_labelled", False):
+            wrapped = _wrap(getattr(lm, fn), "losses")
+            wrapped._labelled = True  # type: ignore[attr-defined]
+            setattr(lm, fn, wrapped)
+
+
+class FlopCounter:
+    """Forward hooks on conv/linear layers: FLOPs per label and the conv calls per label."""
+
+    def __init__(self, module: nn.Module) -> None:
+        self.fwd: Counter[str] = Counter()
+        self.bwd: Counter[str] = Counter()
+        self.convs: dict[str, list[tuple]] = defaultdict(list)
+        self.enabled = False
+        self._handles = [
+            m.register_forward_hook(self._hook)
+            for m in module.modules()
+            if isinstance(m, (nn.Conv1d, nn.Conv2d, nn.ConvTranspose2d, nn.Linear))
+        ]
+
+    def reset(self) -> None:
+        self.fwd.clear()
+        self.bwd.clear()
+        self.convs.clear()
+
+    def _hook(self, mod: nn.Module, inputs: tuple, output: torch.Tensor) -> None:
+        if not self.enabled:
+            return
+        x = inputs[0]
+        label = _STACK[-1] if _STACK else "other"
+        if isinstance(mod, nn.Linear):
+            flops = 2 * mod.in_features * mod.out_features * (output.numel() // mod.out_features)
+        elif isinstance(mod, nn.ConvTranspose2d):  # each input pixel scatters a full kernel
+            k = mod.kernel_size[0] * mod.kernel_size[1]
+            per_pixel = 2 * mod.in_channels * mod.out_channels // mod.groups * k
+            flops = per_pixel * x.shape[0] * x.shape[-1] * x.shape[-2]
+        else:
+            k = int(torch.tensor(mod.kernel_size).prod())
+            out_pixels = output.numel() // output.shape[1]
+            flops = 2 * mod.in_channels // mod.groups * mod.out_channels * k * out_pixels
+        self.fwd[label] += flops
+        self.bwd[label] += flops * (2 if x.requires_grad else 1)
+        if isinstance(mod, nn.Conv2d) and not isinstance(mod, nn.ConvTranspose2d):
+            self.convs[label].append(
+                (
+                    tuple(x.shape),
+                    tuple(mod.weight.shape),
+                    mod.stride,
+                    mod.padding,
+                    mod.groups,
+                    bool(x.requires_grad),
+                    flops,
+                )
+            )
+
+
+def profiled(fn: Callable[[], Any]) -> tuple[Any, Any]:
+    """Run ``fn`` under the CPU profiler; returns ``(result, prof)``."""
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        out = fn()
+    return out, prof
+
+
+def _label_of(ev: Any) -> str | None:
+    while ev is not None:
+        if ev.name in LABELS:
+            return ev.name
+        ev = ev.cpu_parent
+    return None
+
+
+def attribute(prof: Any) -> dict[str, dict[str, float]]:
+    """Seconds per label, ``{"fwd": {...}, "bwd": {...}}``, from one profiled step.
+
+    Forward: the self time of every op under a label range (innermost label). Backward: every
+    top-level ``autograd::engine::evaluate_function`` node's inclusive time, charged to the label
+    of the forward op with its sequence number; unlabelled work is ``other``.
+    """
+    events = list(prof.events())
+    seq_label: dict[int, str] = {}
+    fwd: Counter[str] = Counter()
+    bwd: Counter[str] = Counter()
+    for ev in events:
+        if ev.name.startswith("autograd::engine::evaluate_function"):
+            continue
+        label = _label_of(ev)
+        if ev.sequence_nr >= 0 and label is not None:
+            # the outermost op with this sequence number decides (events are in start order)
+            seq_label.setdefault(ev.sequence_nr, label)
+    for ev in events:
+        if ev.name.startswith("autograd::engine::evaluate_function"):
+            if ev.cpu_parent is None or not ev.cpu_parent.name.startswith("autograd::engine"):
+                bwd[seq_label.get(ev.sequence_nr, "other")] += ev.cpu_time_total / 1e6
+            continue
+        if _is_in_backward(ev):
+            continue
+        fwd[_label_of(ev) or "other"] += ev.self_cpu_time_total / 1e6
+    return {"fwd": dict(fwd), "bwd": dict(bwd)}
+
+
+def _is_in_backward(ev: Any) -> bool:
+    while ev is not None:
+        if ev.name.startswith("autograd::engine::evaluate_function"):
+            return True
+        ev = ev.cpu_parent
+    return False
+
+
+def top_ops(prof: Any, n: int = 12) -> list[dict[str, Any]]:
+    """The ``n`` ops with the largest self CPU time: name, seconds, share, calls."""
+    rows = sorted(prof.key_averages(), key=lambda r: r.self_cpu_time_total, reverse=True)
+    total = sum(r.self_cpu_time_total for r in rows) or 1.0
+    return [
+        {
+            "op": r.key,
+            "self_s": r.self_cpu_time_total / 1e6,
+            "share": r.self_cpu_time_total / total,
+            "calls": r.count,
+        }
+        for r in rows[:n]
+    ]
+
+
+def conv_microbench(convs: list[tuple]) -> Callable[[], float]:
+    """A callable that runs every recorded conv call once, alone (forward + backward, random data,
+    the same shapes and input-gradient needs as in the model) and returns its seconds."""
+    cases = []
+    for xs, ws, stride, pad, groups, need_x, _ in convs:
+        x = torch.randn(xs, requires_grad=need_x)
+        w = torch.randn(ws, requires_grad=True)
+        cases.append((x, w, stride, pad, groups))
+
+    def run() -> float:
+        t0 = time.perf_counter()
+        for x, w, stride, pad, groups in cases:
+            y = F.conv2d(x, w, None, stride, pad, 1, groups)
+            y.backward(torch.ones_like(y))
+            x.grad = w.grad = None
+        return time.perf_counter() - t0
+
+    return run
+
+
+def conv_flops(convs: list[tuple]) -> float:
+    """Forward + backward FLOPs of the recorded conv calls (backward 2x, 1x without input grad)."""
+    return float(sum(c[6] * (3 if c[5] else 2) for c in convs))
+
+
+def interleaved(fns: dict[str, Callable[[], float]], rounds: int) -> dict[str, float]:
+    """Median seconds of each callable, run in alternation ``rounds`` times (after one warm-up
+    round), so that load on a shared machine affects them alike."""
+    runs: dict[str, list[float]] = {k: [] for k in fns}
+    for r in range(rounds + 1):
+        for k, fn in fns.items():
+            t = fn()
+            if r:
+                runs[k].append(t)
+    return {k: statistics.median(v) for k, v in runs.items()}

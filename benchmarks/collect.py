@@ -1,0 +1,126 @@
+"""Merge one day's benchmark JSONs into ``<date>-<machine>.json`` and check the issue-#10 targets.
+
+    python benchmarks/collect.py [--date 2026-12-13]
+
+Reads ``benchmarks/results/<date>-<name>-<host>.json`` (simulate, metrics, train_step,
+forward_backward, scaling) and writes ``<date>-<host>.json`` with every file under ``benchmarks`` and
+a ``targets`` list: each target, the measured ratio, the threshold, met or not.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _machine import machine_info
+
+HERE = Path(__file__).resolve().parent
+
+
+def _target(name: str, value: float | None, op: str, bound: float, note: str = "") -> dict:
+    met = None if value is None else (value >= bound if op == ">=" else value <= bound)
+    return {"target": name, "measured": value, "op": op, "bound": bound, "met": met, "note": note}
+
+
+def targets(b: dict[str, Any]) -> list[dict]:
+    """The issue's targets from the merged results (``None`` where a benchmark is missing)."""
+    out = []
+    ts = b.get("train_step-cpu", {})
+    rows = {r["model"]: r for r in ts.get("results", [])}
+    sag = rows.get("sagnn", {})
+    ratio = ts.get("summary", {}).get("sagnn_vs_fcn_step_time")
+    out.append(
+        _target(
+            "scale=cpu: SA-GNN message-passing FLOP/s / backbone FLOP/s",
+            sag.get("graph_vs_backbone_flops_per_s"),
+            ">=",
+            0.5,
+            f"SA-GNN / FCN step time {ratio:.2f}" if ratio else "",
+        )
+    )
+    fb = {
+        (r["model"], r["actors"]): r for r in b.get("forward_backward-paper", {}).get("results", [])
+    }
+    p30, f30 = fb.get(("sagnn", 30), {}), fb.get(("fcn", 30), {})
+    pr = p30["total_s"] / f30["total_s"] if p30 and f30 else None
+    out.append(
+        _target(
+            "scale=paper (30 actors): message-passing FLOP/s / backbone FLOP/s",
+            p30.get("graph_vs_backbone_flops_per_s"),
+            ">=",
+            0.5,
+            f"SA-GNN / FCN fwd+bwd time {pr:.2f}" if pr else "",
+        )
+    )
+    bb = [r["roofline"]["backbone_vs_microbench"] for r in rows.values()]
+    out.append(
+        _target(
+            "scale=cpu: backbone FLOP/s / same-shape conv microbenchmark (median over models)",
+            sorted(bb)[len(bb) // 2] if bb else None,
+            ">=",
+            0.5,
+            f"range {min(bb):.2f}-{max(bb):.2f}" if bb else "",
+        )
+    )
+    out.append(
+        _target(
+            "scale=paper: SA-GNN fwd+bwd, 30 actors, peak RSS (GB)",
+            p30["peak_rss_mb"] / 1024 if p30 else None,
+            "<=",
+            16.0,
+        )
+    )
+    loader = ts.get("loader", [])
+    lr = ts.get("summary", {}).get("loader_vs_fastest_step")
+    out.append(
+        _target(
+            "data loading / fastest model's training frames/s (default workers)",
+            lr,
+            ">=",
+            5.0,
+            f"num_workers={loader[0]['num_workers']}, {loader[0]['frames_per_s']:.1f} frames/s"
+            if loader
+            else "",
+        )
+    )
+    ev = [r["eval"]["eval_vs_train"] for r in rows.values() if "eval" in r]
+    out.append(
+        _target(
+            "evaluation / training time over the same frames (worst model)",
+            max(ev) if ev else None,
+            "<=",
+            2.0,
+        )
+    )
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--date", default=datetime.now(timezone.utc).strftime("%Y-%m-%d"))
+    ap.add_argument("--dir", default=str(HERE / "results"))
+    args = ap.parse_args()
+    host = platform.node() or "host"
+    folder = Path(args.dir)
+    merged: dict[str, Any] = {}
+    for p in sorted(folder.glob(f"{args.date}-*-{host}.json")):
+        name = p.name[len(args.date) + 1 : -len(f"-{host}.json")]
+        merged[name] = json.loads(p.read_text())
+    result = {"machine": machine_info(), "benchmarks": merged, "targets": targets(merged)}
+    path = folder / f"{args.date}-{host}.json"
+    path.write_text(json.dumps(result, indent=2) + "\n")
+    for t in result["targets"]:
+        v = "missing" if t["measured"] is None else f"{t['measured']:.2f}"
+        state = {True: "MET", False: "NOT MET", None: "-"}[t["met"]]
+        print(f"{state:8s} {t['target']}: {v} ({t['op']} {t['bound']}) {t['note']}")
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()
