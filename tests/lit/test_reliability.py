@@ -249,6 +249,18 @@ def test_checkpoint_writes_are_atomic(tmp_path, monkeypatch):
     assert isinstance(trainer(tmp_path).strategy.checkpoint_io, AtomicCheckpointIO)
 
 
+def test_step_seeds_differ_per_ddp_rank_and_rank_zero_keeps_the_single_process_seed():
+    import numpy as np
+
+    from pedpnp.lit.callbacks import step_seed
+
+    single = int(np.random.SeedSequence([7, 0, 1, 3]).generate_state(1)[0])
+    assert step_seed(7, "train", 1, 3) == step_seed(7, "train", 1, 3, rank=0) == single
+    seeds = {step_seed(7, "train", 1, 3, rank=r) for r in range(4)}
+    assert len(seeds) == 4  # every rank draws its own noise
+    assert step_seed(7, "val", 1, 3) != single  # stages draw apart
+
+
 def test_training_order_depends_on_seed_and_epoch_only():
     a, b = EpochSampler(10, seed=3), EpochSampler(10, seed=3)
     torch.manual_seed(1)

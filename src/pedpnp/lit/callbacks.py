@@ -45,11 +45,12 @@ class NonFiniteLossError(RuntimeError):
         self.global_step = global_step
 
 
-def step_seed(seed: int, stage: str, epoch: int, batch_idx: int) -> int:
-    """A 32-bit seed that depends only on ``(seed, stage, epoch, batch_idx)``."""
-    seq = np.random.SeedSequence(
-        [int(seed) & 0xFFFFFFFF, _STAGES[stage], int(epoch), int(batch_idx)]
-    )
+def step_seed(seed: int, stage: str, epoch: int, batch_idx: int, rank: int = 0) -> int:
+    """A 32-bit seed that depends only on ``(seed, stage, epoch, batch_idx, rank)``. DDP ranks see
+    different frames at the same batch index, so each draws its own noise; rank 0 (and a single
+    process) keeps the seed of ``(seed, stage, epoch, batch_idx)`` alone."""
+    entropy = [int(seed) & 0xFFFFFFFF, _STAGES[stage], int(epoch), int(batch_idx)]
+    seq = np.random.SeedSequence(entropy + ([int(rank)] if rank else []))
     return int(seq.generate_state(1)[0])
 
 
@@ -61,7 +62,7 @@ def seed_all(value: int) -> None:
 
 
 class StepSeeds(L.Callback):
-    """Reseed the global RNGs before each batch from ``(seed, stage, epoch, batch_idx)``."""
+    """Reseed the global RNGs before each batch from ``(seed, stage, epoch, batch_idx, rank)``."""
 
     def __init__(self, seed: int) -> None:
         self.seed = int(seed)
@@ -69,7 +70,9 @@ class StepSeeds(L.Callback):
     def on_train_batch_start(
         self, trainer: L.Trainer, pl_module: Any, batch: Any, batch_idx: int
     ) -> None:
-        seed_all(step_seed(self.seed, "train", trainer.current_epoch, batch_idx))
+        seed_all(
+            step_seed(self.seed, "train", trainer.current_epoch, batch_idx, trainer.global_rank)
+        )
 
     def on_validation_batch_start(
         self,
@@ -79,7 +82,7 @@ class StepSeeds(L.Callback):
         batch_idx: int,
         dataloader_idx: int = 0,
     ) -> None:
-        seed_all(step_seed(self.seed, "val", trainer.current_epoch, batch_idx))
+        seed_all(step_seed(self.seed, "val", trainer.current_epoch, batch_idx, trainer.global_rank))
 
     def on_test_batch_start(
         self,
@@ -89,7 +92,7 @@ class StepSeeds(L.Callback):
         batch_idx: int,
         dataloader_idx: int = 0,
     ) -> None:
-        seed_all(step_seed(self.seed, "test", 0, batch_idx))
+        seed_all(step_seed(self.seed, "test", 0, batch_idx, trainer.global_rank))
 
 
 class ResumeCheckpoint(L.Callback):
