@@ -155,6 +155,19 @@ def _json_value(x: Any) -> Any:
     return x
 
 
+def metrics_meta(
+    module: Any, ckpt: str, run_id: str | None, num_frames: int | None = None
+) -> dict[str, Any]:
+    """The meta fields of a test-split ``metrics.json`` (the schema above) for ``module``."""
+    meta: dict[str, Any] = {"split": "test", "ckpt": ckpt, "run_id": run_id}
+    if num_frames is not None:
+        meta["num_frames"] = num_frames
+    meta["num_steps"] = module.num_steps
+    meta["dt"] = module.metric_cfg.get("dt")
+    meta["recall_point"] = module.metric_cfg["recall_point"]
+    return meta
+
+
 def write_metrics(path: Path, meta: dict[str, Any], scalars: dict[str, float]) -> dict[str, Any]:
     """Write ``metrics.json`` (the module docstring's schema); returns what was written."""
     out = {"schema": SCHEMA, **meta, **{k: _json_value(float(v)) for k, v in scalars.items()}}
@@ -239,15 +252,7 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
     )
     trainer.test(module, datamodule=datamodule, verbose=False)
     result = module.results["test"]
-    meta = {
-        "split": "test",
-        "ckpt": str(cfg.ckpt),
-        "run_id": run_id,
-        "num_frames": len(datamodule.load("test")),
-        "num_steps": module.num_steps,
-        "dt": module.metric_cfg.get("dt"),
-        "recall_point": module.metric_cfg["recall_point"],
-    }
+    meta = metrics_meta(module, str(cfg.ckpt), run_id, num_frames=len(datamodule.load("test")))
     written = write_metrics(out_dir / "metrics.json", meta, result["scalars"])
     write_curves(out_dir / "curves.npz", result["curves"])
     paths = save_figures(evaluation_figures(result, dt=meta["dt"]), out_dir / "figures")

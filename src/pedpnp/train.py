@@ -115,7 +115,7 @@ def write_outputs(
     """The run's fixed-name outputs (what the DVC ``train`` stage declares): ``model.ckpt``, a
     copy of the checkpoint that was tested (best, else last), and ``metrics.json``, the test
     metrics in :mod:`pedpnp.evaluate`'s schema."""
-    from pedpnp.evaluate import write_metrics
+    from pedpnp.evaluate import metrics_meta, write_metrics
 
     source = checkpoint.best_model_path or checkpoint.last_model_path
     if source:
@@ -124,15 +124,9 @@ def write_outputs(
         tmp.replace(out_dir / "model.ckpt")
     result = module.results.get("test")
     if result is not None:
-        meta = {
-            "split": "test",
-            "ckpt": source,
-            "run_id": run_id,
-            "num_steps": module.num_steps,
-            "dt": module.metric_cfg.get("dt"),
-            "recall_point": module.metric_cfg["recall_point"],
-        }
-        write_metrics(out_dir / "metrics.json", meta, result["scalars"])
+        write_metrics(
+            out_dir / "metrics.json", metrics_meta(module, source, run_id), result["scalars"]
+        )
 
 
 def make_logger(cfg: DictConfig, out_dir: Path, run_id: str | None, cfg_hash: str) -> Any:
