@@ -11,6 +11,8 @@ import sys
 import time
 from pathlib import Path
 
+import torch
+
 from pedpnp.data.sim import SimConfig, write_split
 
 SMALL = dict(x_min=-12.0, x_max=12.0, y_min=-12.0, y_max=12.0, resolution=0.5, num_sweeps=2)
@@ -75,3 +77,36 @@ def test_generation_killed_mid_way_resumes_to_identical_files(tmp_path):
     got, want = manifests(killed), manifests(whole)
     train = next(k for k in want if "/train/" in k)
     assert got == want and len(want[train]) == 3
+
+
+def _index_backward(src: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """The gradient of ``x[idx]`` (index_put_ with accumulate, what every gather by actor or by
+    edge does in the backward pass)."""
+    x = torch.zeros(int(idx.max()) + 1, src.shape[1], requires_grad=True)
+    (x[idx] * src).sum().backward()
+    return x.grad
+
+
+def test_default_trainer_makes_index_backward_deterministic():
+    """Without ``trainer.deterministic`` the CPU kernel accumulates with atomic adds on several
+    threads, and two runs of one seed at scale=cpu drifted apart after five steps."""
+    from hydra import compose, initialize_config_dir
+    from hydra.utils import instantiate
+
+    conf = Path(__file__).resolve().parents[1] / "conf"
+    with initialize_config_dir(version_base="1.3", config_dir=str(conf)):
+        cfg = compose("config", overrides=["scale=smoke"])
+    was = (
+        torch.are_deterministic_algorithms_enabled(),
+        torch.is_deterministic_algorithms_warn_only_enabled(),
+    )
+    try:
+        instantiate(cfg.trainer, logger=False, enable_progress_bar=False)
+        assert torch.are_deterministic_algorithms_enabled()
+        gen = torch.Generator().manual_seed(0)
+        src = torch.randn(200_000, 16, generator=gen)
+        idx = torch.randint(0, 50, (200_000,), generator=gen)
+        ref = _index_backward(src, idx)
+        assert all(torch.equal(_index_backward(src, idx), ref) for _ in range(5))
+    finally:
+        torch.use_deterministic_algorithms(was[0], warn_only=was[1])
