@@ -19,7 +19,8 @@ stages:
       seed: ${seeds}
     cmd: >-
       python -m pedpnp.train +variant=${item.variant} seed=${item.seed} scale=${scale}
-      trainer.max_epochs=${epochs} data.cache_dir=data/${scale} experiment_name=pipeline-${scale}
+      trainer.max_epochs=${epochs} curriculum.warmup_steps=${ss_warmup_steps}
+      curriculum.step_every=${ss_step_every} data.cache_dir=data/${scale} experiment_name=pipeline-${scale}
       hydra.run.dir=runs/${item.variant}/seed${item.seed}
     deps:
       - data/${scale}
@@ -28,6 +29,8 @@ stages:
     params:
       - scale
       - epochs
+      - ss_warmup_steps
+      - ss_step_every
     outs:
       - runs/${item.variant}/seed${item.seed}
 

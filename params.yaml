@@ -3,8 +3,15 @@
 #
 # scale: a conf/scale option. `cpu` trains each run for `epochs` on a 2-core CPU; `smoke` is the
 # same pipeline in minutes (the test suite runs it with two variants and two seeds).
+# The default (48 runs of 1 epoch, 80 optimiser steps each) is sized to finish on 2 CPU cores in
+# about two hours (README "Reproducing the paper's tables"); raise `epochs` for better-trained rows.
 scale: cpu
-epochs: 3
+epochs: 1
+# Scheduled sampling's lengths in optimiser steps, for the curriculum=paper row (sagnn_ss) only:
+# 100 % ground-truth boxes for `ss_warmup_steps`, then 10 % less every `ss_step_every`. Fit them to
+# the run (80 steps an epoch at scale=cpu): 30 / 10 ends 1 epoch at a 50 % share.
+ss_warmup_steps: 30
+ss_step_every: 10
 # The paper's numbers, for the reference columns of every table.
 paper_tables: ../shared/paper/paper_tables.csv
 seeds: [0, 1, 2]
