@@ -167,10 +167,8 @@ def test_sigkill_then_resume_matches_an_uninterrupted_run(tmp_path, cache, refer
     assert json.loads((out_dir / "metrics.json").read_text())["run_id"] == run_id
     _, ref_history = _losses(reference.parent)
     assert sorted(ref_history) == list(range(8))  # 2 epochs x 4 batches
-    # last.ckpt at step k is written before Lightning logs step k-1's loss: a kill in that window
-    # loses that one loss point (README, Failure and recovery); every other step is in the run
-    missing = set(ref_history) - set(history)
-    assert missing <= {killed_at - 1}, sorted(missing)
+    # every step's loss in the one run, a step checkpointed before it was logged included
+    assert sorted(history) == list(range(8))
     for step, values in history.items():  # a re-run step logs the same value again
         assert values == ref_history[step], step
 

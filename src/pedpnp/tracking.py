@@ -349,6 +349,19 @@ class ResilientMLFlowLogger(MLFlowLogger):
             self._write({"kind": "artifact", "path": str(path), "artifact_path": str(where.parent)})
         return None
 
+    def log_missing_metrics(self, metrics: dict[str, float], step: int) -> dict[str, float]:
+        """Log those of ``metrics`` that the run holds no value for at ``step``; returns them.
+        A resumed run fills in the step that was checkpointed before Lightning logged it (see
+        :class:`pedpnp.lit.callbacks.ResumeCheckpoint`); offline, every one is written."""
+        missing = {}
+        for key, value in metrics.items():
+            history = self.experiment.get_metric_history(self.run_id, key) or ()
+            if not any(m.step == step for m in history):
+                missing[key] = value
+        if missing:
+            self.log_metrics(missing, step)
+        return missing
+
     def finalize(self, status: str = "success") -> None:
         if self.offline:
             mapped = {"success": "FINISHED", "finished": "FINISHED", "failed": "FAILED"}

@@ -329,3 +329,57 @@ def test_mlflow_locked_training_goes_on(tmp_path):
     assert module.global_step == 4 and logger.offline
     steps = [json.loads(x).get("step") for x in logger.offline_log.read_text().splitlines()]
     assert {0, 1, 2, 3} <= set(steps)
+
+
+class KillAfterSave(L.Callback):
+    """Raise :class:`KilledError` in ``on_train_batch_end`` of global step ``at``: after
+    :class:`ResumeCheckpoint` (earlier in the list) saved, before Lightning logs that step."""
+
+    def __init__(self, at: int) -> None:
+        self.at = at
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
+        if trainer.global_step == self.at:
+            raise KilledError
+
+
+def _fit_to_mlflow(tmp_path, uri: str, *callbacks, run_id=None, ckpt=None) -> str:
+    logger = ResilientMLFlowLogger(
+        experiment_name="pedpnp", tracking_uri=uri, fallback_dir=str(tmp_path), run_id=run_id
+    )
+    torch.manual_seed(0)
+    data = TinyData()
+    data.seed = 0
+    t = L.Trainer(
+        max_epochs=2, accelerator="cpu", logger=logger, log_every_n_steps=1,
+        enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False,
+        limit_val_batches=0, plugins=[AtomicCheckpointIO()],
+        callbacks=[StepSeeds(0), ResumeCheckpoint(tmp_path, 1), *callbacks],
+    )  # fmt: skip
+    t.fit(tiny_module(), datamodule=data, ckpt_path=ckpt)
+    return logger.run_id
+
+
+@pytest.mark.parametrize("kill_at", [3, 6])
+def test_kill_between_checkpoint_and_logging_loses_no_metric(tmp_path, kill_at):
+    """``last.ckpt`` of step k is written before Lightning logs step k's metrics; a kill in that
+    window used to lose that one point. The resumed run logs it from the checkpoint, once."""
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    ref = _fit_to_mlflow(tmp_path / "ref", uri)
+    with pytest.raises(KilledError):
+        _fit_to_mlflow(tmp_path / "run", uri, KillAfterSave(kill_at))
+    client = mlflow.MlflowClient(tracking_uri=uri)
+    run_id = client.search_runs(
+        [client.get_experiment_by_name("pedpnp").experiment_id],
+        filter_string="attributes.status = 'FAILED'",
+    )[0].info.run_id
+    before = {m.step for m in client.get_metric_history(run_id, "train/loss")}
+    assert before == set(range(kill_at - 1))  # the kill's step never reached MLflow
+    last = tmp_path / "run" / "last.ckpt"
+    assert torch.load(last, weights_only=False)["global_step"] == kill_at
+    _fit_to_mlflow(tmp_path / "run", uri, run_id=run_id, ckpt=str(last))
+    for key in ("train/loss", "train/loss_pred", "epoch"):
+        want = sorted((m.step, m.value) for m in client.get_metric_history(ref, key))
+        got = sorted((m.step, m.value) for m in client.get_metric_history(run_id, key))
+        assert [s for s, _ in want] == list(range(8))
+        assert got == want, key  # every step once, with the uninterrupted run's value

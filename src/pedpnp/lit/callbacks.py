@@ -10,8 +10,11 @@ Why each exists:
   SIGTERM arrived (SLURM pre-emption): Lightning then stops after the batch and ``train`` exits with
   status :data:`SIGTERM_EXIT`. It never saves on an epoch's last batch: Lightning would resume
   such a checkpoint past that epoch's validation; the epoch-end checkpoint (written after
-  validation by the best-model ``ModelCheckpoint``) covers it. On a :class:`NonFiniteLossError` it
-  saves ``nonfinite-step<k>.ckpt``, the last good weights and optimiser state.
+  validation by the best-model ``ModelCheckpoint``) covers it. It saves in ``on_train_batch_end``,
+  the one place where Lightning's loop state resumes consistently, but Lightning logs that step's
+  metrics only after the hook: so the checkpoint carries them, and a resumed run logs them into its
+  MLflow run when the kill came before they reached it. On a :class:`NonFiniteLossError` it saves
+  ``nonfinite-step<k>.ckpt``, the last good weights and optimiser state.
 * :class:`AtomicCheckpointIO` makes every checkpoint write go to a temporary file that is renamed
   into place, so a kill never leaves a half-written ``last.ckpt``.
 """
@@ -28,6 +31,7 @@ import lightning as L
 import numpy as np
 import torch
 from lightning.fabric.plugins.io.torch_io import TorchCheckpointIO
+from lightning.fabric.utilities.apply_func import convert_tensors_to_scalars
 
 log = logging.getLogger(__name__)
 
@@ -107,6 +111,8 @@ class ResumeCheckpoint(L.Callback):
         self.dirpath, self.every_n_steps = Path(dirpath), int(every_n_steps)
         self._saved_at = -1
         self.sigterm_saved = False
+        self._pending: dict[str, Any] | None = None  # the saving step's metrics, not yet logged
+        self.restored_pending: dict[str, Any] | None = None
 
     @property
     def last_path(self) -> Path:
@@ -120,11 +126,34 @@ class ResumeCheckpoint(L.Callback):
         step = trainer.global_step
         due = self.every_n_steps > 0 and step % self.every_n_steps == 0
         if (trainer.received_sigterm or due) and step != self._saved_at:
-            trainer.save_checkpoint(self.last_path)
+            self._pending = _unlogged_step_metrics(trainer)
+            try:
+                trainer.save_checkpoint(self.last_path)
+            finally:
+                self._pending = None
             self._saved_at = step
             if trainer.received_sigterm:
                 self.sigterm_saved = True
                 log.warning("SIGTERM: saved %s at global step %d", self.last_path, step)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"pending_log": self._pending}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self.restored_pending = state_dict.get("pending_log")
+
+    def on_train_start(self, trainer: L.Trainer, pl_module: Any) -> None:
+        """Resumed from a checkpoint of this callback: log the checkpointed step's metrics into
+        every logger that can tell it lacks them (``log_missing_metrics``, the MLflow logger)."""
+        pending, self.restored_pending = self.restored_pending, None
+        if not pending:
+            return
+        for logger in trainer.loggers:
+            fill = getattr(logger, "log_missing_metrics", None)
+            if fill is not None:
+                filled = fill(pending["metrics"], pending["step"])
+                if filled:
+                    log.info("resume: logged step %d's %s", pending["step"], sorted(filled))
 
     def on_exception(self, trainer: L.Trainer, pl_module: Any, exception: BaseException) -> None:
         if isinstance(exception, NonFiniteLossError):
@@ -133,6 +162,25 @@ class ResumeCheckpoint(L.Callback):
             log.error(
                 "last good state (before global step %d) saved to %s", exception.global_step, path
             )
+
+
+def _unlogged_step_metrics(trainer: L.Trainer) -> dict[str, Any] | None:
+    """``{"step", "metrics"}``: what Lightning's logger connector logs for the current training
+    batch right after ``on_train_batch_end`` (the same test, values and step as
+    ``update_train_step_metrics``), or ``None`` when it logs nothing for this batch."""
+    connector = trainer._logger_connector
+    if trainer.fit_loop._should_accumulate() or not trainer.loggers:
+        return None
+    if not (connector.should_update_logs or trainer.fast_dev_run):
+        return None
+    metrics = dict(convert_tensors_to_scalars(connector.metrics["log"]))
+    if not metrics:
+        return None
+    step = metrics.pop("step", None)
+    if step is None:
+        metrics.setdefault("epoch", trainer.current_epoch)
+        step = trainer.fit_loop.epoch_loop._batches_that_stepped
+    return {"step": int(step), "metrics": metrics}
 
 
 class AtomicCheckpointIO(TorchCheckpointIO):
