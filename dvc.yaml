@@ -1,32 +1,34 @@
 # The paper's tables and figures from nothing: `dvc repro` (params in params.yaml).
 # simulate -> train (variant x seed) -> evaluate (variant x seed) -> tables, figures.
 stages:
-  simulate:
-    cmd: python -m pedpnp.simulate scale=${scale} data.cache_dir=data/${scale}
+  simulate:  # data=nuscenes reads your copy: set PEDPNP_NUSCENES_ROOT (README, nuScenes)
+    cmd: python -m pedpnp.simulate data=${data} scale=${scale} data.cache_dir=data/${data}-${scale}
     deps:
       - src/pedpnp/data
       - src/pedpnp/simulate.py
-      - conf/data/simtown.yaml
+      - conf/data
       - conf/scale/${scale}.yaml
     params:
+      - data
       - scale
     outs:
-      - data/${scale}
+      - data/${data}-${scale}
 
   train:
     matrix:
       variant: ${variants}
       seed: ${seeds}
     cmd: >-
-      python -m pedpnp.train +variant=${item.variant} seed=${item.seed} scale=${scale}
+      python -m pedpnp.train +variant=${item.variant} seed=${item.seed} data=${data} scale=${scale}
       trainer.max_epochs=${epochs} curriculum.warmup_steps=${ss_warmup_steps}
-      curriculum.step_every=${ss_step_every} data.cache_dir=data/${scale} experiment_name=pipeline-${scale}
-      hydra.run.dir=runs/${item.variant}/seed${item.seed}
+      curriculum.step_every=${ss_step_every} data.cache_dir=data/${data}-${scale}
+      experiment_name=pipeline-${data}-${scale} hydra.run.dir=runs/${item.variant}/seed${item.seed}
     deps:
-      - data/${scale}
+      - data/${data}-${scale}
       - src/pedpnp
       - conf
     params:
+      - data
       - scale
       - epochs
       - ss_warmup_steps
@@ -40,24 +42,31 @@ stages:
       seed: ${seeds}
     cmd: >-
       python -m pedpnp.evaluate +variant=${item.variant} ckpt=runs/${item.variant}/seed${item.seed}/model.ckpt
-      scale=${scale} data.cache_dir=data/${scale} out_dir=eval/${item.variant}/seed${item.seed}
+      data=${data} scale=${scale} data.cache_dir=data/${data}-${scale}
+      'metrics.ap_thresholds=[0.3,0.5,1.0,2.0,4.0]' out_dir=eval/${item.variant}/seed${item.seed}
       log_mlflow=false hydra.run.dir=eval/${item.variant}/seed${item.seed}
     deps:
-      - data/${scale}
+      - data/${data}-${scale}
       - runs/${item.variant}/seed${item.seed}/model.ckpt
       - src/pedpnp
       - conf
     params:
+      - data
       - scale
     outs:
       - eval/${item.variant}/seed${item.seed}
 
   tables:
-    cmd: python -m pedpnp.report.tables --eval eval --out tables --metrics metrics/tables.json --paper ${paper_tables}
+    cmd: >-
+      python -m pedpnp.report.tables --data ${data} --eval eval --out tables
+      --metrics metrics/tables.json --paper ${paper_tables} --paper-detection ${paper_detection}
     deps:
       - eval
       - src/pedpnp/report
       - ${paper_tables}
+      - ${paper_detection}
+    params:
+      - data
     outs:
       - tables:
           cache: false

@@ -12,8 +12,12 @@ epochs: 1
 # the run (80 steps an epoch at scale=cpu): 30 / 10 ends 1 epoch at a 50 % share.
 ss_warmup_steps: 30
 ss_step_every: 10
+# data: simtown (built in; the paper's four ATG4D tables) or nuscenes (your copy, found through
+# PEDPNP_NUSCENES_ROOT; the supplement's nuScenes comparison and detection AP at 0.5/1/2/4 m).
+data: simtown
 # The paper's numbers, for the reference columns of every table.
 paper_tables: ../shared/paper/paper_tables.csv
+paper_detection: ../shared/paper/paper_detection_nuscenes.csv
 seeds: [0, 1, 2]
 # conf/variant options; each is one row of one of the paper's tables (tables may share a row).
 variants:

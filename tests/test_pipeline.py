@@ -16,6 +16,7 @@ from hydra import compose, initialize_config_dir
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT.parent / "shared" / "paper" / "paper_tables.csv"
+PAPER_DETECTION = PAPER.with_name("paper_detection_nuscenes.csv")
 
 
 def _params() -> dict:
@@ -38,20 +39,18 @@ def test_every_variant_composes_and_is_in_the_pipeline() -> None:
         assert compose("config", overrides=["+variant=sagnn_no_ss"]).curriculum.start == 0.0
 
 
-def _dvc(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
+def _dvc(args: list[str], cwd: Path, **env_extra: str) -> subprocess.CompletedProcess:
     bin_dir = str(Path(sys.executable).parent)
-    env = {**os.environ, "PATH": f"{bin_dir}{os.pathsep}{os.environ['PATH']}"}
+    env = {**os.environ, "PATH": f"{bin_dir}{os.pathsep}{os.environ['PATH']}", **env_extra}
     env["PEDPNP_MLFLOW_DIR"] = str(cwd)
     return subprocess.run(
         [str(Path(bin_dir) / "dvc"), *args], cwd=cwd, env=env, capture_output=True, text=True
     )
 
 
-@pytest.mark.skipif(not PAPER.is_file(), reason="needs ../shared/paper/paper_tables.csv")
-@pytest.mark.timeout(900)  # 8 trainings + evaluations: ~3 min on 2 cores, more when shared
-def test_dvc_repro_at_smoke_params(tmp_path: Path) -> None:
-    """The shipped dvc.yaml over a copy of conf/ and src/ with smoke params: 2 variants x 2 seeds."""
-    work = tmp_path / "pipe"
+def _pipeline_copy(work: Path, **overrides: object) -> Path:
+    """The shipped dvc.yaml over a copy of conf/ and src/ in ``work``, ``params`` over
+    params.yaml's, ``dvc init``-ed."""
     work.mkdir()
     for name in ("dvc.yaml", "conf", "sweeps", "src"):
         src = ROOT / name
@@ -60,10 +59,19 @@ def test_dvc_repro_at_smoke_params(tmp_path: Path) -> None:
             if src.is_dir()
             else shutil.copy(src, work)
         )
-    params = {**_params(), "scale": "smoke", "epochs": 1, "seeds": [0, 1]}
-    params.update(variants=["fcn", "sagnn"], paper_tables=str(PAPER))
-    (work / "params.yaml").write_text(yaml.safe_dump(params))
+    params = {**_params(), "paper_tables": str(PAPER), "paper_detection": str(PAPER_DETECTION)}
+    (work / "params.yaml").write_text(yaml.safe_dump({**params, **overrides}))
     assert _dvc(["init", "--no-scm", "-q"], work).returncode == 0
+    return work
+
+
+@pytest.mark.skipif(not PAPER.is_file(), reason="needs ../shared/paper/paper_tables.csv")
+@pytest.mark.timeout(900)  # 8 trainings + evaluations: ~3 min on 2 cores, more when shared
+def test_dvc_repro_at_smoke_params(tmp_path: Path) -> None:
+    """The shipped dvc.yaml over a copy of conf/ and src/ with smoke params: 2 variants x 2 seeds."""
+    work = _pipeline_copy(
+        tmp_path / "pipe", scale="smoke", epochs=1, seeds=[0, 1], variants=["fcn", "sagnn"]
+    )
 
     first = _dvc(["repro"], work)
     assert first.returncode == 0, first.stdout[-3000:] + first.stderr[-3000:]
@@ -96,3 +104,42 @@ def test_dvc_repro_at_smoke_params(tmp_path: Path) -> None:
     plots = _dvc(["plots", "show", "-o", str(tmp_path / "plots")], work)
     assert plots.returncode == 0, plots.stderr[-2000:]
     assert (tmp_path / "plots" / "index.html").is_file()
+
+
+@pytest.mark.slow  # about 2 min: the nuScenes fixture, 2 trainings and evaluations
+@pytest.mark.skipif(not PAPER_DETECTION.is_file(), reason="needs the paper's detection CSV")
+def test_dvc_repro_on_nuscenes_gives_the_nuscenes_tables(tmp_path: Path) -> None:
+    """``data: nuscenes`` runs the same stages on a nuScenes copy (the tiny fixture database) and
+    the tables stage writes the supplement's comparison and detection AP at 0.5/1/2/4 m, with the
+    paper's nuScenes numbers as the reference block."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        "_nuscenes_fixture", ROOT / "tests" / "data" / "nuscenes_fixture.py"
+    )
+    fixture = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(fixture)
+    root = fixture.write_tiny_nuscenes(tmp_path / "nuscenes")
+    work = _pipeline_copy(
+        tmp_path / "pipe",
+        data="nuscenes",
+        scale="smoke",
+        epochs=1,
+        seeds=[0],
+        variants=["fcn", "sagnn"],
+    )
+    run = _dvc(["repro"], work, PEDPNP_NUSCENES_ROOT=str(root))
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+    assert sorted(p.name for p in (work / "tables").glob("*.md")) == ["detection.md", "main.md"]
+    main = (work / "tables" / "main.md").read_text()
+    assert "[nuScenes]" in main and "| 19.74 |" in main  # the paper's nuScenes SA-GNN Avg. mAP
+    det = (work / "tables" / "detection.md").read_text().splitlines()
+    header = next(line for line in det if line.startswith("| Model"))
+    assert [h.strip() for h in header.split("|")[4:8]] == ["AP@0.5m", "AP@1m", "AP@2m", "AP@4m"]
+    ours = next(line for line in det if line.startswith("| SA-GNN (Ours)"))
+    cells = [c.strip() for c in ours.split("|")[1:-1]]
+    assert cells[1:3] == ["sagnn", "1"] and cells[-4:] == ["72.10", "72.70", "73.10", "73.90"]
+    aps = [float(c) for c in cells[3:7]]
+    assert all(0.0 <= a <= 100.0 for a in aps) and aps == sorted(aps)  # AP grows with distance
+    evaluated = json.loads((work / "eval" / "sagnn" / "seed0" / "metrics.json").read_text())
+    assert {"det_ap_0.5", "det_ap_1", "det_ap_2", "det_ap_4"} <= set(evaluated)

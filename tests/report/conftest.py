@@ -53,6 +53,9 @@ BASE = {
     "motion_min_rmse_25_final": 0.7,
     "det_ap_0.3": 0.70,
     "det_ap_0.5": 0.80,
+    "det_ap_1": 0.82,  # the nuScenes detection table's distances
+    "det_ap_2": 0.84,
+    "det_ap_4": 0.86,
 }
 OFFSET = {v: 0.01 * i for i, v in enumerate(AVG_MAP)}
 T, NB = 3, 50

@@ -6,6 +6,7 @@ import ast
 import csv
 import json
 import re
+import statistics
 from pathlib import Path
 
 import pytest
@@ -223,3 +224,42 @@ def test_default_paper_path_and_schema() -> None:
     from pedpnp.report.evaldir import SCHEMA
 
     assert schema == SCHEMA
+
+
+SHARED_PAPER = tables.DEFAULT_PAPER.parent
+
+
+@pytest.mark.skipif(
+    not (SHARED_PAPER / tables.DETECTION_PAPER_NAME).is_file(), reason="needs ../shared/paper"
+)
+def test_nuscenes_tables_carry_the_papers_nuscenes_numbers(fake_eval, tmp_path) -> None:
+    out = tmp_path / "nus"
+    res = tables.make_tables(fake_eval.root, out, tables.DEFAULT_PAPER, data="nuscenes")
+    assert [r.spec.name for r in res] == ["main", "detection"]
+    assert sorted(p.name for p in out.glob("*.md")) == ["detection.md", "main.md"]
+    main = md_rows(out / "main.md")
+    assert main["SA-GNN (Ours)"][main["header"].index("paper Avg. mAP")] == "19.74"
+    assert main["STGAT"][main["header"].index("paper MCE")] == "55.80"
+    det = md_rows(out / "detection.md")
+    head = det["header"]
+    cols = ["AP@0.5m", "AP@1m", "AP@2m", "AP@4m"]
+    seeds = [
+        json.loads((fake_eval.root / f"sagnn/seed{s}/metrics.json").read_text()) for s in (0, 1, 2)
+    ]
+    for col, key in zip(cols, ("det_ap_0.5", "det_ap_1", "det_ap_2", "det_ap_4"), strict=True):
+        values = [100 * m[key] for m in seeds]  # sagnn's three seeds, in %
+        mean, std = statistics.mean(values), statistics.stdev(values)
+        assert det["SA-GNN (Ours)"][head.index(col)] == f"{mean:.2f} ± {std:.2f}"
+    paper = [det["SA-GNN (Ours)"][head.index(f"paper {c}")] for c in cols]
+    assert paper == ["72.10", "72.70", "73.10", "73.90"]  # the paper's backbone without map
+    assert det["MultiPath"][head.index("paper AP@1m")] == "—"  # the paper has no such row
+    assert "Paper (nuScenes detection)" in (out / "detection.tex").read_text()
+
+
+def test_unknown_data_is_refused(fake_eval, tmp_path, capsys) -> None:
+    args = ["--eval", str(fake_eval.root), "--out", str(tmp_path / "o"), "--data", "atg4d"]
+    with pytest.raises(SystemExit) as exc:
+        tables.main([*args, "--paper", str(fake_eval.paper)])
+    assert exc.value.code == 2 and "invalid choice: 'atg4d'" in capsys.readouterr().err
+    with pytest.raises(tables.ReportError, match="unknown data 'ucy'; allowed: simtown, nuscenes"):
+        tables.make_tables(fake_eval.root, tmp_path / "o", fake_eval.paper, data="ucy")

@@ -1,5 +1,7 @@
-"""The paper's four ATG4D tables as data: which evaluation variant fills each row, which
-``metrics.json`` key fills each column, and which row every other row is tested against.
+"""The paper's tables as data: which evaluation variant fills each row, which ``metrics.json``
+key fills each column, and which row every other row is tested against. :data:`TABLES` are the
+four ATG4D tables (filled from SimTown), :data:`NUSCENES_TABLES` the supplement's two nuScenes
+tables (filled from ``data=nuscenes``); :data:`TABLE_SETS` picks one by the pipeline's ``data``.
 
 Variant names are the folders of ``eval/`` (``eval/<variant>/seed<k>/``): the model names for the
 main and ablation tables (default loss and curriculum), ``sagnn_w<λ1>-<λ2>-<λ3>-<λ4>`` for the
@@ -39,20 +41,26 @@ class Row:
     label: str
     latex: str
     variants: tuple[str, ...]
-    paper_model: str
+    paper_model: str | None  # None: the paper has no such row (its cells show "—")
     lambdas: tuple[float, float, float, float] | None = None
 
 
 @dataclass(frozen=True)
 class TableSpec:
     """A paper table: rows in the paper's order; ``reference`` indexes the row the others are
-    tested against."""
+    tested against. The paper's block comes from ``paper_tables.csv`` rows of ``dataset`` (or,
+    with ``paper_file = "detection_nuscenes"``, from ``paper_detection_nuscenes.csv``);
+    ``paper_label`` names it in the headers and footnotes."""
 
     name: str
     caption: str
     rows: tuple[Row, ...]
     columns: tuple[Column, ...]
     reference: int
+    dataset: str = "atg4d"
+    paper_file: str = "tables"
+    paper_label: str = "ATG4D"
+    paper_note: str = "its ATG4D numbers (a different dataset)"
 
     @property
     def key_headers(self) -> tuple[str, ...]:
@@ -78,6 +86,12 @@ ARGMAX_RMSE = _c(
 MIN_RMSE = _c("motion_min_rmse_25_final", "MinRMSE@25", r"MinRMSE@25$\downarrow$", "min_rmse_25")
 DET_03 = _c("det_ap_0.3", "det mAP@0.3m", r"mAP@0.3m$\uparrow$", "det_map_0.3m", 100.0, True)
 DET_05 = _c("det_ap_0.5", "det mAP@0.5m", r"mAP@0.5m$\uparrow$", "det_map_0.5m", 100.0, True)
+#: The nuScenes detection table's columns (``paper_detection_nuscenes.csv``): AP at 0.5 / 1 / 2 /
+#: 4 m, needing ``metrics.ap_thresholds`` to hold these distances.
+DET_NUSCENES = tuple(
+    _c(f"det_ap_{d:g}", f"AP@{d:g}m", rf"AP@{d:g}m$\uparrow$", f"ap_{d:.1f}m", 100.0, True)
+    for d in (0.5, 1.0, 2.0, 4.0)
+)
 
 FULL = (AVG_MAP, FINAL_MAP, ACE, MCE, NLL, EXP_RMSE, ARGMAX_RMSE, MIN_RMSE)
 OURS = Row("SA-GNN (Ours)", r"\textsc{SA-GNN} (Ours)", ("sagnn",), "sagnn")
@@ -150,6 +164,39 @@ TABLES: tuple[TableSpec, ...] = (
         reference=1,
     ),
 )
+
+_NUS_MAIN = TABLES[0]
+NUSCENES_TABLES: tuple[TableSpec, ...] = (
+    TableSpec(
+        "main",
+        "[nuScenes] Scene occupancy and motion forecasting evaluation (paper supplement)",
+        _NUS_MAIN.rows,
+        FULL,
+        reference=_NUS_MAIN.reference,
+        dataset="nuscenes",
+        paper_label="nuScenes",
+        paper_note="its nuScenes numbers (paper scale, 4 s horizon; ours: the copy and scale "
+        "this pipeline ran on)",
+    ),
+    TableSpec(
+        "detection",
+        "[nuScenes] Detection AP at centre distances (paper supplement)",
+        tuple(
+            Row(r.label, r.latex, r.variants, "paper_backbone_no_map" if r is OURS else None)
+            for r in _NUS_MAIN.rows
+        ),
+        DET_NUSCENES,
+        reference=_NUS_MAIN.reference,
+        paper_file="detection_nuscenes",
+        paper_label="nuScenes detection",
+        paper_note="its nuScenes detection table, in the SA-GNN row: the paper's backbone without "
+        "the map stream (ours detect with it); its other rows are other detectors (PointPillars "
+        "49.7 to CenterPoint 82.2 AP@0.5m), not these heads",
+    ),
+)
+
+#: The tables each ``data`` of the pipeline fills (``python -m pedpnp.report.tables --data``).
+TABLE_SETS: dict[str, tuple[TableSpec, ...]] = {"simtown": TABLES, "nuscenes": NUSCENES_TABLES}
 
 #: Why a row was filled by a fallback variant (the footnote's wording).
 FALLBACK_NOTES: dict[str, str] = {

@@ -1,16 +1,20 @@
-"""``python -m pedpnp.report.tables --eval eval --out tables [--paper CSV] [--metrics JSON]``.
+"""``python -m pedpnp.report.tables --eval eval --out tables [--data simtown|nuscenes] [--paper CSV]
+[--metrics JSON]``.
 
-Reads ``eval/<variant>/seed<k>/metrics.json`` and writes, for each table of
-:data:`pedpnp.report.spec.TABLES` (``main``, ``ablation``, ``lambdas``, ``scheduled_sampling``),
-``<out>/<name>.md``, ``<name>.tex`` and ``<name>.csv``, and a flat metrics file for
+Reads ``eval/<variant>/seed<k>/metrics.json`` and writes, for each table of the ``--data`` set
+(:data:`pedpnp.report.spec.TABLE_SETS`; ``simtown``: ``main``, ``ablation``, ``lambdas``,
+``scheduled_sampling`` against the paper's ATG4D numbers; ``nuscenes``: ``main`` and ``detection``
+against its nuScenes numbers), ``<out>/<name>.md``, ``<name>.tex`` and ``<name>.csv``, and a flat
+metrics file for
 ``dvc metrics show`` (``--metrics PATH``, default ``<out>/metrics.json``; outside ``<out>`` when
 ``<out>`` is itself a DVC output).
 
 Each table has the paper's rows in the paper's order. A cell is the mean ± sample std (ddof=1)
 over the seeds found (one seed: the mean alone; the ``n`` column says how many), in the paper's
 units: APs in percent, ACE / MCE in percent, NLL in nats, RMSE in metres. Beside our columns is
-the paper's ATG4D block from ``paper_tables.csv`` (a different dataset than ours: compare trends,
-not values). A row whose variant was not evaluated shows "—" and is listed in a footnote. Every
+the paper's block from ``paper_tables.csv`` (ATG4D for SimTown, a different dataset than ours:
+compare trends, not values; nuScenes rows for nuScenes) or, for the nuScenes detection table,
+``paper_detection_nuscenes.csv`` beside it. A row whose variant was not evaluated shows "—" and is listed in a footnote. Every
 row is tested against the table's reference row (:mod:`pedpnp.report.stats`) and the
 differences and p-values form a second table below the first.
 
@@ -40,12 +44,13 @@ from pedpnp.report.evaldir import (
     metric,
     progress,
 )
-from pedpnp.report.spec import FALLBACK_NOTES, TABLES, Row, TableSpec
+from pedpnp.report.spec import FALLBACK_NOTES, TABLE_SETS, TABLES, Row, TableSpec
 from pedpnp.report.stats import ALPHA, Comparison, Summary, compare, summarize
 
 REPO_ROOT = Path(__file__).resolve().parents[3]
 DEFAULT_PAPER = REPO_ROOT.parent / "shared" / "paper" / "paper_tables.csv"
-PAPER_DATASET = "atg4d"
+#: The paper's nuScenes detection table; by default looked for beside ``--paper``.
+DETECTION_PAPER_NAME = "paper_detection_nuscenes.csv"
 LAMBDA_COLUMNS = ("lambda1", "lambda2", "lambda3", "lambda4")
 
 
@@ -81,14 +86,19 @@ class TableResult:
         return self.rows[self.spec.reference]
 
 
-def load_paper(path: Path) -> list[dict[str, str]]:
-    """The rows of ``paper_tables.csv``; a missing file or column is an error naming it."""
+def load_paper(
+    path: Path, specs: Sequence[TableSpec] = TABLES, paper_file: str = "tables"
+) -> list[dict[str, str]]:
+    """The rows of ``paper_tables.csv`` (``paper_file="tables"``) or of the nuScenes detection
+    CSV, holding the paper columns of those ``specs`` that read it; a missing file or column is an
+    error naming it."""
     if not path.is_file():
-        raise ReportError(f"paper tables {path} do not exist (pass --paper PATH)")
+        flag = "--paper" if paper_file == "tables" else "--paper-detection"
+        raise ReportError(f"paper tables {path} do not exist (pass {flag} PATH)")
     with path.open(newline="", encoding="utf-8") as f:
         rows = list(csv.DictReader(f))
-    need = {"table", "dataset", "model", *LAMBDA_COLUMNS}
-    need |= {c.paper for spec in TABLES for c in spec.columns}
+    need = {"table", "dataset", "model", *LAMBDA_COLUMNS} if paper_file == "tables" else {"model"}
+    need |= {c.paper for spec in specs if spec.paper_file == paper_file for c in spec.columns}
     missing = need - set(rows[0] if rows else ())
     if missing:
         raise ReportError(f"{path}: missing columns {sorted(missing)}")
@@ -100,21 +110,29 @@ def _float(text: str) -> float:
 
 
 def paper_values(paper: list[dict[str, str]], spec: TableSpec, row: Row, path: Path) -> dict:
-    """``{column key: paper value}`` (NaN where the paper has none) for ``row`` of ``spec``."""
+    """``{column key: paper value}`` (NaN where the paper has none) for ``row`` of ``spec``;
+    ``paper`` holds the rows of the spec's ``paper_file``."""
+    if row.paper_model is None:
+        return {c.key: math.nan for c in spec.columns}
     hits = [
         r
         for r in paper
-        if r["table"] == spec.name
-        and r["dataset"] == PAPER_DATASET
-        and r["model"] == row.paper_model
+        if r["model"] == row.paper_model
         and (
-            row.lambdas is None
-            or tuple(_float(r[c]) for c in LAMBDA_COLUMNS) == tuple(map(float, row.lambdas))
+            spec.paper_file != "tables"
+            or (
+                r["table"] == spec.name
+                and r["dataset"] == spec.dataset
+                and (
+                    row.lambdas is None
+                    or tuple(_float(r[c]) for c in LAMBDA_COLUMNS) == tuple(map(float, row.lambdas))
+                )
+            )
         )
     ]
     if len(hits) != 1:
         raise ReportError(
-            f"{path}: expected one {PAPER_DATASET} row for table {spec.name!r}, model "
+            f"{path}: expected one {spec.dataset} row for table {spec.name!r}, model "
             f"{row.paper_model!r}{f', λ={row.lambdas}' if row.lambdas else ''}; found {len(hits)}"
         )
     return {c.key: _float(hits[0][c.paper]) for c in spec.columns}
@@ -179,8 +197,8 @@ def notes(res: TableResult) -> list[str]:
         "Ours: mean ± sample std (ddof=1) over the seeds found (n; one seed: the mean alone); "
         "APs and ACE/MCE in percent, NLL in nats, RMSE in metres, motion metrics at the final "
         "step, ACE/MCE pooled over steps; (n=k): k seeds gave a number, n/a: none did (the motion "
-        "metrics are undefined when the 70 % recall point is never reached). Paper: its ATG4D "
-        "numbers (a different dataset).",
+        "metrics are undefined when the 70 % recall point is never reached). Paper: "
+        f"{spec.paper_note}.",
         f"Significance: each row vs {ref.row.label} (`{ref.variant or ref.row.variants[0]}`), "
         "per column: two-sided paired t-test over the seeds both rows have (scipy.stats."
         "ttest_rel), Welch's t-test (ttest_ind, equal_var=False) when they share fewer than two "
@@ -274,7 +292,7 @@ def render_latex(res: TableResult) -> str:
     head = [
         " & ".join([""] * (k + 2))
         + rf" & \multicolumn{{{m}}}{{c|}}{{Ours (mean $\pm$ std over seeds)}}"
-        + rf" & \multicolumn{{{m}}}{{c}}{{Paper (ATG4D)}} \\",
+        + rf" & \multicolumn{{{m}}}{{c}}{{Paper ({spec.paper_label})}} \\",
         " & ".join([*lead, "Variant", "$n$", *[c.latex for c in spec.columns] * 2]) + r" \\",
     ]
     body = []
@@ -375,22 +393,37 @@ def make_tables(
     out_dir: Path,
     paper_path: Path = DEFAULT_PAPER,
     metrics_path: Path | None = None,
+    data: str = "simtown",
+    detection_paper_path: Path | None = None,
 ) -> list[TableResult]:
-    """Build and write every table of :data:`TABLES`, and the flat metrics to ``metrics_path``
-    (default ``<out_dir>/metrics.json``); returns the :class:`TableResult` list."""
-    paper = load_paper(paper_path)
+    """Build and write every table of ``TABLE_SETS[data]``, and the flat metrics to
+    ``metrics_path`` (default ``<out_dir>/metrics.json``); returns the :class:`TableResult`
+    list. ``detection_paper_path`` defaults to :data:`DETECTION_PAPER_NAME` beside
+    ``paper_path``."""
+    if data not in TABLE_SETS:
+        raise ReportError(f"unknown data {data!r}; allowed: {', '.join(TABLE_SETS)}")
+    specs = TABLE_SETS[data]
+    paths = {
+        "tables": paper_path,
+        "detection_nuscenes": detection_paper_path or paper_path.with_name(DETECTION_PAPER_NAME),
+    }
+    papers = {
+        name: load_paper(path, specs, name)
+        for name, path in paths.items()
+        if any(spec.paper_file == name for spec in specs)
+    }
     found = discover(eval_dir)
     n_seeds = sum(len(s) for s in found.values())
     progress(f"tables: {len(found)} variants, {n_seeds} seed folders in {eval_dir}")
-    known = {v for spec in TABLES for row in spec.rows for v in row.variants}
+    known = {v for spec in specs for row in spec.rows for v in row.variants}
     for extra in sorted(set(found) - known):
         progress(f"tables: {eval_dir / extra} is in no table; ignored")
     metrics = {
         d: load_metrics(d / "metrics.json") for seeds in found.values() for d in seeds.values()
     }
     results = []
-    for spec in TABLES:
-        res = build_table(spec, found, metrics, paper, paper_path)
+    for spec in specs:
+        res = build_table(spec, found, metrics, papers[spec.paper_file], paths[spec.paper_file])
         for suffix, text in (
             ("md", render_markdown(res)),
             ("tex", render_latex(res)),
@@ -423,11 +456,23 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--paper", type=Path, default=DEFAULT_PAPER, help=f"paper tables CSV ({DEFAULT_PAPER})"
     )
     parser.add_argument(
+        "--paper-detection",
+        type=Path,
+        default=None,
+        help=f"the paper's nuScenes detection CSV (<--paper folder>/{DETECTION_PAPER_NAME})",
+    )
+    parser.add_argument(
+        "--data",
+        choices=sorted(TABLE_SETS),
+        default="simtown",
+        help="which tables: simtown (the ATG4D tables) or nuscenes (default simtown)",
+    )
+    parser.add_argument(
         "--metrics", type=Path, default=None, help="flat metrics JSON (<out>/metrics.json)"
     )
     args = parser.parse_args(argv)
     try:
-        make_tables(args.eval, args.out, args.paper, args.metrics)
+        make_tables(args.eval, args.out, args.paper, args.metrics, args.data, args.paper_detection)
     except ReportError as err:
         print(f"tables: error: {err}", file=sys.stderr)
         return 2
