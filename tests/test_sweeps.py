@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 
 import mlflow
+import pytest
 from hydra import compose, initialize_config_dir
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
@@ -28,34 +29,35 @@ def test_sweep_configs_compose():
                 compose("config", overrides=[f"{key}={value}"])
 
 
-def test_multirun_nests_jobs_under_one_parent_run(tmp_path):
+def _multirun(tmp_path: Path, *overrides: str, timeout: float = 400) -> list:
+    """``python -m pedpnp.train -m <overrides> scale=smoke``; returns the experiment's runs."""
     env = dict(os.environ, PEDPNP_CACHE=str(tmp_path / "cache"), PEDPNP_MLFLOW_DIR=str(tmp_path))
     proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "pedpnp.train",
-            "-m",
-            "+sweep=scheduled_sampling",
-            "scale=smoke",
-            "trainer.max_epochs=1",
-        ],
+        [sys.executable, "-m", "pedpnp.train", "-m", *overrides, "scale=smoke"],
         cwd=tmp_path,
         env=env,
         capture_output=True,
         text=True,
-        timeout=400,
+        timeout=timeout,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     client = mlflow.MlflowClient(tracking_uri=f"sqlite:///{tmp_path}/mlflow.db")
-    exp = client.get_experiment_by_name("pedpnp")
-    runs = client.search_runs([exp.experiment_id])
+    return client.search_runs([client.get_experiment_by_name("pedpnp").experiment_id])
+
+
+def _parent_and_children(runs: list, sweep: str) -> tuple:
     parents = [r for r in runs if r.data.tags.get("kind") == "sweep-parent"]
     assert len(parents) == 1
     parent = parents[0]
-    assert parent.info.status == "FINISHED"
-    assert parent.data.tags["sweep"] == "scheduled_sampling"
+    assert parent.info.status == "FINISHED" and parent.data.tags["sweep"] == sweep
     children = [r for r in runs if r.data.tags.get("mlflow.parentRunId") == parent.info.run_id]
+    assert len(children) == len(runs) - 1  # every job's run is a child
+    return parent, children
+
+
+def test_multirun_nests_jobs_under_one_parent_run(tmp_path):
+    runs = _multirun(tmp_path, "+sweep=scheduled_sampling", "trainer.max_epochs=1")
+    _, children = _parent_and_children(runs, "scheduled_sampling")
     assert sorted(r.data.tags["curriculum"] for r in children) == ["none", "paper"]
     for child in children:
         tags = child.data.tags
@@ -63,3 +65,15 @@ def test_multirun_nests_jobs_under_one_parent_run(tmp_path):
         assert tags["lambdas"] == "1.0,1.0,1.0,0.5"
         assert tags["git_commit"]
         assert "val/scene_avg_map" in child.data.metrics
+
+
+@pytest.mark.slow  # about 2 min: five smoke trainings
+def test_ablation_sweep_leaves_five_children_under_one_parent(tmp_path):
+    """The issue's command: ``python -m pedpnp.train -m +sweep=ablation scale=smoke``."""
+    runs = _multirun(tmp_path, "+sweep=ablation", timeout=900)
+    _, children = _parent_and_children(runs, "ablation")
+    models = ["fcn", "fcn_coordconv", "sagnn", "sagnn_no_s2a", "sagnn_no_scene"]
+    assert sorted(r.data.tags["model"] for r in children) == models
+    assert all(
+        r.info.status == "FINISHED" and "test/scene_avg_map" in r.data.metrics for r in children
+    )
