@@ -89,7 +89,7 @@ def test_dvc_repro_at_smoke_params(tmp_path: Path) -> None:
     import mlflow
 
     client = mlflow.MlflowClient(tracking_uri=f"sqlite:///{work / 'mlflow.db'}")
-    exp = client.get_experiment_by_name("pipeline-smoke")
+    exp = client.get_experiment_by_name("pipeline-simtown-smoke")
     tags = sorted(
         (r.data.tags["variant"], r.data.tags["seed"])
         for r in client.search_runs([exp.experiment_id])
