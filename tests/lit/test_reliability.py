@@ -278,19 +278,24 @@ def test_training_order_depends_on_seed_and_epoch_only():
     assert list(a) == second and a.epoch == 1
 
 
-def _fit_logging_to(tmp_path, uri: str) -> tuple[PnPModule, ResilientMLFlowLogger]:
+def _fit_logging_to(
+    tmp_path, uri: str, *callbacks, epochs: int = 1, run_id=None, ckpt=None
+) -> tuple[PnPModule, ResilientMLFlowLogger]:
+    """Fit the tiny module logging every step to MLflow at ``uri`` (reopening ``run_id``,
+    resuming from ``ckpt`` when given)."""
     logger = ResilientMLFlowLogger(
-        experiment_name="pedpnp", tracking_uri=uri, fallback_dir=str(tmp_path / "out")
-    )
+        experiment_name="pedpnp", tracking_uri=uri, fallback_dir=str(tmp_path / "out"),
+        run_id=run_id,
+    )  # fmt: skip
     logger.log_hyperparams({"seed": 0, "lr": 1e-3})
     torch.manual_seed(0)
     module, data = tiny_module(), TinyData()
     t = L.Trainer(
-        max_epochs=1, accelerator="cpu", logger=logger, log_every_n_steps=1,
+        max_epochs=epochs, accelerator="cpu", logger=logger, log_every_n_steps=1,
         enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False,
-        limit_val_batches=0, callbacks=[StepSeeds(0)],
+        limit_val_batches=0, plugins=[AtomicCheckpointIO()], callbacks=[StepSeeds(0), *callbacks],
     )  # fmt: skip
-    t.fit(module, datamodule=data)
+    t.fit(module, datamodule=data, ckpt_path=ckpt)
     return module, logger
 
 
@@ -343,31 +348,15 @@ class KillAfterSave(L.Callback):
             raise KilledError
 
 
-def _fit_to_mlflow(tmp_path, uri: str, *callbacks, run_id=None, ckpt=None) -> str:
-    logger = ResilientMLFlowLogger(
-        experiment_name="pedpnp", tracking_uri=uri, fallback_dir=str(tmp_path), run_id=run_id
-    )
-    torch.manual_seed(0)
-    data = TinyData()
-    data.seed = 0
-    t = L.Trainer(
-        max_epochs=2, accelerator="cpu", logger=logger, log_every_n_steps=1,
-        enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False,
-        limit_val_batches=0, plugins=[AtomicCheckpointIO()],
-        callbacks=[StepSeeds(0), ResumeCheckpoint(tmp_path, 1), *callbacks],
-    )  # fmt: skip
-    t.fit(tiny_module(), datamodule=data, ckpt_path=ckpt)
-    return logger.run_id
-
-
 @pytest.mark.parametrize("kill_at", [3, 6])
 def test_kill_between_checkpoint_and_logging_loses_no_metric(tmp_path, kill_at):
     """``last.ckpt`` of step k is written before Lightning logs step k's metrics; a kill in that
     window used to lose that one point. The resumed run logs it from the checkpoint, once."""
     uri = f"sqlite:///{tmp_path}/mlflow.db"
-    ref = _fit_to_mlflow(tmp_path / "ref", uri)
+    ref, run = tmp_path / "ref", tmp_path / "run"
+    ref_id = _fit_logging_to(ref, uri, ResumeCheckpoint(ref, 1), epochs=2)[1].run_id
     with pytest.raises(KilledError):
-        _fit_to_mlflow(tmp_path / "run", uri, KillAfterSave(kill_at))
+        _fit_logging_to(run, uri, ResumeCheckpoint(run, 1), KillAfterSave(kill_at), epochs=2)
     client = mlflow.MlflowClient(tracking_uri=uri)
     run_id = client.search_runs(
         [client.get_experiment_by_name("pedpnp").experiment_id],
@@ -375,11 +364,11 @@ def test_kill_between_checkpoint_and_logging_loses_no_metric(tmp_path, kill_at):
     )[0].info.run_id
     before = {m.step for m in client.get_metric_history(run_id, "train/loss")}
     assert before == set(range(kill_at - 1))  # the kill's step never reached MLflow
-    last = tmp_path / "run" / "last.ckpt"
+    last = run / "last.ckpt"
     assert torch.load(last, weights_only=False)["global_step"] == kill_at
-    _fit_to_mlflow(tmp_path / "run", uri, run_id=run_id, ckpt=str(last))
+    _fit_logging_to(run, uri, ResumeCheckpoint(run, 1), epochs=2, run_id=run_id, ckpt=str(last))
     for key in ("train/loss", "train/loss_pred", "epoch"):
-        want = sorted((m.step, m.value) for m in client.get_metric_history(ref, key))
+        want = sorted((m.step, m.value) for m in client.get_metric_history(ref_id, key))
         got = sorted((m.step, m.value) for m in client.get_metric_history(run_id, key))
         assert [s for s, _ in want] == list(range(8))
         assert got == want, key  # every step once, with the uninterrupted run's value

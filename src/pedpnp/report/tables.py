@@ -5,18 +5,17 @@ Reads ``eval/<variant>/seed<k>/metrics.json`` and writes, for each table of the 
 (:data:`pedpnp.report.spec.TABLE_SETS`; ``simtown``: ``main``, ``ablation``, ``lambdas``,
 ``scheduled_sampling`` against the paper's ATG4D numbers; ``nuscenes``: ``main`` and ``detection``
 against its nuScenes numbers), ``<out>/<name>.md``, ``<name>.tex`` and ``<name>.csv``, and a flat
-metrics file for
-``dvc metrics show`` (``--metrics PATH``, default ``<out>/metrics.json``; outside ``<out>`` when
-``<out>`` is itself a DVC output).
+metrics file for ``dvc metrics show`` (``--metrics PATH``, default ``<out>/metrics.json``; outside
+``<out>`` when ``<out>`` is itself a DVC output).
 
 Each table has the paper's rows in the paper's order. A cell is the mean ± sample std (ddof=1)
 over the seeds found (one seed: the mean alone; the ``n`` column says how many), in the paper's
 units: APs in percent, ACE / MCE in percent, NLL in nats, RMSE in metres. Beside our columns is
 the paper's block from ``paper_tables.csv`` (ATG4D for SimTown, a different dataset than ours:
 compare trends, not values; nuScenes rows for nuScenes) or, for the nuScenes detection table,
-``paper_detection_nuscenes.csv`` beside it. A row whose variant was not evaluated shows "—" and is listed in a footnote. Every
-row is tested against the table's reference row (:mod:`pedpnp.report.stats`) and the
-differences and p-values form a second table below the first.
+``paper_detection_nuscenes.csv`` beside it. A row whose variant was not evaluated shows "—" and
+is listed in a footnote. Every row is tested against the table's reference row
+(:mod:`pedpnp.report.stats`) and the differences and p-values form a second table below the first.
 
 ``metrics.json`` is flat: ``<table>/<variant>/<key>_mean``, ``_std``, ``_n``, ``_delta``, ``_p``
 and ``<table>/<variant>/n_seeds``, in the tables' units (AP in percent); undefined values (std of
@@ -109,30 +108,31 @@ def _float(text: str) -> float:
     return float(text) if text.strip() else math.nan
 
 
+def _is_paper_row(r: dict[str, str], spec: TableSpec, row: Row) -> bool:
+    """Whether CSV row ``r`` is ``row`` of ``spec``: by model alone in the detection CSV; by
+    table, dataset, model and λ in ``paper_tables.csv``."""
+    if r["model"] != row.paper_model:
+        return False
+    if spec.paper_file != "tables":
+        return True
+    same_lambdas = row.lambdas is None or tuple(_float(r[c]) for c in LAMBDA_COLUMNS) == tuple(
+        map(float, row.lambdas)
+    )
+    return r["table"] == spec.name and r["dataset"] == spec.dataset and same_lambdas
+
+
 def paper_values(paper: list[dict[str, str]], spec: TableSpec, row: Row, path: Path) -> dict:
     """``{column key: paper value}`` (NaN where the paper has none) for ``row`` of ``spec``;
     ``paper`` holds the rows of the spec's ``paper_file``."""
     if row.paper_model is None:
         return {c.key: math.nan for c in spec.columns}
-    hits = [
-        r
-        for r in paper
-        if r["model"] == row.paper_model
-        and (
-            spec.paper_file != "tables"
-            or (
-                r["table"] == spec.name
-                and r["dataset"] == spec.dataset
-                and (
-                    row.lambdas is None
-                    or tuple(_float(r[c]) for c in LAMBDA_COLUMNS) == tuple(map(float, row.lambdas))
-                )
-            )
-        )
-    ]
+    hits = [r for r in paper if _is_paper_row(r, spec, row)]
     if len(hits) != 1:
+        what = (
+            f"{spec.dataset} row for table {spec.name!r}" if spec.paper_file == "tables" else "row"
+        )
         raise ReportError(
-            f"{path}: expected one {spec.dataset} row for table {spec.name!r}, model "
+            f"{path}: expected one {what}, model "
             f"{row.paper_model!r}{f', λ={row.lambdas}' if row.lambdas else ''}; found {len(hits)}"
         )
     return {c.key: _float(hits[0][c.paper]) for c in spec.columns}
