@@ -14,6 +14,7 @@ from pedpnp.metrics.discretize import (
     gaussian_pmf,
     kde_covariance,
     kde_pmf,
+    mixture_cell_mass,
 )
 
 GRID = BEVGrid.centred(16, 16, 0.5, offset_x=1.0)
@@ -118,3 +119,65 @@ def test_cell_nll_reads_the_cell_of_the_target():
     assert inside.all() and torch.allclose(nll, torch.tensor([[np.log(4.0)]], dtype=nll.dtype))
     nll, inside = cell_nll(pmf, GRID, torch.tensor([[[50.0, 0.0]]]))
     assert not inside.any() and nll.item() == 0.0
+
+
+def midpoint_cell_mass(weights, mean, cov, grid: BEVGrid, point, s: int) -> float:
+    """Brute force: the mixture's scipy pdf averaged over the s x s sub-points of point's cell."""
+    r, c = grid.pixel_index(np.asarray(point))
+    total = 0.0
+    for i in range(s):
+        for j in range(s):
+            x = grid.x_min + (c + (j + 0.5) / s) * grid.resolution
+            y = grid.y_min + (r + (i + 0.5) / s) * grid.resolution
+            total += sum(
+                wk * multivariate_normal(mk, ck).pdf([x, y])
+                for wk, mk, ck in zip(weights, mean, cov, strict=True)
+            )
+    return total / s**2 * grid.resolution**2
+
+
+def test_narrow_and_wide_components_of_one_mixture_match_the_cdf_rectangles():
+    # a narrow and a wide component in one mixture: each gets a window of its own width
+    mean = torch.tensor([[1.2, -0.3], [-2.0, 1.5]], dtype=torch.float64)
+    cov = covariance(
+        torch.tensor([[0.3, 0.4], [2.5, 1.8]], dtype=torch.float64),
+        torch.tensor([0.6, -0.3], dtype=torch.float64),
+    )
+    w = torch.tensor([0.3, 0.7], dtype=torch.float64)
+    pmf = gaussian_mixture_pmf(w, mean, cov, GRID)
+    want = sum(
+        float(w[k]) * rectangle_masses(mean[k].numpy(), cov[k].numpy(), GRID) for k in range(2)
+    )
+    assert np.abs(pmf.numpy() - want).max() < 3e-3
+
+
+def test_mixture_cell_mass_is_the_untruncated_midpoint_rule():
+    g = torch.Generator().manual_seed(3)
+    mean = torch.randn(5, 3, 2, generator=g, dtype=torch.float64) * 2
+    cov = covariance(
+        0.1 + 0.3 * torch.rand(5, 3, 2, generator=g, dtype=torch.float64),
+        torch.rand(5, 3, generator=g, dtype=torch.float64) * 1.6 - 0.8,
+    )
+    w = torch.softmax(torch.randn(5, 3, generator=g, dtype=torch.float64), -1)
+    points = torch.rand(5, 2, generator=g, dtype=torch.float64) * 6 - torch.tensor([2.0, 3.0])
+    points[0] = torch.tensor([4.9, 3.9], dtype=torch.float64)  # 7+ sigma from mixture 0's means
+    got = mixture_cell_mass(w, mean, cov, GRID, points, subsample=3)
+    assert GRID.contains(points).all()
+    for i in range(5):
+        want = midpoint_cell_mass(
+            w[i].numpy(), mean[i].numpy(), cov[i].numpy(), GRID, points[i].numpy(), 3
+        )
+        assert got[i].item() == pytest.approx(want, rel=1e-9, abs=1e-300)
+    # where the windows cover the cell the pmf holds the same mass; where they do not, the
+    # pmf is 0 and the untruncated mass is beyond 5 sigma of every component (tiny, not 0)
+    pmf = gaussian_mixture_pmf(w, mean, cov, GRID, subsample=3)
+    rc = GRID.pixel_index(points)
+    cells = pmf[torch.arange(5), rc[:, 0], rc[:, 1]]
+    covered = cells > 0
+    assert 2 <= covered.sum() < 5
+    assert torch.allclose(cells[covered], got[covered], rtol=1e-4)
+    assert ((got[~covered] > 0) & (got[~covered] < 1e-6)).all()
+    off = mixture_cell_mass(
+        w[:1], mean[:1], cov[:1], GRID, torch.tensor([[50.0, 0.0]], dtype=torch.float64)
+    )
+    assert off.item() == 0.0

@@ -171,6 +171,23 @@ def test_threshold_selects_true_positives_hand_made() -> None:
     assert out["recall"].item() == pytest.approx(0.5)
 
 
+def test_a_given_nll_replaces_the_pmf_read() -> None:
+    # same two TPs as above; the head's own NLL (here 1 and 3 nats) is what gets averaged
+    grid = BEVGrid.centred(1, 41, 0.5)
+    pmf = torch.zeros(2, 1, 1, 41, dtype=torch.float64)
+    pmf[..., 20] = 1.0
+    targets = torch.tensor([[[0.0, 0.0]], [[0.2, 0.0]]])
+    args = (torch.tensor([0.9, 0.8]), torch.tensor([0, 1]), pmf, targets,
+            torch.ones(2, 1, dtype=torch.bool), 2)  # fmt: skip
+    read, given = MotionAtRecall(1, grid, recall=1.0), MotionAtRecall(1, grid, recall=1.0)
+    read.update(*args)
+    given.update(*args, nll=torch.tensor([[1.0], [3.0]]))
+    assert read.compute()["nll"].item() == pytest.approx(0.0)
+    assert given.compute()["nll"].item() == pytest.approx(2.0)
+    with pytest.raises(ValueError, match="nll"):
+        given.update(*args, nll=torch.zeros(3, 1))
+
+
 def test_empty_unreachable_and_nan() -> None:
     metric = MotionAtRecall(T, GRID)
     out = metric.compute()  # nothing at all

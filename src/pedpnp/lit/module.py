@@ -316,14 +316,17 @@ class PnPModule(L.LightningModule):
         truth = gt_index[tp]
         targets = world_to_actor(poses[tp], batch.gt_future[truth])
         valid = batch.gt_future_valid[truth]
-        metrics["motion_at_recall"].update(
-            det.scores, gt_index, pmf[tp], targets, valid, int(detectable.sum())
-        )
-        if tp.any():  # the motion covers every detection: place the targets at the TP rows
+        # the head's own NLL (the motion covers every detection: targets placed at the TP rows)
+        nll = None
+        if tp.any():
             full = targets.new_zeros(tp.shape[0], *targets.shape[1:])
             full[tp] = targets
             nll, inside = out.motion.nll(full)
-            metrics["motion"].update(nll[tp], valid & inside[tp])
+            nll = nll[tp]
+            metrics["motion"].update(nll, valid & inside[tp])
+        metrics["motion_at_recall"].update(
+            det.scores, gt_index, pmf[tp], targets, valid, int(detectable.sum()), nll=nll
+        )
 
         # Undetected occupancy: truths (seen by LiDAR or not) that no detection matched.
         match_all = self._match(det, batch)

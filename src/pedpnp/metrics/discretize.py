@@ -38,6 +38,7 @@ __all__ = [
     "gaussian_pmf",
     "kde_covariance",
     "kde_pmf",
+    "mixture_cell_mass",
     "subcell_axes",
 ]
 
@@ -83,6 +84,7 @@ def gaussian_mixture_pmf(
     grid: BEVGrid,
     subsample: int = DEFAULT_SUBSAMPLE,
     truncate: float = TRUNCATE,
+    cap: bool = True,
 ) -> Tensor:
     """Cell masses of Gaussian mixtures on ``grid``.
 
@@ -91,64 +93,114 @@ def gaussian_mixture_pmf(
         mean: ``(..., K, 2)`` component means in the grid's frame (metres).
         cov: ``(..., K, 2, 2)`` component covariances (positive definite).
         subsample: sub-points per cell along each axis.
-        truncate: each component is evaluated on the sub-points of a square window of
-            ``+- truncate`` standard deviations (the largest of its chunk of rows, rows sorted by
-            width) around its mean, or the whole grid when that is smaller; 5 sigma leaves out
-            under 1e-5 of the mass.
+        truncate: each component is evaluated on the sub-points of a window of whole cells
+            covering ``+- truncate`` marginal standard deviations around its mean (components are
+            sorted by width and chunked; a chunk's window fits its widest component, not the
+            widest component of each mixture), or the whole grid when that is smaller; 5 sigma
+            leaves out under 1e-5 of the mass. Beyond it the pmf is exactly 0: score a point
+            there with :func:`mixture_cell_mass`.
+        cap: scale a pmf whose mass exceeds 1 down to 1 (module docstring, "Guarantee").
 
-    Returns ``(..., h, w)``; batched over the leading dims in chunks of at most 64 rows.
+    Returns ``(..., h, w)``. Cost grows with the components' window areas, not with ``K`` times
+    the sub-grid: a mixture of narrow components costs what its components cover.
     """
     lead, k = weights.shape[:-1], weights.shape[-1]
     h, w = grid.shape
     s = int(subsample)
-    hf, wf = h * s, w * s
     m = math.prod(lead)
     if m == 0 or k == 0:
         return mean.new_zeros(*lead, h, w)
     xs, ys = subcell_axes(grid, s, mean.device)
     xs, ys = xs.to(mean.dtype), ys.to(mean.dtype)
-    delta = grid.resolution / s
-    mu = mean.reshape(m, k, 2)
-    cv = cov.reshape(m, k, 2, 2)
-    det = (cv[..., 0, 0] * cv[..., 1, 1] - cv[..., 0, 1] * cv[..., 1, 0]).clamp_min(1e-20)
-    a, b, c = cv[..., 1, 1] / det, -cv[..., 0, 1] / det, cv[..., 0, 0] / det  # precision
-    wts = weights.reshape(m, k)
-    log_norm = torch.log(wts.clamp_min(1e-30)) - math.log(2 * math.pi) - 0.5 * torch.log(det)
-    # rows sorted by their widest component, so each chunk gets a window that fits its rows
-    sd_row = torch.maximum(cv[..., 0, 0], cv[..., 1, 1]).detach().amax(1).sqrt()  # (m,)
-    order = torch.argsort(sd_row)
-    pmf_rows = mean.new_zeros(m, h, w)
-    i = 0
-    while i < m:
-        sd_last = float(sd_row[order[min(m, i + 64) - 1]])
-        win = math.ceil(2 * truncate * sd_last / delta) + 2
-        wy, wx = min(win, hf), min(win, wf)
-        chunk = max(1, min(64, _CHUNK_ELEMENTS // (k * wy * wx)))
-        sel = order[i : i + chunk]
-        sd_chunk = float(sd_row[sel[-1]])
-        win = math.ceil(2 * truncate * sd_chunk / delta) + 2
-        wy, wx = min(win, hf), min(win, wf)
+    mu = mean.reshape(m * k, 2)
+    cv = cov.reshape(m * k, 2, 2)
+    det = (cv[:, 0, 0] * cv[:, 1, 1] - cv[:, 0, 1] * cv[:, 1, 0]).clamp_min(1e-20)
+    a, b, c = cv[:, 1, 1] / det, -cv[:, 0, 1] / det, cv[:, 0, 0] / det  # precision
+    log_norm = (
+        torch.log(weights.reshape(m * k).clamp_min(1e-30))
+        - math.log(2 * math.pi)
+        - 0.5 * torch.log(det)
+        - 2 * math.log(s)  # the mean over a cell's s*s sub-points
+    )
+    row = torch.arange(m, device=mu.device).repeat_interleave(k)  # mixture of each component
+    sd_x = cv[:, 0, 0].detach().sqrt()
+    sd_y = cv[:, 1, 1].detach().sqrt()
+    width = torch.maximum(sd_x, sd_y)
+    order = torch.argsort(width)
+    sd_x, sd_y, width = sd_x[order].tolist(), sd_y[order].tolist(), width[order].tolist()
+
+    def cells(sd: float, n: int) -> int:
+        """Cells per side (at most ``n``) of a window of +- ``truncate`` sd around a mean."""
+        return min(math.ceil(2 * truncate * sd / grid.resolution) + 3, n)
+
+    flat = mean.new_zeros(m * h * w)
+    total, i, per_cell = m * k, 0, s * s
+    while i < total:
+        # components i.. are sorted by width: the chunk is sized by the widest one it may hold
+        n = max(1, _CHUNK_ELEMENTS // (cells(width[i], h) * cells(width[i], w) * per_cell))
+        last = width[min(total, i + n) - 1]
+        n = min(n, max(1, _CHUNK_ELEMENTS // (cells(last, h) * cells(last, w) * per_cell)))
+        sel = order[i : i + n]
+        cy, cx = cells(max(sd_y[i : i + n]), h), cells(max(sd_x[i : i + n]), w)
         mu_c = mu[sel]
-        # window start (sub-index) of every component, kept inside the grid
-        x0 = torch.floor((mu_c[..., 0].detach() - float(xs[0])) / delta).long() - wx // 2
-        y0 = torch.floor((mu_c[..., 1].detach() - float(ys[0])) / delta).long() - wy // 2
-        cols = x0.clamp(0, wf - wx)[..., None] + torch.arange(wx, device=mu.device)
-        rows = y0.clamp(0, hf - wy)[..., None] + torch.arange(wy, device=mu.device)
-        dx = xs[cols] - mu_c[..., 0, None]  # (m', K, wx)
-        dy = ys[rows] - mu_c[..., 1, None]  # (m', K, wy)
+        # window of whole cells around each mean, kept inside the grid
+        c0 = torch.floor((mu_c[:, 0].detach() - grid.x_min) / grid.resolution).long() - cx // 2
+        r0 = torch.floor((mu_c[:, 1].detach() - grid.y_min) / grid.resolution).long() - cy // 2
+        c0, r0 = c0.clamp(0, w - cx), r0.clamp(0, h - cy)
+        cols = (c0 * s)[:, None] + torch.arange(cx * s, device=mu.device)  # (n, cx*s) sub-columns
+        rows = (r0 * s)[:, None] + torch.arange(cy * s, device=mu.device)  # (n, cy*s) sub-rows
+        dx = xs[cols] - mu_c[:, 0, None]
+        dy = ys[rows] - mu_c[:, 1, None]
         q = (
-            (a[sel, :, None] * dx * dx)[:, :, None, :]
-            + (c[sel, :, None] * dy * dy)[:, :, :, None]
-            + 2 * b[sel, :, None, None] * dy[:, :, :, None] * dx[:, :, None, :]
+            (a[sel, None] * dx * dx)[:, None, :]
+            + (c[sel, None] * dy * dy)[:, :, None]
+            + 2 * b[sel, None, None] * dy[:, :, None] * dx[:, None, :]
         )
-        val = torch.exp(log_norm[sel, :, None, None] - 0.5 * q)  # (m', K, wy, wx)
-        idx = rows[:, :, :, None] * wf + cols[:, :, None, :]
-        dens = val.new_zeros(val.shape[0], hf * wf).scatter_add(1, idx.flatten(1), val.flatten(1))
-        pmf_rows = pmf_rows.index_copy(0, sel, dens.reshape(-1, h, s, w, s).mean((2, 4)))
-        i += chunk
-    out = [pmf_rows]
-    pmf = torch.cat(out).reshape(*lead, h, w) * grid.resolution**2
-    return _cap_mass(pmf)
+        val = torch.exp(log_norm[sel, None, None] - 0.5 * q)  # (n, cy*s, cx*s)
+        val = val.reshape(-1, cy, s, cx, s).sum((2, 4))  # (n, cy, cx) cell sums
+        cr = r0[:, None] + torch.arange(cy, device=mu.device)
+        cc = c0[:, None] + torch.arange(cx, device=mu.device)
+        cell = (row[sel, None, None] * h + cr[:, :, None]) * w + cc[:, None, :]
+        flat = flat.scatter_add(0, cell.flatten(), val.flatten())
+        i += n
+    pmf = flat.reshape(*lead, h, w) * grid.resolution**2
+    return _cap_mass(pmf) if cap else pmf
+
+
+def mixture_cell_mass(
+    weights: Tensor,
+    mean: Tensor,
+    cov: Tensor,
+    grid: BEVGrid,
+    points: Tensor,
+    subsample: int = DEFAULT_SUBSAMPLE,
+) -> Tensor:
+    """Mass of the cell holding each point, by the sub-sampling rule of :func:`gaussian_mixture_pmf`
+    but with no truncation: every component is evaluated on that cell's ``s x s`` sub-points.
+
+    ``weights (..., K)``, ``mean (..., K, 2)``, ``cov (..., K, 2, 2)``, ``points (..., 2)`` ->
+    ``(...,)``; 0 where the point is off the grid. Cost ``(..., K, s*s)``: it scores targets that
+    lie beyond every component's window, where the pmf holds exactly 0.
+    """
+    s = int(subsample)
+    h, w = grid.shape
+    rc = grid.pixel_index(points).clamp_min(0)
+    r, c = rc[..., 0].clamp_max(h - 1), rc[..., 1].clamp_max(w - 1)
+    off = (torch.arange(s, device=points.device, dtype=points.dtype) + 0.5) / s
+    x = grid.x_min + (c[..., None].to(points.dtype) + off) * grid.resolution  # (..., s)
+    y = grid.y_min + (r[..., None].to(points.dtype) + off) * grid.resolution  # (..., s)
+    dx = x[..., None, None, :] - mean[..., :, 0, None, None]  # (..., K, 1, s)
+    dy = y[..., None, :, None] - mean[..., :, 1, None, None]  # (..., K, s, 1)
+    det = (cov[..., 0, 0] * cov[..., 1, 1] - cov[..., 0, 1] * cov[..., 1, 0]).clamp_min(1e-20)
+    a, b, cc = (
+        v[..., None, None]
+        for v in (cov[..., 1, 1] / det, -cov[..., 0, 1] / det, cov[..., 0, 0] / det)
+    )
+    q = a * dx * dx + cc * dy * dy + 2 * b * dx * dy  # (..., K, s, s)
+    log_w = torch.log(weights.clamp_min(1e-30)) - math.log(2 * math.pi) - 0.5 * torch.log(det)
+    dens = torch.exp(log_w[..., None, None] - 0.5 * q).mean((-1, -2)).sum(-1)
+    mass = dens * grid.resolution**2
+    return torch.where(grid.contains(points), mass, torch.zeros_like(mass))
 
 
 def gaussian_pmf(

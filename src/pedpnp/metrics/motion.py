@@ -199,6 +199,7 @@ class MotionAtRecall(Metric):
         targets: Tensor,
         valid: Tensor,
         num_gt: int | Tensor,
+        nll: Tensor | None = None,
     ) -> None:
         """Add one batch.
 
@@ -210,6 +211,8 @@ class MotionAtRecall(Metric):
                 in detection order); targets ``(D or P, T, 2)`` the matched truths' future
                 positions in each detection's actor frame; valid ``(D or P, T)`` bool.
             num_gt: positives (truths) of this batch, for the recall.
+            nll: ``(D or P, T)`` the head's own NLL of the targets (a Gaussian head scores the
+                target's cell without the pmf's truncation); None: read from ``pmf``.
         """
         D, T = int(scores.shape[0]), self.num_steps
         check_finite("MotionAtRecall scores", scores)
@@ -217,6 +220,7 @@ class MotionAtRecall(Metric):
         P = int(tp.sum())
         if pmf.shape[0] == D and P != D:
             pmf, targets, valid = pmf[tp], targets[tp], valid[tp]
+            nll = None if nll is None else nll[tp]
         if pmf.shape[0] != P or pmf.shape[1] != T:
             raise ValueError(f"MotionAtRecall: pmf {tuple(pmf.shape)} for {P} TPs, {T} steps")
         check_finite("MotionAtRecall pmf", pmf)
@@ -227,6 +231,12 @@ class MotionAtRecall(Metric):
         self.tp_score.append(scores.detach().float().reshape(D)[tp].to(dev))
         self.tp_gt.append(gt_index.reshape(D)[tp].float().to(dev))
         err = motion_errors(pmf, targets, self.actor_grid, self.top_m)
+        if nll is not None:
+            if nll.shape != err["nll"].shape:
+                raise ValueError(
+                    f"MotionAtRecall: nll {tuple(nll.shape)} for pmf {tuple(pmf.shape)}"
+                )
+            err["nll"] = torch.where(err["inside"], nll.to(err["nll"]), err["nll"])
         ok = valid.bool() & err["inside"]
         for name, key in (("nll", "nll"), ("exp", "expected_rmse"), ("arg", "argmax_rmse")):
             getattr(self, name).append(err[key].float().reshape(-1).to(dev))

@@ -7,7 +7,7 @@
 * :class:`GridMotion`: an exact categorical (DRF-Net), :class:`CategoricalMotion` with the same
   ``pmf``/``loss_world`` signature as the others.
 
-All take actor-frame coordinates; ``nll`` scores the pmf's cell like :class:`CategoricalMotion`
+All take actor-frame coordinates; ``nll`` scores the target's cell like :class:`CategoricalMotion`
 does, so the evaluation NLL is comparable across output types. ``loss_world`` accepts an optional
 ``valid (N, T)`` mask; without it every step counts (the module masks the returned per-step loss).
 """
@@ -22,36 +22,55 @@ from torch import Tensor
 from pedpnp.geometry import BEVGrid, world_to_actor
 from pedpnp.metrics.discretize import (
     DEFAULT_SUBSAMPLE,
-    cell_nll,
     covariance,
     gaussian_mixture_pmf,
-    kde_pmf,
+    kde_covariance,
+    mixture_cell_mass,
 )
 from pedpnp.models.baselines.common import gaussian_nll
 from pedpnp.models.heads.categorical import CategoricalMotion
 
 
 class _GridScored:
-    """``nll``/``nll_world`` from :meth:`pmf`, with a per-(grid, subsample) cache."""
+    """``pmf``/``nll``/``nll_world`` of a Gaussian mixture per step, with a per-(grid, subsample)
+    pmf cache; subclasses say which mixture (:meth:`_mixture`)."""
 
     actor_grid: BEVGrid
     subsample: int
     _cache: dict
 
-    def _pmf(self, actor_grid: BEVGrid, subsample: int) -> Tensor:
+    def _mixture(self) -> tuple[Tensor, Tensor, Tensor]:
+        """``weights (N, T, K)``, ``mean (N, T, K, 2)``, ``cov (N, T, K, 2, 2)`` in the actor frame."""
         raise NotImplementedError
+
+    def _raw_pmf(self, grid: BEVGrid, subsample: int) -> Tensor:
+        """``(N, T, h, w)`` before the mass cap (cached)."""
+        key = ("raw", grid, subsample)
+        if key not in self._cache:
+            self._cache[key] = gaussian_mixture_pmf(*self._mixture(), grid, subsample, cap=False)
+        return self._cache[key]
 
     def pmf(self, actor_grid: BEVGrid | None = None, subsample: int | None = None) -> Tensor:
         """``(N, T, h, w)`` cell masses on ``actor_grid`` (default: the head's), each <= 1 in total."""
-        grid = actor_grid or self.actor_grid
-        key = (grid, subsample or self.subsample)
+        key = (actor_grid or self.actor_grid, subsample or self.subsample)
         if key not in self._cache:
-            self._cache[key] = self._pmf(*key)
+            raw = self._raw_pmf(*key)
+            self._cache[key] = raw / raw.flatten(2).sum(-1).clamp_min(1.0)[..., None, None]
         return self._cache[key]
 
     def nll(self, targets: Tensor) -> tuple[Tensor, Tensor]:
-        """Cell NLL of actor-frame ``targets (N, T, 2)`` -> ``(nll (N, T), inside (N, T))``."""
-        return cell_nll(self.pmf(), self.actor_grid, targets)
+        """Cell NLL of actor-frame ``targets (N, T, 2)`` -> ``(nll (N, T), inside (N, T))``.
+
+        The mass of the target's cell by the pmf's sub-sampling rule and with the pmf's mass cap,
+        but without its 5-sigma windows (:func:`mixture_cell_mass`): a target in the far tail
+        of every component scores its density, not the ``eps`` floor of an empty cell.
+        """
+        grid, s = self.actor_grid, self.subsample
+        mass = self._raw_pmf(grid, s).flatten(2).sum(-1)  # (N, T)
+        p = mixture_cell_mass(*self._mixture(), grid, targets, s) / mass.clamp_min(1.0)
+        inside = grid.contains(targets)
+        nll = -torch.log(p.clamp_min(1e-30))
+        return torch.where(inside, nll, torch.zeros_like(nll)), inside
 
     def nll_world(self, future: Tensor, poses: Tensor) -> tuple[Tensor, Tensor]:
         """:meth:`nll` of ego-frame ``future (N, T, 2)`` for actors at ``poses (N, 3)``."""
@@ -80,12 +99,12 @@ class MixtureMotion(_GridScored):
     subsample: int = DEFAULT_SUBSAMPLE
     _cache: dict = field(default_factory=dict, repr=False)
 
-    def _pmf(self, actor_grid: BEVGrid, subsample: int) -> Tensor:
+    def _mixture(self) -> tuple[Tensor, Tensor, Tensor]:
         t = self.mean.shape[2]
         weights = torch.softmax(self.logits, -1)[:, None, :].expand(-1, t, -1)  # (N, T, K)
         mean = self.mean.transpose(1, 2)  # (N, T, K, 2)
         cov = covariance(self.std, self.rho).transpose(1, 2)  # (N, T, K, 2, 2)
-        return gaussian_mixture_pmf(weights, mean, cov, actor_grid, subsample)
+        return weights, mean, cov
 
     def component_nll(self, targets: Tensor) -> Tensor:
         """``(N, K, T)`` NLL of actor-frame ``targets (N, T, 2)`` under each component."""
@@ -119,12 +138,16 @@ class SampleMotion(_GridScored):
     min_std: float = 0.05
     _cache: dict = field(default_factory=dict, repr=False)
 
-    def _pmf(self, actor_grid: BEVGrid, subsample: int) -> Tensor:
-        n, _, t, _ = self.samples.shape
-        if n == 0:
-            return self.samples.new_zeros(0, t, *actor_grid.shape)
+    def _mixture(self) -> tuple[Tensor, Tensor, Tensor]:
+        """The KDE as an equal-weight mixture of its kernels (as :func:`kde_pmf`)."""
         per_step = self.samples.transpose(1, 2)  # (N, T, S, 2)
-        return kde_pmf(per_step, actor_grid, subsample, self.bandwidth, self.min_std)
+        n, t, s, _ = per_step.shape
+        if n == 0:
+            z = per_step.new_zeros
+            return z(0, t, s), z(0, t, s, 2), z(0, t, s, 2, 2)
+        cov = kde_covariance(per_step, self.bandwidth, self.min_std)  # (N, T, 2, 2)
+        weights = per_step.new_full((n, t, s), 1.0 / s)
+        return weights, per_step, cov[:, :, None].expand(n, t, s, 2, 2)
 
     def loss_world(
         self, future: Tensor, poses: Tensor, valid: Tensor | None = None
