@@ -181,3 +181,18 @@ def test_mixture_cell_mass_is_the_untruncated_midpoint_rule():
         w[:1], mean[:1], cov[:1], GRID, torch.tensor([[50.0, 0.0]], dtype=torch.float64)
     )
     assert off.item() == 0.0
+
+
+def test_mixture_pmf_gradients_match_finite_differences():
+    # scene_grad=True trains through the pmf (in-place exp and addcmul in its buffer)
+    g = torch.Generator().manual_seed(1)
+    grid = BEVGrid.centred(8, 8, 0.5)
+    mean = torch.randn(2, 3, 2, generator=g, dtype=torch.float64).requires_grad_()
+    std = (0.3 + torch.rand(2, 3, 2, generator=g, dtype=torch.float64)).requires_grad_()
+    rho = (torch.rand(2, 3, generator=g, dtype=torch.float64) - 0.5).requires_grad_()
+    w = torch.softmax(torch.randn(2, 3, generator=g, dtype=torch.float64), -1).requires_grad_()
+
+    def pmf(w, m, s, r):
+        return gaussian_mixture_pmf(w, m, covariance(s, r), grid, 2, cap=False)
+
+    assert torch.autograd.gradcheck(pmf, (w, mean, std, rho))

@@ -130,8 +130,8 @@ def gaussian_mixture_pmf(
     sd_x, sd_y, width = sd_x[order].tolist(), sd_y[order].tolist(), width[order].tolist()
 
     def cells(sd: float, n: int) -> int:
-        """Cells per side (at most ``n``) of a window of +- ``truncate`` sd around a mean."""
-        return min(math.ceil(2 * truncate * sd / grid.resolution) + 3, n)
+        """Cells per side (at most ``n``) that hold +- ``truncate`` sd around any mean."""
+        return min(math.ceil(2 * truncate * sd / grid.resolution) + 1, n)
 
     flat = mean.new_zeros(m * h * w)
     total, i, per_cell = m * k, 0, s * s
@@ -141,22 +141,22 @@ def gaussian_mixture_pmf(
         last = width[min(total, i + n) - 1]
         n = min(n, max(1, _CHUNK_ELEMENTS // (cells(last, h) * cells(last, w) * per_cell)))
         sel = order[i : i + n]
+        half_y, half_x = truncate * max(sd_y[i : i + n]), truncate * max(sd_x[i : i + n])
         cy, cx = cells(max(sd_y[i : i + n]), h), cells(max(sd_x[i : i + n]), w)
         mu_c = mu[sel]
-        # window of whole cells around each mean, kept inside the grid
-        c0 = torch.floor((mu_c[:, 0].detach() - grid.x_min) / grid.resolution).long() - cx // 2
-        r0 = torch.floor((mu_c[:, 1].detach() - grid.y_min) / grid.resolution).long() - cy // 2
+        # window of whole cells from the cell of mean - half, kept inside the grid
+        c0 = torch.floor((mu_c[:, 0].detach() - half_x - grid.x_min) / grid.resolution).long()
+        r0 = torch.floor((mu_c[:, 1].detach() - half_y - grid.y_min) / grid.resolution).long()
         c0, r0 = c0.clamp(0, w - cx), r0.clamp(0, h - cy)
         cols = (c0 * s)[:, None] + torch.arange(cx * s, device=mu.device)  # (n, cx*s) sub-columns
         rows = (r0 * s)[:, None] + torch.arange(cy * s, device=mu.device)  # (n, cy*s) sub-rows
         dx = xs[cols] - mu_c[:, 0, None]
         dy = ys[rows] - mu_c[:, 1, None]
-        q = (
-            (a[sel, None] * dx * dx)[:, None, :]
-            + (c[sel, None] * dy * dy)[:, :, None]
-            + 2 * b[sel, None, None] * dy[:, :, None] * dx[:, None, :]
-        )
-        val = torch.exp(log_norm[sel, None, None] - 0.5 * q)  # (n, cy*s, cx*s)
+        # log density, built in one buffer: log_norm - (a dx^2 + c dy^2) / 2 - b dx dy
+        val = (-0.5 * a[sel, None] * dx * dx)[:, None, :] + (
+            log_norm[sel, None] - 0.5 * c[sel, None] * dy * dy
+        )[:, :, None]
+        val = val.addcmul_((-b[sel, None] * dy)[:, :, None], dx[:, None, :]).exp_()
         val = val.reshape(-1, cy, s, cx, s).sum((2, 4))  # (n, cy, cx) cell sums
         cr = r0[:, None] + torch.arange(cy, device=mu.device)
         cc = c0[:, None] + torch.arange(cx, device=mu.device)
