@@ -51,3 +51,37 @@ def test_evaluate_smoke_checkpoint_by_run_id_and_path(tmp_path: Path) -> None:
     assert "eval/scene_avg_map" in client.get_run(run_id).data.metrics
     runs = client.search_runs([run.info.experiment_id])
     assert sorted(r.info.run_name == "evaluate" for r in runs) == [False, True]
+
+
+@pytest.mark.slow
+def test_evaluate_repeats_the_training_runs_own_test_for_a_sampling_head(tmp_path: Path) -> None:
+    """STGAT draws samples at test time; with the training run's seed reseeding every test batch,
+    two evaluations agree with each other and with the training run's own test metrics."""
+    env = dict(os.environ, PEDPNP_CACHE=str(tmp_path / "cache"), PEDPNP_MLFLOW_DIR=str(tmp_path))
+    # a low score threshold keeps many detections, so the samples shape every forecast metric;
+    # evaluate is not given the seed: it must take it from the training config
+    common = ["scale=smoke", "+variant=stgat", "seed=3", "detection.score_threshold=0.01",
+              "trainer.enable_progress_bar=false"]  # fmt: skip
+    train = subprocess.run(
+        [sys.executable, "-m", "pedpnp.train", *common, f"hydra.run.dir={tmp_path}/train"],
+        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert train.returncode == 0, train.stderr[-3000:]
+    got = []
+    for out in ("a", "b"):
+        proc = subprocess.run(
+            [sys.executable, "-m", "pedpnp.evaluate", f"ckpt={tmp_path}/train/model.ckpt",
+             *common[:2], *common[3:], "log_mlflow=false", f"out_dir={tmp_path / out}",
+             f"hydra.run.dir={tmp_path}/eval_{out}"],
+            cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300,
+        )  # fmt: skip
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        got.append(json.loads((tmp_path / out / "metrics.json").read_text()))
+    trained = json.loads((tmp_path / "train" / "metrics.json").read_text())
+    assert got[0]["agg_avg_map"] is not None and got[0]["agg_avg_map"] > 0  # samples reached P_agg
+    meta = {"ckpt", "run_id", "num_frames"}
+    numbers = {k for k, v in got[0].items() if isinstance(v, float) and k not in meta}
+    assert len(numbers) > 25  # detection, scene and P_agg numbers at least
+    for key in sorted(numbers):
+        assert got[0][key] == got[1][key], key
+        assert got[0][key] == trained[key], key

@@ -15,8 +15,10 @@ fetched from MLflow, metrics are logged to that run as ``eval/<key>`` and the fi
 under ``evaluation/``. With a path, the training config is looked for beside the checkpoint and one folder up (the
 Hydra output dir of ``pedpnp.train`` holds ``model.ckpt`` and ``checkpoints/``), and a new MLflow run named
 ``evaluate`` receives the metrics and files (``log_mlflow=false`` turns MLflow off). Architecture
-keys (``grid``, ``actor_grid``, ``backbone``, ``model``, ``detection.header_width``) come from the
-training config when found, so the weights always fit; data and metric keys are this command's.
+keys (``grid``, ``actor_grid``, ``backbone``, ``model``, ``detection.header_width``) and ``seed``
+come from the training config when found, so the weights always fit and every test batch is
+reseeded as in the training run's own test (a sampling head, STGAT, scores the same in both); data
+and metric keys are this command's.
 
 ``metrics.json`` schema (``schema = "pedpnp.metrics/1"``; numbers are floats, NaN is written as
 ``null``; ``{t}`` is the 1-based future step, ``t * dt`` seconds ahead; ``{d}`` a detection-AP
@@ -65,6 +67,7 @@ import torch
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf, open_dict
 
+from pedpnp.lit.callbacks import StepSeeds
 from pedpnp.train import build
 from pedpnp.visualize import evaluation_figures, save_figures
 
@@ -72,6 +75,9 @@ log = logging.getLogger(__name__)
 
 SCHEMA = "pedpnp.metrics/1"
 ARCH_KEYS = ("grid", "actor_grid", "backbone", "model", "detection.header_width")
+# taken from the training config with the architecture: the seed reseeds every test batch as the
+# training run's own test did, so a head that draws samples (STGAT) scores the same in both
+ADOPTED_KEYS = (*ARCH_KEYS, "seed")
 
 
 def _client(cfg: DictConfig) -> Any:
@@ -131,13 +137,13 @@ def resolve_checkpoint(cfg: DictConfig, work: Path) -> tuple[Path, str | None, P
 
 
 def adopt_architecture(cfg: DictConfig, train_cfg_path: Path | None) -> None:
-    """Overwrite ``cfg``'s :data:`ARCH_KEYS` with the training run's (warning on a difference)."""
+    """Overwrite ``cfg``'s :data:`ADOPTED_KEYS` with the training run's (warning on a difference)."""
     if train_cfg_path is None:
         log.warning("evaluate: no training config found; the command-line config must match")
         return
     train = OmegaConf.load(train_cfg_path)
     with open_dict(cfg):
-        for key in ARCH_KEYS:
+        for key in ADOPTED_KEYS:
             value = OmegaConf.select(train, key)
             if value is None:
                 continue
@@ -247,6 +253,8 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
         accelerator=cfg.trainer.get("accelerator", "auto"),
         devices=1,
         logger=False,
+        callbacks=[StepSeeds(cfg.seed)],
+        deterministic=cfg.trainer.get("deterministic", "warn"),
         enable_checkpointing=False,
         enable_progress_bar=bool(cfg.trainer.get("enable_progress_bar", True)),
     )
