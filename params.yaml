@@ -3,8 +3,9 @@
 #
 # scale: a conf/scale option. `cpu` trains each run for `epochs` on a 2-core CPU; `smoke` is the
 # same pipeline in minutes (the test suite runs it with two variants and two seeds).
-# The default (48 runs of 1 epoch, 80 optimiser steps each) is sized to finish on 2 CPU cores in
-# about two hours (README "Reproducing the paper's tables"); raise `epochs` for better-trained rows.
+# The default (48 runs of 1 epoch, 80 optimiser steps each) is sized for 2 CPU cores: it ran end to
+# end in 1 h 32 min there (README "Reproducing the paper's tables"); raise `epochs` for
+# better-trained rows.
 scale: cpu
 epochs: 1
 # Scheduled sampling's lengths in optimiser steps, for the curriculum=paper row (sagnn_ss) only:
