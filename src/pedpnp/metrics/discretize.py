@@ -32,11 +32,13 @@ from pedpnp.geometry import BEVGrid, aggregate_occupancy
 
 __all__ = [
     "aggregate_occupancy",
+    "cap_mass",
     "cell_nll",
     "covariance",
     "gaussian_mixture_pmf",
     "gaussian_pmf",
     "kde_covariance",
+    "kde_mixture",
     "kde_pmf",
     "mixture_cell_mass",
     "subcell_axes",
@@ -71,7 +73,7 @@ def subcell_axes(grid: BEVGrid, subsample: int, device: torch.device | None = No
     return xs, ys
 
 
-def _cap_mass(pmf: Tensor) -> Tensor:
+def cap_mass(pmf: Tensor) -> Tensor:
     """Scale each ``(..., h, w)`` pmf down to total 1 where it exceeds 1."""
     mass = pmf.flatten(-2).sum(-1)
     return pmf / mass.clamp_min(1.0)[..., None, None]
@@ -164,7 +166,7 @@ def gaussian_mixture_pmf(
         flat = flat.scatter_add(0, cell.flatten(), val.flatten())
         i += n
     pmf = flat.reshape(*lead, h, w) * grid.resolution**2
-    return _cap_mass(pmf) if cap else pmf
+    return cap_mass(pmf) if cap else pmf
 
 
 def mixture_cell_mass(
@@ -244,11 +246,19 @@ def kde_pmf(
     min_std: float = 0.0,
 ) -> Tensor:
     """KDE of ``samples (..., S, 2)`` discretised on ``grid`` -> ``(..., h, w)``."""
+    return gaussian_mixture_pmf(*kde_mixture(samples, bandwidth, min_std), grid, subsample)
+
+
+def kde_mixture(
+    samples: Tensor, bandwidth: str | float = "scott", min_std: float = 0.0
+) -> tuple[Tensor, Tensor, Tensor]:
+    """The KDE of ``samples (..., S, 2)`` as an equal-weight mixture of its kernels:
+    ``weights (..., S)``, ``mean (..., S, 2)`` (the samples), ``cov (..., S, 2, 2)``."""
     cov = kde_covariance(samples, bandwidth, min_std)
     s = samples.shape[-2]
     weights = samples.new_full((*samples.shape[:-1],), 1.0 / s)
     covs = cov[..., None, :, :].expand(*samples.shape[:-1], 2, 2)
-    return gaussian_mixture_pmf(weights, samples, covs, grid, subsample)
+    return weights, samples, covs
 
 
 def cell_nll(

@@ -22,9 +22,10 @@ from torch import Tensor
 from pedpnp.geometry import BEVGrid, world_to_actor
 from pedpnp.metrics.discretize import (
     DEFAULT_SUBSAMPLE,
+    cap_mass,
     covariance,
     gaussian_mixture_pmf,
-    kde_covariance,
+    kde_mixture,
     mixture_cell_mass,
 )
 from pedpnp.models.baselines.common import gaussian_nll
@@ -43,19 +44,25 @@ class _GridScored:
         """``weights (N, T, K)``, ``mean (N, T, K, 2)``, ``cov (N, T, K, 2, 2)`` in the actor frame."""
         raise NotImplementedError
 
+    def _cached_mixture(self) -> tuple[Tensor, Tensor, Tensor]:
+        """:meth:`_mixture`, built once for the pmf and the NLL."""
+        if "mixture" not in self._cache:
+            self._cache["mixture"] = self._mixture()
+        return self._cache["mixture"]
+
     def _raw_pmf(self, grid: BEVGrid, subsample: int) -> Tensor:
         """``(N, T, h, w)`` before the mass cap (cached)."""
         key = ("raw", grid, subsample)
         if key not in self._cache:
-            self._cache[key] = gaussian_mixture_pmf(*self._mixture(), grid, subsample, cap=False)
+            mix = self._cached_mixture()
+            self._cache[key] = gaussian_mixture_pmf(*mix, grid, subsample, cap=False)
         return self._cache[key]
 
     def pmf(self, actor_grid: BEVGrid | None = None, subsample: int | None = None) -> Tensor:
         """``(N, T, h, w)`` cell masses on ``actor_grid`` (default: the head's), each <= 1 in total."""
         key = (actor_grid or self.actor_grid, subsample or self.subsample)
         if key not in self._cache:
-            raw = self._raw_pmf(*key)
-            self._cache[key] = raw / raw.flatten(2).sum(-1).clamp_min(1.0)[..., None, None]
+            self._cache[key] = cap_mass(self._raw_pmf(*key))
         return self._cache[key]
 
     def nll(self, targets: Tensor) -> tuple[Tensor, Tensor]:
@@ -67,7 +74,7 @@ class _GridScored:
         """
         grid, s = self.actor_grid, self.subsample
         mass = self._raw_pmf(grid, s).flatten(2).sum(-1)  # (N, T)
-        p = mixture_cell_mass(*self._mixture(), grid, targets, s) / mass.clamp_min(1.0)
+        p = mixture_cell_mass(*self._cached_mixture(), grid, targets, s) / mass.clamp_min(1.0)
         inside = grid.contains(targets)
         nll = -torch.log(p.clamp_min(1e-30))
         return torch.where(inside, nll, torch.zeros_like(nll)), inside
@@ -139,15 +146,9 @@ class SampleMotion(_GridScored):
     _cache: dict = field(default_factory=dict, repr=False)
 
     def _mixture(self) -> tuple[Tensor, Tensor, Tensor]:
-        """The KDE as an equal-weight mixture of its kernels (as :func:`kde_pmf`)."""
+        """The per-step KDE as an equal-weight mixture of its kernels (:func:`kde_mixture`)."""
         per_step = self.samples.transpose(1, 2)  # (N, T, S, 2)
-        n, t, s, _ = per_step.shape
-        if n == 0:
-            z = per_step.new_zeros
-            return z(0, t, s), z(0, t, s, 2), z(0, t, s, 2, 2)
-        cov = kde_covariance(per_step, self.bandwidth, self.min_std)  # (N, T, 2, 2)
-        weights = per_step.new_full((n, t, s), 1.0 / s)
-        return weights, per_step, cov[:, :, None].expand(n, t, s, 2, 2)
+        return kde_mixture(per_step, self.bandwidth, self.min_std)
 
     def loss_world(
         self, future: Tensor, poses: Tensor, valid: Tensor | None = None
