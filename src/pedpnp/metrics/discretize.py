@@ -29,6 +29,7 @@ import torch
 from torch import Tensor
 
 from pedpnp.geometry import BEVGrid, aggregate_occupancy
+from pedpnp.precision import full_precision
 
 __all__ = [
     "aggregate_occupancy",
@@ -47,6 +48,11 @@ __all__ = [
 DEFAULT_SUBSAMPLE = 5
 _CHUNK_ELEMENTS = 1 << 22  # density evaluations held in memory at once
 TRUNCATE = 5.0  # kernel windows: +- this many standard deviations
+# Log densities are floored here before exp: exp of anything lower is subnormal or 0 in float32,
+# and the CPU's vector exp takes a slow path for those inputs (10-20x per element here: a narrow,
+# correlated component leaves most of its axis-aligned window below -87). Each such sub-point then
+# adds e^-87 ~ 1.6e-38 instead of less: nothing any metric can see.
+EXP_FLOOR = -87.0
 
 
 def covariance(std: Tensor, rho: Tensor) -> Tensor:
@@ -77,6 +83,11 @@ def cap_mass(pmf: Tensor) -> Tensor:
     """Scale each ``(..., h, w)`` pmf down to total 1 where it exceeds 1."""
     mass = pmf.flatten(-2).sum(-1)
     return pmf / mass.clamp_min(1.0)[..., None, None]
+
+
+def _block_sum(n: int, s: int, like: Tensor) -> Tensor:
+    """``(n, n*s)`` 0/1 matrix: row ``i`` sums entries ``i*s .. i*s+s-1``."""
+    return torch.eye(n, dtype=like.dtype, device=like.device).repeat_interleave(s, 1)
 
 
 def gaussian_mixture_pmf(
@@ -158,8 +169,12 @@ def gaussian_mixture_pmf(
         val = (-0.5 * a[sel, None] * dx * dx)[:, None, :] + (
             log_norm[sel, None] - 0.5 * c[sel, None] * dy * dy
         )[:, :, None]
-        val = val.addcmul_((-b[sel, None] * dy)[:, :, None], dx[:, None, :]).exp_()
-        val = val.reshape(-1, cy, s, cx, s).sum((2, 4))  # (n, cy, cx) cell sums
+        val = val.addcmul_((-b[sel, None] * dy)[:, :, None], dx[:, None, :])
+        val = val.clamp_min_(EXP_FLOOR).exp_()
+        if s > 1:  # (n, cy, cx) cell sums, as two matmuls with 0/1 block matrices: on this CPU
+            # 3 to 5x faster than a strided .sum over the sub-point axes, which dominated eval
+            with full_precision(val.device):  # autocast would run these in bf16
+                val = _block_sum(cy, s, val) @ val @ _block_sum(cx, s, val).T
         cr = r0[:, None] + torch.arange(cy, device=mu.device)
         cc = c0[:, None] + torch.arange(cx, device=mu.device)
         cell = (row[sel, None, None] * h + cr[:, :, None]) * w + cc[:, None, :]
@@ -233,7 +248,8 @@ def kde_covariance(
     else:
         raise ValueError(f"kde_covariance: unknown bandwidth {bandwidth!r}")
     centred = samples - samples.mean(-2, keepdim=True)
-    cov = centred.transpose(-1, -2) @ centred / (n - 1)
+    with full_precision(samples.device):  # autocast would run the product in bf16
+        cov = centred.transpose(-1, -2) @ centred / (n - 1)
     eye = torch.eye(d, device=samples.device, dtype=samples.dtype)
     return factor**2 * cov + min_std**2 * eye
 
