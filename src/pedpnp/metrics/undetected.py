@@ -45,7 +45,9 @@ def forecast_probability_at(
     inside = actor_grid.contains(local)
     rc = actor_grid.pixel_index(local)
     flat = (rc[..., 0].clamp(0, h - 1) * w + rc[..., 1].clamp(0, w - 1)).long()
-    p = pmf.detach().double().reshape(D, T, h * w)[di].gather(2, flat[..., None])[..., 0]
+    # one gather of E*T cells from the flat pmf (not a (E, T, h*w) copy of each pair's pmf)
+    step = torch.arange(T, device=flat.device)
+    p = pmf.detach().reshape(-1)[(di[:, None] * T + step) * (h * w) + flat].double()
     p = torch.where(inside, p.clamp(0.0, 1.0), torch.zeros_like(p))
     log_miss = torch.zeros(M, T, dtype=torch.float64, device=points.device)
     log_miss.index_add_(0, mi, torch.log1p(-p.clamp(max=1.0 - 1e-12)))
