@@ -43,6 +43,11 @@ BAD = [
     (["resume=maybe"], "resume = 'maybe': expected bool"),
     (["ckpt_every_n_steps=-1"], "ckpt_every_n_steps = -1: expected an int >= 0"),
     (["nan_policy=ignore"], "nan_policy = 'ignore': allowed: stop, skip"),
+    (
+        ["trainer.precision=bf17"],
+        "trainer.precision = 'bf17': allowed: 32-true (default), bf16-mixed",
+    ),
+    (["trainer.precision=bf16-true"], "trainer.precision = 'bf16-true': allowed:"),
 ]
 # Range errors the classes themselves raise when built (still one named message).
 BAD_AT_BUILD = [

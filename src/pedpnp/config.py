@@ -192,10 +192,23 @@ def check_config(cfg: DictConfig) -> None:
     _check_trainer(cfg.trainer)
 
 
+# What the network may run in: the outputs are float32 either way (pedpnp.precision). Pure
+# half-precision weights (bf16-true, 16-true) and float64 are not supported by the heads.
+PRECISIONS = ("32-true", "32", 32, "bf16-mixed", "16-mixed")
+
+
 def _check_trainer(t: DictConfig) -> None:
-    """Multi-process settings that cannot work (``trainer=ddp`` / ``ddp_spawn``)."""
+    """Precision, and multi-process settings that cannot work (``trainer=ddp`` / ``ddp_spawn``)."""
     import os
 
+    precision = t.get("precision", "32-true")
+    if precision not in PRECISIONS:
+        _fail(
+            "trainer.precision",
+            precision,
+            "allowed: 32-true (default), bf16-mixed (autocast: measured in README, Performance), "
+            "16-mixed (CUDA autocast, untested)",
+        )
     strategy = t.get("strategy", "auto")
     name = str(strategy.get("_target_", "")) if isinstance(strategy, DictConfig) else str(strategy)
     if "ddp" not in name.lower():

@@ -255,6 +255,7 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
         logger=False,
         callbacks=[StepSeeds(cfg.seed)],
         deterministic=cfg.trainer.get("deterministic", "warn"),
+        precision=cfg.trainer.get("precision", "32-true"),  # not adopted: fp32 unless asked
         enable_checkpointing=False,
         enable_progress_bar=bool(cfg.trainer.get("enable_progress_bar", True)),
     )

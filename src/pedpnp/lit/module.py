@@ -41,6 +41,7 @@ from pedpnp.metrics import (
 )
 from pedpnp.models.detection import DetectionHeader, Detections, decode, encode_targets
 from pedpnp.models.heads.categorical import HeadOutput
+from pedpnp.precision import full_precision
 
 log = logging.getLogger(__name__)
 NAN_POLICIES = ("stop", "skip")
@@ -283,6 +284,11 @@ class PnPModule(L.LightningModule):
     # -- evaluation --------------------------------------------------------------------------
     def _eval_step(self, batch: Batch, stage: str) -> None:
         det, out = self(batch.lidar, batch.map)
+        with full_precision(batch.lidar.device):  # the network may run in bf16, scoring does not
+            self._score(batch, det, out, stage)
+
+    def _score(self, batch: Batch, det: Detections, out: HeadOutput, stage: str) -> None:
+        """Update ``stage``'s metrics (and figure panels) with one batch's outputs."""
         metrics = self.metrics[stage]
         detectable = self._detectable(batch)
         metrics["det"].update(

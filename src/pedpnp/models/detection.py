@@ -17,6 +17,7 @@ from torch import Tensor, nn
 
 from pedpnp.geometry import BEVGrid
 from pedpnp.models.backbone import conv_gn_relu
+from pedpnp.precision import upcast
 
 
 class DetectionHeader(nn.Module):
@@ -29,7 +30,7 @@ class DetectionHeader(nn.Module):
         nn.init.constant_(self.cls[-1].bias, -4.6)  # prior 1 %: stable start for focal-free BCE
 
     def forward(self, context: Tensor) -> tuple[Tensor, Tensor]:
-        return self.cls(context)[:, 0], self.reg(context)
+        return upcast(self.cls(context)[:, 0]), upcast(self.reg(context))
 
 
 @dataclass

@@ -45,6 +45,7 @@ from pedpnp.geometry import (
 from pedpnp.models.backbone import conv_gn_relu
 from pedpnp.models.graph import knn_radius_graph
 from pedpnp.models.heads.categorical import CategoricalMotion, HeadOutput, coord_channels
+from pedpnp.precision import upcast
 
 
 class ConvGRU(nn.Module):
@@ -252,5 +253,5 @@ class SAGNNHead(nn.Module):
         )
         if not self.actor_scene:
             return HeadOutput(motion=motion, scene=p_agg, p_agg=p_agg)
-        scene = torch.sigmoid(self.o_scene(torch.cat([h_s, p_agg], 1)))
+        scene = torch.sigmoid(upcast(self.o_scene(torch.cat([h_s, p_agg], 1))))
         return HeadOutput(motion=motion, scene=scene, p_agg=p_agg)

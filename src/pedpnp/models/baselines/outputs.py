@@ -30,6 +30,7 @@ from pedpnp.metrics.discretize import (
 )
 from pedpnp.models.baselines.common import gaussian_nll
 from pedpnp.models.heads.categorical import CategoricalMotion
+from pedpnp.precision import upcast
 
 
 class _GridScored:
@@ -106,6 +107,10 @@ class MixtureMotion(_GridScored):
     subsample: int = DEFAULT_SUBSAMPLE
     _cache: dict = field(default_factory=dict, repr=False)
 
+    def __post_init__(self) -> None:  # scored in float32 (pedpnp.precision)
+        self.logits, self.mean = upcast(self.logits), upcast(self.mean)
+        self.std, self.rho = upcast(self.std), upcast(self.rho)
+
     def _mixture(self) -> tuple[Tensor, Tensor, Tensor]:
         t = self.mean.shape[2]
         weights = torch.softmax(self.logits, -1)[:, None, :].expand(-1, t, -1)  # (N, T, K)
@@ -144,6 +149,9 @@ class SampleMotion(_GridScored):
     bandwidth: str | float = "scott"
     min_std: float = 0.05
     _cache: dict = field(default_factory=dict, repr=False)
+
+    def __post_init__(self) -> None:
+        self.samples = upcast(self.samples)  # scored in float32 (pedpnp.precision)
 
     def _mixture(self) -> tuple[Tensor, Tensor, Tensor]:
         """The per-step KDE as an equal-weight mixture of its kernels (:func:`kde_mixture`)."""

@@ -51,7 +51,8 @@ class GATLayer(nn.Module):
         )
         ex = torch.exp(score - top[dst])
         alpha = ex / ex.new_zeros(n, k).index_add(0, dst, ex)[dst]
-        agg = z.new_zeros(z.shape).index_add(0, dst, alpha[..., None] * z[src])
+        msg = alpha[..., None] * z[src]  # (E, heads, C); under autocast alpha may be wider than z
+        agg = msg.new_zeros(z.shape).index_add(0, dst, msg)
         return h + self.out(F.elu(agg.reshape(n, self.heads * self.head_channels)))
 
 

@@ -8,6 +8,7 @@ import torch
 from torch import Tensor
 
 from pedpnp.geometry import BEVGrid, world_to_actor
+from pedpnp.precision import upcast
 
 
 @dataclass
@@ -19,6 +20,9 @@ class CategoricalMotion:
 
     logits: Tensor
     actor_grid: BEVGrid
+
+    def __post_init__(self) -> None:
+        self.logits = upcast(self.logits)  # scored in float32 (pedpnp.precision)
 
     def log_pmf(self) -> Tensor:
         """``(N, T, h_I, w_I)`` log probabilities."""
