@@ -45,6 +45,7 @@ bench: $(STAMP)  # each writes JSON with machine info into benchmarks/results/
 	$(BIN)/python benchmarks/metrics.py
 	$(BIN)/python benchmarks/forward_backward.py --scale cpu --models fcn sagnn --actors 10 30
 	$(BIN)/python benchmarks/train_step.py --scale cpu --loader
+	$(BIN)/python benchmarks/train_step.py --scale cpu --models fcn sagnn --bf16 --tag bf16
 	$(BIN)/python benchmarks/scaling.py --scale cpu
 	$(BIN)/python benchmarks/collect.py
 

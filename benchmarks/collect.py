@@ -89,22 +89,100 @@ def targets(b: dict[str, Any]) -> list[dict]:
             else "",
         )
     )
-    ev = [r["eval"]["eval_vs_train"] for r in rows.values() if "eval" in r]
+    ev = {m: r["eval"]["eval_vs_train"] for m, r in rows.items() if "eval" in r}
+    worst = max(ev, key=ev.get) if ev else None
     out.append(
         _target(
             "evaluation / training time over the same frames (worst model)",
-            max(ev) if ev else None,
+            ev[worst] if worst else None,
             "<=",
             2.0,
+            f"{worst}, untrained: every frame carries max_detections actors" if worst else "",
         )
     )
     return out
+
+
+def variants(b: dict[str, Any]) -> list[dict]:
+    """Speed-ups of ``train_step.py --bf16 / --channels-last / --compile`` runs over fp32."""
+    out = []
+    for name, res in sorted(b.items()):
+        if not name.startswith("train_step-"):
+            continue
+        for r in res.get("results", []):
+            for v, x in r.get("variants", {}).items():
+                out.append(
+                    {
+                        "file": name,
+                        "model": r["model"],
+                        "variant": v,
+                        **{k: x[k] for k in ("step_s", "fp32_step_s", "speedup_vs_fp32")},
+                    }
+                )
+    return out
+
+
+def _pct(x: float | None) -> str:
+    return "–" if x is None else f"{x:.0%}".replace("%", " %")
+
+
+def markdown(b: dict[str, Any], checked: list[dict]) -> str:
+    """The README's tables (training step, how cost grows, targets) from the merged results."""
+    lines = []
+    ts = b.get("train_step-cpu", {})
+    if ts:
+        lines += [
+            "| model | frames/s | backbone | graph | head | detector | losses | optimizer "
+            "| backbone / conv microbench | graph / backbone FLOP/s | eval / train |",
+            "|---|---|---|---|---|---|---|---|---|---|---|",
+        ]
+        for r in ts["results"]:
+            sh = r["split_share"]
+            g = r.get("graph_vs_backbone_flops_per_s")
+            cells = [f"`{r['model']}`", f"{r['frames_per_s']:.2f}"]
+            cells += [_pct(sh.get(c)) for c in ("backbone", "graph", "head", "detector")]
+            cells += [_pct(sh.get(c)) for c in ("losses", "optimizer")]
+            cells += [f"{r['roofline']['backbone_vs_microbench']:.2f}"]
+            cells += ["–" if g is None else f"{g:.2f}", f"{r['eval']['eval_vs_train']:.2f}"]
+            lines.append("| " + " | ".join(cells) + " |")
+        lines.append("")
+    sc = b.get("scaling-cpu", {})
+    if sc:
+        lines += [
+            "| model | "
+            + " | ".join(f"{a} actors" for a in sorted({r["actors"] for r in sc["actors"]}))
+            + " | linear fit | "
+            + " | ".join(f"grid {r['extent_m']:g} m" for r in sc["grid"] if r["model"] == "fcn")
+            + " |",
+        ]
+        models = list(dict.fromkeys(r["model"] for r in sc["actors"]))
+        n = (
+            2
+            + len({r["actors"] for r in sc["actors"]})
+            + len([r for r in sc["grid"] if r["model"] == models[0]])
+        )
+        lines.append("|" + "---|" * n)
+        for m in models:
+            fit = sc["fits"][m]
+            cells = [f"`{m}`"] + [f"{r['total_s']:.2f} s" for r in sc["actors"] if r["model"] == m]
+            cells.append(f"{fit['a']:.2f} s + {1e3 * fit['b']:.1f} ms/actor, R² {fit['r2']:.2f}")
+            cells += [f"{r['total_s']:.2f} s" for r in sc["grid"] if r["model"] == m]
+            lines.append("| " + " | ".join(cells) + " |")
+        lines.append("")
+    lines += ["| target | measured | bound | met? |", "|---|---|---|---|"]
+    for t in checked:
+        v = "missing" if t["measured"] is None else f"{t['measured']:.2f}"
+        note = f" ({t['note']})" if t["note"] else ""
+        state = {True: "met", False: "not met", None: "–"}[t["met"]]
+        lines.append(f"| {t['target']} | {v}{note} | {t['op']} {t['bound']:g} | {state} |")
+    return "\n".join(lines)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--date", default=datetime.now(timezone.utc).strftime("%Y-%m-%d"))
     ap.add_argument("--dir", default=str(HERE / "results"))
+    ap.add_argument("--markdown", action="store_true", help="also print the README's tables")
     args = ap.parse_args()
     host = platform.node() or "host"
     folder = Path(args.dir)
@@ -112,14 +190,26 @@ def main() -> None:
     for p in sorted(folder.glob(f"{args.date}-*-{host}.json")):
         name = p.name[len(args.date) + 1 : -len(f"-{host}.json")]
         merged[name] = json.loads(p.read_text())
-    result = {"machine": machine_info(), "benchmarks": merged, "targets": targets(merged)}
+    result = {
+        "machine": machine_info(),
+        "benchmarks": merged,
+        "targets": targets(merged),
+        "variants": variants(merged),
+    }
     path = folder / f"{args.date}-{host}.json"
     path.write_text(json.dumps(result, indent=2) + "\n")
     for t in result["targets"]:
         v = "missing" if t["measured"] is None else f"{t['measured']:.2f}"
         state = {True: "MET", False: "NOT MET", None: "-"}[t["met"]]
         print(f"{state:8s} {t['target']}: {v} ({t['op']} {t['bound']}) {t['note']}")
+    for v in result["variants"]:
+        print(
+            f"variant  {v['model']} {v['variant']}: step {v['fp32_step_s']:.2f} s -> "
+            f"{v['step_s']:.2f} s, {v['speedup_vs_fp32']:.2f}x ({v['file']})"
+        )
     print(f"wrote {path}")
+    if args.markdown:
+        print(markdown(merged, result["targets"]))
 
 
 if __name__ == "__main__":

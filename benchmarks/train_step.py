@@ -18,7 +18,9 @@ Per model (one process, the same batches for every model, so ratios are within o
   ``--eval-batches`` test batches and one ``summary``; untrained models detect nothing at the
   default threshold, so the benchmark sets ``score_threshold=0`` (every frame then carries
   ``max_detections`` actors: a worst case). ``eval_vs_train`` = eval seconds / training seconds
-  over the same number of frames.
+  over the same number of frames. ``--ckpt PATH`` (one model) loads trained weights first and keeps
+  the configured score threshold: the ratio for a trained model, evaluated on a copy taken
+  before the timed training steps change the weights.
 
 Options ``--channels-last``, ``--bf16`` (CPU autocast, what ``trainer.precision=bf16-mixed`` does)
 and ``--compile`` (``torch.compile`` of the backbone) measure each variant against a fresh fp32
@@ -30,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import copy
 import json
 import platform
 import statistics
@@ -129,6 +132,11 @@ def run_model(
 
     torch.manual_seed(0)
     _, module = build(compose(scale, model))
+    trained = None
+    if args.ckpt:
+        state = torch.load(args.ckpt, map_location="cpu", weights_only=False)  # our own file
+        module.load_state_dict(state["state_dict"])
+        trained = copy.deepcopy(module)
     ins.label_components(module)
     counter = ins.FlopCounter(module)
     stepper = Stepper(module)
@@ -171,7 +179,7 @@ def run_model(
     if "graph" in gflops:  # both from the same profiled step's shares
         res["graph_vs_backbone_flops_per_s"] = gflops["graph"] / gflops["backbone"]
     if test_batches:
-        res["eval"] = run_eval(module, test_batches, step_s / frames)
+        res["eval"] = run_eval(trained or module, test_batches, step_s / frames, trained is None)
     for name, kw in (
         ("channels_last", {"channels_last": True}),
         ("bf16", {"bf16": True}),
@@ -238,12 +246,16 @@ def run_variant(scale: str, model: str, batches: list, args: argparse.Namespace,
     }
 
 
-def run_eval(module: Any, test_batches: list, train_s_per_frame: float) -> dict:
-    """Evaluation over ``test_batches``: forward-only time, metric-update time, summary time."""
+def run_eval(
+    module: Any, test_batches: list, train_s_per_frame: float, keep_all: bool = True
+) -> dict:
+    """Evaluation over ``test_batches``: forward-only time, metric-update time, summary time;
+    ``keep_all``: score threshold 0 (an untrained model's worst case)."""
     import torch
 
     module.eval()
-    module.det_cfg["score_threshold"] = 0.0
+    if keep_all:
+        module.det_cfg["score_threshold"] = 0.0
     for m in module.metrics["test"].values():
         m.reset()
     fwd, full, dets = [], [], 0
@@ -287,9 +299,12 @@ def main() -> None:
     ap.add_argument("--compile", action="store_true")
     ap.add_argument("--loader", action="store_true")
     ap.add_argument("--loader-workers", nargs="*", type=int, default=[])
+    ap.add_argument("--ckpt", help="trained weights (model.ckpt) of the one model in --models")
     ap.add_argument("--tag", default="", help="suffix of the output file name")
     ap.add_argument("--out", default=str(HERE / "results"))
     args = ap.parse_args()
+    if args.ckpt and len(args.models) != 1:
+        ap.error("--ckpt needs exactly one model in --models")
     warnings.filterwarnings("ignore", message=".*self.log.*")
     warnings.filterwarnings("ignore", message=".*self.trainer.*")
 
