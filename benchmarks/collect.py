@@ -122,6 +122,10 @@ def variants(b: dict[str, Any]) -> list[dict]:
     return out
 
 
+def _measured(t: dict) -> str:
+    return "missing" if t["measured"] is None else f"{t['measured']:.2f}"
+
+
 def _pct(x: float | None) -> str:
     return "–" if x is None else f"{x:.0%}".replace("%", " %")
 
@@ -148,20 +152,17 @@ def markdown(b: dict[str, Any], checked: list[dict]) -> str:
         lines.append("")
     sc = b.get("scaling-cpu", {})
     if sc:
+        models = list(dict.fromkeys(r["model"] for r in sc["actors"]))
+        actors = sorted({r["actors"] for r in sc["actors"]})
+        grids = [r["extent_m"] for r in sc["grid"] if r["model"] == models[0]]
         lines += [
             "| model | "
-            + " | ".join(f"{a} actors" for a in sorted({r["actors"] for r in sc["actors"]}))
+            + " | ".join(f"{a} actors" for a in actors)
             + " | linear fit | "
-            + " | ".join(f"grid {r['extent_m']:g} m" for r in sc["grid"] if r["model"] == "fcn")
+            + " | ".join(f"grid {e:g} m" for e in grids)
             + " |",
+            "|" + "---|" * (2 + len(actors) + len(grids)),
         ]
-        models = list(dict.fromkeys(r["model"] for r in sc["actors"]))
-        n = (
-            2
-            + len({r["actors"] for r in sc["actors"]})
-            + len([r for r in sc["grid"] if r["model"] == models[0]])
-        )
-        lines.append("|" + "---|" * n)
         for m in models:
             fit = sc["fits"][m]
             cells = [f"`{m}`"] + [f"{r['total_s']:.2f} s" for r in sc["actors"] if r["model"] == m]
@@ -171,10 +172,11 @@ def markdown(b: dict[str, Any], checked: list[dict]) -> str:
         lines.append("")
     lines += ["| target | measured | bound | met? |", "|---|---|---|---|"]
     for t in checked:
-        v = "missing" if t["measured"] is None else f"{t['measured']:.2f}"
         note = f" ({t['note']})" if t["note"] else ""
         state = {True: "met", False: "not met", None: "–"}[t["met"]]
-        lines.append(f"| {t['target']} | {v}{note} | {t['op']} {t['bound']:g} | {state} |")
+        lines.append(
+            f"| {t['target']} | {_measured(t)}{note} | {t['op']} {t['bound']:g} | {state} |"
+        )
     return "\n".join(lines)
 
 
@@ -199,9 +201,8 @@ def main() -> None:
     path = folder / f"{args.date}-{host}.json"
     path.write_text(json.dumps(result, indent=2) + "\n")
     for t in result["targets"]:
-        v = "missing" if t["measured"] is None else f"{t['measured']:.2f}"
         state = {True: "MET", False: "NOT MET", None: "-"}[t["met"]]
-        print(f"{state:8s} {t['target']}: {v} ({t['op']} {t['bound']}) {t['note']}")
+        print(f"{state:8s} {t['target']}: {_measured(t)} ({t['op']} {t['bound']}) {t['note']}")
     for v in result["variants"]:
         print(
             f"variant  {v['model']} {v['variant']}: step {v['fp32_step_s']:.2f} s -> "

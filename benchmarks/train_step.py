@@ -179,7 +179,8 @@ def run_model(
     if "graph" in gflops:  # both from the same profiled step's shares
         res["graph_vs_backbone_flops_per_s"] = gflops["graph"] / gflops["backbone"]
     if test_batches:
-        res["eval"] = run_eval(trained or module, test_batches, step_s / frames, trained is None)
+        evaluated = module if trained is None else trained
+        res["eval"] = run_eval(evaluated, test_batches, step_s / frames, trained is None)
     for name, kw in (
         ("channels_last", {"channels_last": True}),
         ("bf16", {"bf16": True}),
