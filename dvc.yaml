@@ -20,8 +20,8 @@ stages:
       seed: ${seeds}
     cmd: >-
       python -m pedpnp.train +variant=${item.variant} seed=${item.seed} data=${data} scale=${scale}
-      trainer.max_epochs=${epochs} curriculum.warmup_steps=${ss_warmup_steps}
-      curriculum.step_every=${ss_step_every} data.cache_dir=data/${data}-${scale}
+      trainer.max_epochs=${epochs} curriculum.fit_fraction=${ss_fit_fraction}
+      data.cache_dir=data/${data}-${scale}
       experiment_name=pipeline-${data}-${scale} hydra.run.dir=runs/${item.variant}/seed${item.seed}
     deps:
       - data/${data}-${scale}
@@ -31,8 +31,7 @@ stages:
       - data
       - scale
       - epochs
-      - ss_warmup_steps
-      - ss_step_every
+      - ss_fit_fraction
     outs:
       - runs/${item.variant}/seed${item.seed}
 

@@ -8,11 +8,10 @@
 # better-trained rows.
 scale: cpu
 epochs: 1
-# Scheduled sampling's lengths in optimiser steps, for the curriculum=paper row (sagnn_ss) only:
-# 100 % ground-truth boxes for `ss_warmup_steps`, then 10 % less every `ss_step_every`. Fit them to
-# the run (80 steps an epoch at scale=cpu): 30 / 10 ends 1 epoch at a 50 % share.
-ss_warmup_steps: 30
-ss_step_every: 10
+# Scheduled sampling (curriculum=paper, every row but sagnn_no_ss): the ground-truth share is fitted
+# to each run so that it reaches 0 at this fraction of the run's optimiser steps; the rest of the run
+# trains on detections only, as the paper's "trained to convergence ... by using only detections".
+ss_fit_fraction: 0.7
 # data: simtown (built in; the paper's four ATG4D tables) or nuscenes (your copy, found through
 # PEDPNP_NUSCENES_ROOT; the supplement's nuScenes comparison and detection AP at 0.5/1/2/4 m).
 data: simtown
@@ -39,6 +38,5 @@ variants:
   - sagnn_w1-1-0.5-1
   - sagnn_w1-1-2-1
   - sagnn_w1-1-1-2
-  # scheduled sampling: with (curriculum=paper) and without (detections from the start)
-  - sagnn_ss
+  # scheduled sampling: without it (detections from the start); `sagnn` is the "with SS" row
   - sagnn_no_ss

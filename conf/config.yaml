@@ -7,7 +7,7 @@ defaults:
   - model: sagnn
   - backbone: pixor
   - loss: default
-  - curriculum: gt_only
+  - curriculum: paper
   - trainer: default
   - logger: mlflow
   - scale: cpu
@@ -33,6 +33,10 @@ detection:
   pos_radius: 0.75      # anchor positive within this distance (m) of a detectable centroid
   min_points: 1         # pedestrians with fewer LiDAR points are neither targets nor counted by AP
   score_threshold: 0.1  # decoded detections below this are dropped before NMS
+  # recall: after NMS keep the detections at or above the score at which the detector reached
+  # metrics.recall_point on the last validation pass (the paper's common-recall operating point);
+  # fixed: keep every detection >= score_threshold (see pedpnp.lit.module)
+  operating_point: recall
   nms_radius: 0.3       # distance NMS (paper)
   pre_nms_top_k: 256
   max_detections: 64
@@ -41,13 +45,14 @@ detection:
 
 metrics:
   ap_thresholds: [0.3, 0.5]   # detection AP centre distances (m); nuScenes: [0.5, 1.0, 2.0, 4.0]
-  recall_point: 0.7           # motion metrics on true positives above the score giving this recall
+  recall_point: 0.7           # the common detection recall of the operating point
   calibration_bins: 10        # equal-width bins of the reliability diagram (ACE, MCE)
-  ap_bins: 10000              # score-histogram bins of the scene AP (within 1e-3 of exact)
+  ap_bins: 10000              # scene-AP bins, uniform in logit on [-16, 16]; AP within 1e-3 of exact
   min_rmse_top_m: 25          # M of min_rmse@M
   figures_every_n_epochs: 0   # figures to MLflow every N val epochs; 0: last epoch only; -1: never
   num_panels: 2               # qualitative BEV frames per figure set
   dt: ${grid.dt}              # seconds per future step (figure labels)
+  coverage_threshold: 0.5     # missed-pedestrian coverage: a true cell counts at >= this probability
 
 hydra:
   run:

@@ -1,11 +1,15 @@
 """Loss terms: hard-negative mining ratio, ignore labels, reductions."""
 
+import pytest
 import torch
+import torch.nn.functional as F
 
 from pedpnp.losses import (
     LossWeights,
     detection_class_loss,
+    detection_reg_loss,
     hard_negative_mask,
+    motion_nll_loss,
     scene_occupancy_loss,
 )
 
@@ -50,3 +54,31 @@ def test_loss_weights_refuse_negative():
         assert "scene" in str(e)
     else:
         raise AssertionError("negative weight accepted")
+
+
+def test_sum_reduction_is_the_mean_times_samples_per_frame():
+    """``sum`` = the paper's sums per frame: mean x (selected samples) / frames, for every term."""
+    g = torch.Generator().manual_seed(0)
+    b, t = 3, 2
+    logits = torch.randn(b, 8, 8, generator=g)
+    labels = (torch.rand(b, 8, 8, generator=g) < 0.1).float()
+    mask = hard_negative_mask(
+        F.binary_cross_entropy_with_logits(logits, labels, reduction="none").reshape(b, -1),
+        labels.reshape(b, -1),
+    )
+    mean = detection_class_loss(logits, labels)
+    total = detection_class_loss(logits, labels, reduction="sum")
+    assert total == pytest.approx(float(mean) * int(mask.sum()) / b, rel=1e-5)
+    nll, w = torch.rand(5, t, generator=g), torch.rand(5, t, generator=g) < 0.6
+    assert motion_nll_loss(nll, w, b, "sum") == pytest.approx(float(nll[w].sum()) / b, rel=1e-6)
+    assert motion_nll_loss(nll, w, b, "mean") == pytest.approx(float(nll[w].mean()), rel=1e-6)
+    offsets, targets = torch.randn(b, 4, 8, 8, generator=g), torch.randn(b, 4, 8, 8, generator=g)
+    reg_mean = detection_reg_loss(offsets, targets, labels)
+    reg_sum = detection_reg_loss(offsets, targets, labels, reduction="sum")
+    assert reg_sum == pytest.approx(float(reg_mean) * int(labels.sum()) / b, rel=1e-5)
+    probs = torch.rand(b, t, 8, 8, generator=g)
+    occ = (torch.rand(b, t, 8, 8, generator=g) < 0.05).float()
+    ratio = scene_occupancy_loss(probs, occ, reduction="sum") / scene_occupancy_loss(probs, occ)
+    assert ratio > 1.0  # sums grow with the samples; the mean does not
+    with pytest.raises(ValueError, match=r"loss\.reduction.*allowed: sum, mean"):
+        detection_class_loss(logits, labels, reduction="avg")

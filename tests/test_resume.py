@@ -104,7 +104,9 @@ def _assert_same_state(a: Path, b: Path) -> int:
     cb = torch.load(b, map_location="cpu", weights_only=False)
     assert ca["global_step"] == cb["global_step"] and ca["epoch"] == cb["epoch"]
     for key, value in ca["state_dict"].items():
-        assert torch.equal(value, cb["state_dict"][key]), key
+        other = cb["state_dict"][key]  # NaN == NaN: the operating point may be none yet
+        assert torch.equal(value.isnan(), other.isnan()), key
+        assert torch.equal(value.nan_to_num(), other.nan_to_num()), key
     sa, sb = ca["optimizer_states"][0]["state"], cb["optimizer_states"][0]["state"]
     assert sa.keys() == sb.keys()
     for i in sa:

@@ -5,3 +5,4 @@ step_every: 1
 drop: 0.0
 start: 1.0
 floor: 1.0
+gt_boxes: detectable

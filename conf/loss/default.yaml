@@ -6,3 +6,6 @@ weights:
   pred: 1.0
   scene: 0.5
 hard_negative_ratio: 3.0
+# sum: each term summed over its samples per frame, as the paper (its λ were cross-validated on
+# sums); mean: each term divided by its sample count (every term O(1)). See pedpnp.losses.
+reduction: mean

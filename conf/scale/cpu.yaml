@@ -31,6 +31,5 @@ model:             # per-actor work dominates at ~24 pedestrians per frame: keep
   scene_channels: 16
 trainer:
   max_epochs: 10
-curriculum:        # scheduled sampling's lengths shrunk to this scale's ~800 steps (only curriculum=paper changes)
-  warmup_steps: 100
-  step_every: 50
+curriculum:        # scheduled sampling fitted to the run: detections only from 70 % of its steps
+  fit_fraction: 0.7

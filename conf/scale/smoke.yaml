@@ -50,6 +50,5 @@ data:
 trainer:
   max_epochs: 2
   log_every_n_steps: 1
-curriculum:
-  warmup_steps: 1
-  step_every: 1
+curriculum:        # scheduled sampling fitted to the run: detections only from 70 % of its steps
+  fit_fraction: 0.7

@@ -56,6 +56,7 @@ SECTIONS: dict[str, dict[str, type | tuple[type, ...]]] = {
         "max_detections": int,
         "box_size": Sequence,
         "header_width": int,
+        "operating_point": str,
     },
     "grid": {
         "x_min": float,
@@ -184,10 +185,21 @@ def check_config(cfg: DictConfig) -> None:
             )
     check_target("loss.weights", cfg.loss.weights)
     for name in cfg.loss:
-        if name not in ("weights", "hard_negative_ratio"):
+        if name not in ("weights", "hard_negative_ratio", "reduction"):
             _fail(
-                f"loss.{name}", cfg.loss[name], "unknown key; allowed: weights, hard_negative_ratio"
+                f"loss.{name}",
+                cfg.loss[name],
+                "unknown key; allowed: weights, hard_negative_ratio, reduction",
             )
+    if cfg.loss.get("reduction", "mean") not in ("sum", "mean"):
+        _fail("loss.reduction", cfg.loss.reduction, "allowed: sum (the paper's), mean")
+    if cfg.detection.get("operating_point", "recall") not in ("recall", "fixed"):
+        _fail(
+            "detection.operating_point",
+            cfg.detection.operating_point,
+            "allowed: recall (cut at the validation recall point), fixed (keep every detection "
+            ">= detection.score_threshold)",
+        )
     _check_ranges(cfg)
     _check_trainer(cfg.trainer)
 

@@ -49,7 +49,22 @@ meta: ``schema``, ``split``,         strings / ints: what was evaluated, ``num_s
 ``motion_count_all_tp``
 ``undetected_occupancy`` (+ ``_final``, probability the detected actors' forecasts put on the
 ``_step{t}``), ``undetected_count``  missed pedestrians' futures (fraction), and how many
+``op_threshold``, ``op_found``       the operating point the head's detections were cut at
+                                     (found on validation; ``op_found`` 0: recall point
+                                     never reached, every detection >= the score threshold)
+``op_recall``, ``op_precision``,     what that threshold reached on this split, and the
+``op_detections_per_frame``          detections per frame it kept
+``det_recall_point_threshold``,      this split's own recall-point score, and the recall
+``det_max_recall``                   of every detection
+``missed_{m}_prob``, ``missed_{m}_recall`` (+ ``_final``, ``_step{t}``), ``m`` = ``scene`` or
+``agg``: the mean probability the scene output (or P_agg) puts on the cell of each missed
+pedestrian's true future position, and the share at or above ``metrics.coverage_threshold``;
+``missed_pairs``, ``missed_pedestrians`` how many (pedestrian, step) pairs and pedestrians
 ==================================== =====================================================
+
+Operating point: the threshold is the checkpoint's buffer ``op_threshold``, found on the
+validation split by training. A checkpoint without it (written before the buffer existed) gets one
+validation pass here first, which finds it the same way.
 """
 
 from __future__ import annotations
@@ -240,8 +255,12 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
         adopt_architecture(cfg, train_cfg)
         datamodule, module = build(cfg)
         state = torch.load(ckpt_path, map_location="cpu", weights_only=False)  # our own file
+    weights = state["state_dict"]
+    needs_op = "op_threshold" not in weights and module.operating_point == "recall"
+    if needs_op:
+        weights = {**weights, "op_threshold": module.op_threshold}
     try:
-        module.load_state_dict(state["state_dict"])
+        module.load_state_dict(weights)
     except RuntimeError as err:
         raise RuntimeError(
             f"evaluate: {ckpt_path} does not fit the configured model; pass the training "
@@ -259,6 +278,13 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
         enable_checkpointing=False,
         enable_progress_bar=bool(cfg.trainer.get("enable_progress_bar", True)),
     )
+    if needs_op:
+        log.warning(
+            "evaluate: %s holds no operating point; one validation pass finds it", ckpt_path
+        )
+        trainer.validate(module, datamodule=datamodule, verbose=False)
+    log.info("evaluate: operating point %.4f (op_found %d)", module.operating_threshold(),
+             int(not module.op_threshold.isnan()))  # fmt: skip
     trainer.test(module, datamodule=datamodule, verbose=False)
     result = module.results["test"]
     meta = metrics_meta(module, str(cfg.ckpt), run_id, num_frames=len(datamodule.load("test")))

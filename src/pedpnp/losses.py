@@ -1,9 +1,15 @@
 """The four loss terms of the paper (appendix, "Loss and Training Details").
 
-``L = λ1 L_class + λ2 L_reg + λ3 L_pred + λ4 L_scene``. Normalisation (the paper writes plain sums,
-which make the loss scale grow with the number of actors and pixels): ``L_class`` and ``L_scene``
-are divided by the number of selected samples, ``L_reg`` by the number of positive anchors,
-``L_pred`` by the number of (actor, step) targets on the grid.
+``L = λ1 L_class + λ2 L_reg + λ3 L_pred + λ4 L_scene``. ``reduction`` (``loss.reduction``) says how
+each term is normalised:
+
+* ``sum`` (the paper's plain sums, on which its λ were cross-validated): each term is the sum over
+  its selected samples, divided by the number of frames in the batch only (so the loss does not
+  depend on the batch size). ``L_pred`` and ``L_scene`` then outweigh ``L_class`` and ``L_reg`` in
+  proportion to their sample counts, as in the paper.
+* ``mean``: ``L_class`` and ``L_scene`` are divided by the number of selected samples, ``L_reg`` by
+  the number of positive anchors, ``L_pred`` by the number of (actor, step) targets on the grid;
+  every term is O(1) and the λ weight equally-scaled terms.
 """
 
 from __future__ import annotations
@@ -13,6 +19,17 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 from torch import Tensor
+
+REDUCTIONS = ("sum", "mean")
+
+
+def _reduce(total: Tensor, count: Tensor | int, num_frames: int, reduction: str) -> Tensor:
+    """``total / count`` (``mean``) or ``total / num_frames`` (``sum``); see the module docstring."""
+    if reduction == "sum":
+        return total / max(int(num_frames), 1)
+    if reduction == "mean":
+        return total / (count.clamp_min(1) if isinstance(count, Tensor) else max(count, 1))
+    raise ValueError(f"loss.reduction = {reduction!r}: allowed: {', '.join(REDUCTIONS)}")
 
 
 def hard_negative_mask(
@@ -36,7 +53,11 @@ def hard_negative_mask(
 
 
 def detection_class_loss(
-    logits: Tensor, labels: Tensor, ratio: float = 3.0, min_negatives: int = 16
+    logits: Tensor,
+    labels: Tensor,
+    ratio: float = 3.0,
+    min_negatives: int = 16,
+    reduction: str = "mean",
 ) -> Tensor:
     """BCE over positives and mined hard negatives. ``logits``, ``labels`` ``(B, H, W)``."""
     b = logits.shape[0]
@@ -45,23 +66,28 @@ def detection_class_loss(
         flat_logits, flat_labels.clamp_min(0), reduction="none"
     )
     mask = hard_negative_mask(bce, flat_labels, ratio, min_negatives)
-    return (bce * mask).sum() / mask.sum().clamp_min(1)
+    return _reduce((bce * mask).sum(), mask.sum(), b, reduction)
 
 
-def detection_reg_loss(offsets: Tensor, targets: Tensor, labels: Tensor) -> Tensor:
+def detection_reg_loss(
+    offsets: Tensor, targets: Tensor, labels: Tensor, reduction: str = "mean"
+) -> Tensor:
     """Smooth L1 on ``(dx, dy, sin, cos)`` at positive anchors. ``offsets``, ``targets``
     ``(B, 4, H, W)``; ``labels (B, H, W)``."""
     pos = (labels == 1)[:, None].expand_as(offsets)
     if not pos.any():
         return offsets.sum() * 0.0
     per = F.smooth_l1_loss(offsets[pos], targets[pos], reduction="sum", beta=1.0)
-    return per / (labels == 1).sum()
+    return _reduce(per, (labels == 1).sum(), offsets.shape[0], reduction)
 
 
-def motion_nll_loss(nll: Tensor, weight: Tensor) -> Tensor:
-    """Mean of per-(actor, step) NLL ``(N, T)`` over the targets selected by ``weight (N, T)``."""
+def motion_nll_loss(
+    nll: Tensor, weight: Tensor, num_frames: int = 1, reduction: str = "mean"
+) -> Tensor:
+    """Per-(actor, step) NLL ``(N, T)`` over the targets selected by ``weight (N, T)``: their mean,
+    or (``sum``) their sum over the batch's ``num_frames`` frames."""
     w = weight.float()
-    return (nll * w).sum() / w.sum().clamp_min(1)
+    return _reduce((nll * w).sum(), w.sum(), num_frames, reduction)
 
 
 def scene_occupancy_loss(
@@ -70,6 +96,7 @@ def scene_occupancy_loss(
     ratio: float = 3.0,
     min_negatives: int = 16,
     eps: float = 1e-6,
+    reduction: str = "mean",
 ) -> Tensor:
     """Per-pixel BCE with hard-negative mining per frame and step.
 
@@ -80,7 +107,7 @@ def scene_occupancy_loss(
     y = target.reshape(b * t, -1).float()
     bce = F.binary_cross_entropy(p, y, reduction="none")
     mask = hard_negative_mask(bce, y, ratio, min_negatives)
-    return (bce * mask).sum() / mask.sum().clamp_min(1)
+    return _reduce((bce * mask).sum(), mask.sum(), b, reduction)
 
 
 @dataclass(frozen=True)

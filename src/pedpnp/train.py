@@ -100,6 +100,7 @@ def build(cfg: DictConfig) -> tuple[L.LightningDataModule, PnPModule]:
         hard_negative_ratio=cfg.loss.hard_negative_ratio,
         metrics=OmegaConf.to_container(cfg.metrics, resolve=True),
         nan_policy=cfg.get("nan_policy", "stop"),
+        loss_reduction=cfg.loss.get("reduction", "mean"),
     )
     if module.scene_grid != datamodule.scene_grid:
         raise ValueError(

@@ -1,5 +1,6 @@
 """The LightningModule on hand-made batches: overfitting, empty frames, evaluation path."""
 
+import pytest
 import torch
 
 from pedpnp.data.types import Batch
@@ -8,6 +9,7 @@ from pedpnp.lit.curriculum import Curriculum
 from pedpnp.lit.module import PnPModule
 from pedpnp.losses import LossWeights
 from pedpnp.models.backbone import TwoStreamBackbone
+from pedpnp.models.detection import Detections
 from pedpnp.models.sagnn import SAGNNHead
 
 INPUT = BEVGrid(-6.4, 6.4, -6.4, 6.4, 0.4)  # 32 x 32 -> scene 8 x 8 at 1.6 m
@@ -152,3 +154,106 @@ def test_training_on_detections_uses_matched_targets():
     d = torch.cdist(boxes[:, :2], batch.gt_boxes[sel, :2]).argmin(1)
     assert torch.allclose(future, batch.gt_future[sel][d])
     assert valid.all()
+
+
+def planted(module: PnPModule, batch: Batch, scores: list[float]) -> None:
+    """Make ``module.detect`` return one box on each truth, with ``scores`` (in truth order)."""
+
+    def detect(_scores, _offsets):
+        return Detections(batch.gt_boxes.clone(), torch.tensor(scores), batch.batch_idx.clone())
+
+    module.detect = detect
+
+
+class Recorder(torch.nn.Module):
+    """Wraps the head and records the scores-free box sets it is given."""
+
+    def __init__(self, head: torch.nn.Module) -> None:
+        super().__init__()
+        self.head, self.seen = head, []
+
+    def forward(self, context, boxes, batch_idx):
+        self.seen.append(boxes.clone())
+        return self.head(context, boxes, batch_idx)
+
+
+def test_evaluation_cuts_detections_at_the_validation_operating_point():
+    module = make_module().eval()
+    batch = make_batch()  # 5 detectable truths
+    planted(module, batch, [0.9, 0.8, 0.7, 0.6, 0.3])
+    module.head = Recorder(module.head)
+    with torch.no_grad():
+        module._eval_step(batch, "val")  # first pass: no threshold yet, everything feeds the head
+    assert len(module.head.seen[-1]) == 5
+    values, _ = module.summary("val")
+    assert values["op_found"] == 0.0 and values["op_threshold"] == pytest.approx(0.05)
+    assert values["det_recall_point_threshold"] == pytest.approx(0.6)  # 4 of 5 >= 70 %
+    module.update_operating_point(values)
+    assert float(module.op_threshold) == pytest.approx(0.6)
+    for m in module.metrics["test"].values():
+        m.reset()
+    with torch.no_grad():
+        module._eval_step(batch, "test")
+    assert len(module.head.seen[-1]) == 4  # the 0.3 detection no longer reaches the head
+    values, _ = module.summary("test")
+    assert values["op_found"] == 1.0 and values["op_threshold"] == pytest.approx(0.6)
+    assert values["op_recall"] == pytest.approx(0.8) and values["op_precision"] == 1.0
+    assert values["op_detections_per_frame"] == pytest.approx(2.0)
+    assert values["motion_count"] == 4 and values["motion_recall"] == pytest.approx(0.8)
+    assert values["det_ap_0.5"] == pytest.approx(1.0)  # detection AP sees every detection
+    assert values["missed_pedestrians"] == 1  # the cut one is missed at the operating point
+    # a checkpoint carries the threshold
+    assert float(module.state_dict()["op_threshold"]) == pytest.approx(0.6)
+
+
+def test_fixed_operating_point_keeps_every_detection():
+    module = make_module().eval()
+    module.operating_point = "fixed"
+    batch = make_batch()
+    planted(module, batch, [0.9, 0.8, 0.7, 0.6, 0.3])
+    module.op_threshold.fill_(0.65)  # ignored under `fixed`
+    module.head = Recorder(module.head)
+    with torch.no_grad():
+        module._eval_step(batch, "test")
+    assert len(module.head.seen[-1]) == 5
+    values, _ = module.summary("test")
+    assert values["op_found"] == 0.0
+    assert values["motion_threshold"] == pytest.approx(0.6)  # its own recall point, as before
+
+
+def test_unreached_recall_point_keeps_everything_and_says_so(caplog):
+    module = make_module().eval()
+    batch = make_batch()
+    planted(module, batch, [0.9, 0.8, 0.7, 0.6, 0.3])
+    module.detect = lambda s, o: Detections(batch.gt_boxes[:2], torch.tensor([0.9, 0.8]),
+                                            batch.batch_idx[:2])  # fmt: skip
+    with torch.no_grad():
+        module._eval_step(batch, "val")
+    values, _ = module.summary("val")
+    with caplog.at_level("WARNING"):
+        module.update_operating_point(values)
+        module.update_operating_point(values)
+    assert module.op_threshold.isnan() and module.operating_threshold() == pytest.approx(0.05)
+    assert sum("did not reach recall" in r.message for r in caplog.records) == 1  # once
+
+
+def test_ground_truth_frames_feed_only_detectable_pedestrians_by_default():
+    batch = make_batch()
+    batch.gt_num_points[0] = 0  # an invisible pedestrian
+    context_scores = torch.zeros(2, 8, 8)
+    offsets = torch.zeros(2, 4, 8, 8)
+    module = make_module()  # ground truth only, gt_boxes=detectable
+    boxes, *_ = module._training_boxes(batch, context_scores, offsets)
+    assert len(boxes) == 4
+    module = make_module(Curriculum(warmup_steps=0, drop=0.0, floor=1.0, gt_boxes="all"))
+    boxes, *_ = module._training_boxes(batch, context_scores, offsets)
+    assert len(boxes) == 5
+
+
+def test_training_detections_are_cut_at_the_operating_point():
+    module = make_module(Curriculum(warmup_steps=0, drop=0.0, start=0.0, floor=0.0))
+    batch = make_batch()
+    planted(module, batch, [0.9, 0.8, 0.7, 0.6, 0.3])
+    module.op_threshold.fill_(0.65)
+    boxes, *_ = module._training_boxes(batch, torch.zeros(2, 8, 8), torch.zeros(2, 4, 8, 8))
+    assert len(boxes) == 3

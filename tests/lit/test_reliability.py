@@ -40,6 +40,15 @@ VOXEL = dict(z_min=0.0, z_max=1.2, z_res=0.4)
 T = 2
 
 
+def same(a: torch.Tensor, b: torch.Tensor) -> bool:
+    """Equal values, NaN equal to NaN (the operating-point buffer is NaN until one is found)."""
+    return (
+        a.shape == b.shape
+        and torch.equal(a.isnan(), b.isnan())
+        and torch.equal(a.nan_to_num(), b.nan_to_num())
+    )
+
+
 def raw_frame(rng: np.random.Generator, n: int) -> RawFrame:
     xy = rng.uniform(-4, 4, (n, 2))
     heading = rng.uniform(-3, 3, n)
@@ -161,7 +170,7 @@ def test_mid_epoch_resume_is_exact(tmp_path, kill_at):
     resumed = fit(tmp_path / "run", ckpt=str(last), module=tiny_module())
     assert resumed.global_step == ref.global_step == 8
     for (name, a), b in zip(ref.state_dict().items(), resumed.state_dict().values(), strict=True):
-        assert torch.equal(a, b), name
+        assert same(a, b), name
 
 
 def _nan_on_call(monkeypatch, bad_call: int) -> None:
@@ -192,8 +201,8 @@ def test_nan_stop_names_term_and_step_and_saves_last_good_state(tmp_path, monkey
     saved = torch.load(tmp_path / "nonfinite-step2.ckpt", weights_only=False)
     assert saved["global_step"] == 2
     for key, value in snap.state.items():  # the weights before the bad step
-        assert torch.equal(saved["state_dict"][key], value), key
-        assert torch.isfinite(value.float()).all()
+        assert same(saved["state_dict"][key], value), key
+        assert key == "op_threshold" or torch.isfinite(value.float()).all()  # NaN: none found
 
 
 def test_nan_skip_drops_the_update_and_warns(tmp_path, monkeypatch, caplog):
@@ -211,8 +220,8 @@ def test_nan_skip_drops_the_update_and_warns(tmp_path, monkeypatch, caplog):
         module = fit(tmp_path, snaps, module=tiny_module("skip"), every=0)
     assert module.skipped_steps == 1
     before, after, later = snaps.states[2], snaps.states[3], snaps.states[4]
-    assert all(torch.equal(before[k], after[k]) for k in before)  # the bad step changed nothing
-    assert not all(torch.equal(after[k], later[k]) for k in after)  # the next one trains again
+    assert all(same(before[k], after[k]) for k in before)  # the bad step changed nothing
+    assert not all(same(after[k], later[k]) for k in after)  # the next one trains again
     assert any("term 'pred' = nan at global step 2" in r.message for r in caplog.records)
     assert all(torch.isfinite(p).all() for p in module.parameters())
 

@@ -6,8 +6,46 @@ import numpy as np
 import pytest
 import torch
 from sklearn.metrics import average_precision_score
+from torch import Tensor
 
 from pedpnp.metrics import OccupancyAP, exact_average_precision
+from pedpnp.metrics._checks import logit_bin_edges, logit_bin_index
+
+L = 16.0  # OccupancyAP's default logit_max
+
+
+def _quantise(probs, nb: int, logit_max: float = L) -> torch.Tensor:
+    """Reference bin index of OccupancyAP's logit grid, computed independently (numpy,
+    ``log(p) - log1p(-p)``): ``floor((clip(logit p, -L, L) + L) * nb / (2 L))``, top ``nb - 1``."""
+    p = np.asarray(probs, dtype=np.float64)
+    with np.errstate(divide="ignore"):
+        z = np.log(p) - np.log1p(-p)
+    k = np.floor((np.clip(z, -logit_max, logit_max) + logit_max) * nb / (2 * logit_max))
+    return torch.from_numpy(np.minimum(k, nb - 1))
+
+
+def _bin_centres(k: torch.Tensor, nb: int) -> torch.Tensor:
+    """Probabilities at the logit-space centres of bins ``k``: each alone in its bin, in order."""
+    return torch.sigmoid(-L + (k.double() + 0.5) * (2 * L / nb))
+
+
+def _confident(seed: int, case: str, shape=(4, 2, 128, 128)) -> tuple[torch.Tensor, torch.Tensor]:
+    """A confident occupancy head: 1 % positives, negatives' logits U(-13, -9) or N(-11, 1),
+    positives a few logits higher ("overlap": only one logit higher, with a wider spread), as
+    float32 probabilities (a model's output)."""
+    g = torch.Generator().manual_seed(seed)
+    target = torch.rand(shape, generator=g) < 0.01
+    noise = torch.randn(shape, generator=g)
+    if case == "uniform":
+        neg = -13 + 4 * torch.rand(shape, generator=g)
+        pos = neg + 3 + 3 * torch.rand(shape, generator=g)
+    elif case == "normal":
+        neg, pos = -11 + noise, -7 + 1.5 * noise
+    elif case == "overlap":
+        neg, pos = -11 + noise, -10 + 1.5 * noise
+    else:
+        raise ValueError(case)
+    return torch.sigmoid(torch.where(target, pos, neg).float()), target
 
 
 def _data(seed: int, B=3, T=3, H=48, W=48, p=0.15):
@@ -30,8 +68,8 @@ def _sk_per_step(probs, target, mask=None) -> np.ndarray:
 
 def test_many_bins_match_sklearn_and_few_bins_do_not() -> None:
     """Inside a bin the ranking is lost (one tied threshold), so the binned AP is only close to the
-    exact one when bins are narrow: 10000 bins agree to 1e-3; 11 bins (0.1 wide) are off by more
-    than 1e-2."""
+    exact one when bins are narrow: 10000 logit bins (0.0032 wide) agree to 1e-3 on these
+    moderate scores too (~3e-4 here); 11 bins (2.9 logits wide) are off by more than 1e-2."""
     probs, target = _data(0)
     want = _sk_per_step(probs, target)
     fine, coarse = OccupancyAP(3, 10000), OccupancyAP(3, 11)
@@ -48,10 +86,12 @@ def test_many_bins_match_sklearn_and_few_bins_do_not() -> None:
 @pytest.mark.parametrize("num_bins", [11, 257, 10000])
 def test_binned_ap_is_exact_ap_of_quantised_scores(num_bins: int) -> None:
     probs, target = _data(1)
-    probs[0, 0, 0, :4] = torch.tensor([0.0, 1.0, 1.0, 0.5])  # the edges: 1.0 lands in the top bin
+    probs[0, 0, 0, :4] = torch.tensor([0.0, 1.0, 1.0, 0.5])  # 0 / 1 land in the bottom / top bin
+    probs[0, 1, 0, :2] = torch.tensor([1e-9, 1 - 1e-9])  # beyond +-L: clamped to the end bins
     metric = OccupancyAP(3, num_bins)
     metric.update(probs, target)
-    quantised = torch.clamp(torch.floor(probs * num_bins), max=num_bins - 1)
+    quantised = _quantise(probs, num_bins)
+    assert quantised.min() == 0 and quantised.max() == num_bins - 1
     want = _sk_per_step(quantised, target)
     np.testing.assert_allclose(metric.compute()["ap_per_step"].numpy(), want, atol=1e-9)
     assert metric.pos_hist.sum() + metric.neg_hist.sum() == probs.numel()
@@ -69,7 +109,7 @@ def test_accumulation_equals_single_update_and_valid_mask() -> None:
     a, b = one.compute(), many.compute()
     assert torch.equal(a["ap_per_step"], b["ap_per_step"])
     # The mask drops pixels: same as scikit-learn on the masked, quantised subset.
-    quantised = torch.clamp(torch.floor(probs * 500), max=499)
+    quantised = _quantise(probs, 500)
     np.testing.assert_allclose(a["ap_per_step"].numpy(), _sk_per_step(quantised, target, mask),
                                atol=1e-9)  # fmt: skip
     unmasked = OccupancyAP(3, 500)
@@ -128,15 +168,14 @@ def test_exact_average_precision_equals_sklearn() -> None:
 
 @pytest.mark.parametrize("case", ["random", "tied", "all_negative", "all_positive", "zero_one"])
 def test_edge_cases_against_sklearn(case: str) -> None:
-    """Binned AP on scores already on bin edges equals sklearn exactly; the all-negative case is
+    """Binned AP on scores each alone in its bin equals sklearn exactly; the all-negative case is
     defined as 0 (what sklearn >= 1.3 returns, with a warning), all-positive as 1."""
     g = torch.Generator().manual_seed(7)
-    nb = 128  # k / 128 is exact in binary floating point: every score sits on its bin's edge
-    # (1.0 shares the top bin with 127/128, so it only appears in the zero_one case)
-    probs = torch.randint(0, nb, (2, 2, 16, 16), generator=g).double() / nb
+    nb = 128  # scores at logit-bin centres: distinct scores never share a bin, order is kept
+    probs = _bin_centres(torch.randint(0, nb, (2, 2, 16, 16), generator=g), nb)
     target = torch.rand(2, 2, 16, 16, generator=g) < 0.3
     if case == "tied":
-        probs = (probs * 4).floor() / 4  # four distinct values only
+        probs = _bin_centres((probs * 4).floor() * 32, nb)  # four distinct values only
     elif case == "all_negative":
         target[:] = False
     elif case == "all_positive":
@@ -173,14 +212,22 @@ def test_curves_match_sklearn_precision_recall_curve() -> None:
     metric = OccupancyAP(2, nb)
     metric.update(probs, target)
     c = metric.curves()
-    quantised = torch.clamp(torch.floor(probs * nb), max=nb - 1) / nb
+    quantised = _quantise(probs, nb)  # bin indices as scores
     for t in range(2):
         p, r, thr = precision_recall_curve(target[:, t].reshape(-1), quantised[:, t].reshape(-1))
-        k = np.round(thr * nb).astype(int)  # sklearn's thresholds are the occupied bins
+        k = thr.astype(int)  # sklearn's thresholds are the occupied bins
         np.testing.assert_allclose(c["precision"][t, k].numpy(), p[:-1], atol=1e-12)
         np.testing.assert_allclose(c["recall"][t, k].numpy(), r[:-1], atol=1e-12)
+        # thresholds are probabilities: recall[k] is the share of positives with p >= thresholds[k]
+        pos = np.sort(probs[:, t][target[:, t]].numpy())
+        above = pos.size - np.searchsorted(pos, c["thresholds"].numpy(), side="left")
+        np.testing.assert_allclose(c["recall"][t].numpy(), above / pos.size, atol=1e-12)
     assert c["recall"][:, 0].tolist() == [1.0, 1.0]  # threshold 0 predicts every pixel
-    assert c["thresholds"][1].item() == 1 / nb
+    assert c["thresholds"][0].item() == 0.0
+    # index 1: the lowest threshold above the bottom bin, sigmoid(-L + 2 L / nb) up to rounding
+    assert c["thresholds"][1].item() == pytest.approx(1 / (1 + np.exp(L - 2 * L / nb)), rel=1e-12)
+    assert c["thresholds"].shape == (nb,) and bool((c["thresholds"].diff() > 0).all())
+    assert sorted(c) == ["num_neg", "num_pos", "precision", "recall", "thresholds"]
 
 
 def test_nan_and_out_of_range_raise() -> None:
@@ -195,3 +242,69 @@ def test_nan_and_out_of_range_raise() -> None:
     assert metric.pos_hist.sum() == 0  # nothing was counted by the failed updates
     metric.update(probs[:0], target[:0])  # empty batch: no crash, AP 0
     assert metric.compute()["ap_per_step"].tolist() == [0.0, 0.0]
+
+
+CONFIDENT = [(case, seed) for case in ("uniform", "normal", "overlap") for seed in range(3)]
+
+
+@pytest.mark.parametrize(("case", "seed"), CONFIDENT)
+def test_confident_outputs_match_sklearn(case: str, seed: int) -> None:
+    """A confident model (most pixels below 1e-4): the logit bins stay within 1e-3 of sklearn's
+    exact AP (~1e-4 to 3e-4 here)."""
+    probs, target = _confident(seed, case)
+    assert (probs < 1e-4).double().mean() > 0.9
+    metric = OccupancyAP(2)  # the default 10000 bins, logit_max 16
+    metric.update(probs, target)
+    got = metric.compute()["ap_per_step"].numpy()
+    want = _sk_per_step(probs.double(), target)
+    assert np.abs(got - want).max() < 1e-3
+
+
+@pytest.mark.parametrize(("case", "seed"), CONFIDENT)
+def test_equal_width_bins_fail_on_confident_outputs(case: str, seed: int) -> None:
+    """Why the bins are in logit space: the former 10000 equal-width probability bins
+    ``floor(p * 1e4)`` put nearly every pixel of a confident model into the first bin, and that AP
+    was 2.5e-2 to 5e-2 low."""
+    probs, target = _confident(seed, case)
+    for t in range(2):
+        s, y = probs[:, t].reshape(-1).double(), target[:, t].reshape(-1)
+        old = exact_average_precision(torch.floor(s * 1e4), y)
+        assert average_precision_score(y.numpy(), s.numpy()) - old > 1e-2
+
+
+def test_logit_bin_edges_are_the_exact_lower_edges() -> None:
+    for nb, logit_max in ((10000, L), (257, 12.0), (11, L), (1, L)):
+        edges = logit_bin_edges(nb, logit_max)
+        k = torch.arange(nb, dtype=torch.int32)
+        assert edges.dtype == torch.float64 and edges[0] == 0.0
+        assert bool((edges.diff() > 0).all())
+        assert torch.equal(logit_bin_index(edges, nb, logit_max), k)  # an edge opens its bin
+        below = torch.nextafter(edges[1:], torch.zeros(()).double())
+        assert torch.equal(logit_bin_index(below, nb, logit_max), k[1:] - 1)  # 1 ulp lower: not
+        want = torch.sigmoid(-logit_max + k[1:].double() * (2 * logit_max / nb))
+        torch.testing.assert_close(edges[1:], want, rtol=1e-13, atol=0)
+    # float32 scores bin by their exact value, like float64 ones
+    p = torch.rand(10000, generator=torch.Generator().manual_seed(0)) ** 8
+    assert torch.equal(logit_bin_index(p, 10000, L), logit_bin_index(p.double(), 10000, L))
+    assert torch.equal(logit_bin_index(p, 10000, L), _quantise(p.double(), 10000).int())
+    with pytest.raises(ValueError, match="logit_max"):
+        OccupancyAP(2, 100, logit_max=40.0)
+
+
+@pytest.mark.parametrize(
+    "bad", [0.5, 2.0, -1.0, float("nan"), float("inf"), torch.tensor(2), torch.tensor(-1)]
+)
+def test_target_must_be_zero_one(bad) -> None:
+    probs, target = _data(10, T=2)
+    metric = OccupancyAP(2, 100)
+    wrong = target.long() if isinstance(bad, Tensor) else target.double()
+    wrong[0, 1, 2, 2] = bad
+    with pytest.raises(ValueError, match=r"OccupancyAP: target must hold only 0 and 1"):
+        metric.update(probs, wrong)
+    assert metric.pos_hist.sum() + metric.neg_hist.sum() == 0  # nothing counted
+    # bool, integer and float 0/1 targets are the same thing
+    metric.update(probs, target)
+    for ok in (target.long(), target.to(torch.uint8), target.float(), target.double()):
+        m = OccupancyAP(2, 100)
+        m.update(probs, ok)
+        assert torch.equal(m.pos_hist, metric.pos_hist) and torch.equal(m.neg_hist, metric.neg_hist)

@@ -195,3 +195,38 @@ def test_frames_with_zero_or_one_actor_and_gradients(name):
 def test_scene_to_actor_needs_the_scene_node():
     with pytest.raises(ValueError, match="scene node"):
         SAGNNHead(6, SCENE, ACTOR, 3, actor_scene=False, scene_actor=True)
+
+
+@pytest.mark.parametrize("name", ["sagnn", "sagnn_no_s2a"])
+def test_untrained_scene_node_outputs_p_agg(name):
+    """The residual's last layer starts at zero: scene = P_agg clamped to [floor, 1 - floor]."""
+    net = head(name, scene_floor=1e-4)
+    torch.manual_seed(1)
+    context = torch.randn(2, 6, *SCENE.shape)
+    boxes = torch.tensor(
+        [[0.0, 0.0, 0.3, 0.6, 0.6], [4.0, -3.0, 2.0, 0.6, 0.6], [1, 1, 0, 0.6, 0.6]]
+    )
+    out = net(context, boxes, torch.tensor([0, 0, 1]))
+    assert out.p_agg.amax() > 1e-3  # the check below is not on an all-floor map
+    torch.testing.assert_close(out.scene, out.p_agg.clamp(1e-4, 1 - 1e-4), rtol=1e-5, atol=1e-7)
+    # and training moves it: the residual's last layer gets a gradient
+    out.scene.sum().backward()
+    assert net.o_scene[-1].weight.grad.abs().sum() > 0
+
+
+def test_frame_without_actors_gets_the_same_scene_alone_or_batched():
+    """The scene rounds run on an empty canvas whether or not other frames have actors."""
+    net = head("sagnn")
+    with torch.no_grad():  # a non-zero residual, so the scene state reaches the output
+        net.o_scene[-1].weight.normal_(0.0, 0.5)
+    torch.manual_seed(2)
+    context = torch.randn(2, 6, *SCENE.shape)
+    boxes = torch.tensor([[2.0, 1.0, 0.0, 0.6, 0.6]])
+    with torch.no_grad():
+        batched = net(context, boxes, torch.tensor([1])).scene[0]
+        alone = net(context[:1], boxes[:0], torch.zeros(0, dtype=torch.long)).scene[0]
+    torch.testing.assert_close(alone, batched, rtol=1e-5, atol=1e-6)
+    with torch.no_grad():  # the rounds matter: skipping U_scene gives another output
+        net.rounds = 0
+        skipped = net(context[:1], boxes[:0], torch.zeros(0, dtype=torch.long)).scene[0]
+    assert (skipped - batched).abs().max() > 1e-3

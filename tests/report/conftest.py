@@ -11,7 +11,7 @@ fcn_coordconv  0: .28                  one seed: "28.00", no test
 stgat          0: .10  1: .14          paired t over two common seeds
 spagnn         3: .20  4: .22          no common seed: Welch t
 drfnet         0..2, NLL null at 0     NaN seed: "(n=2)"
-sagnn_ss       0: .36  1: .40          scheduled-sampling reference
+sagnn_no_ss    0: .36  1: .40          the w/o SS row (vs sagnn, with SS)
 sagnn_w1-1-1-1 0..2                    a λ row
 extra          0                       in no table: ignored
 ============== ======================= =====================================
@@ -38,7 +38,7 @@ AVG_MAP: dict[str, dict[int, float]] = {
     "stgat": {0: 0.10, 1: 0.14},
     "spagnn": {3: 0.20, 4: 0.22},
     "drfnet": {0: 0.21, 1: 0.23, 2: 0.25},
-    "sagnn_ss": {0: 0.36, 1: 0.40},
+    "sagnn_no_ss": {0: 0.36, 1: 0.40},
     "sagnn_w1-1-1-1": {0: 0.31, 1: 0.33, 2: 0.32},
     "extra": {0: 0.5},
 }

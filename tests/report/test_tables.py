@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import ast
 import csv
+import dataclasses
 import json
 import re
 import statistics
@@ -105,9 +106,9 @@ def test_p_values_are_scipys(built) -> None:
     md = (out / "ablation.md").read_text()
     assert f"Δ -5.00, p={paired:.3g}" in md and "n/a: one seed" in md
     assert paired < 0.05 and f"FCN Avg. mAP (p={paired:.3g})" in md
-    ss = stats.ttest_rel([0.30, 0.32], [0.36, 0.40]).pvalue  # sagnn (fallback) vs sagnn_ss
+    ss = stats.ttest_rel([0.36, 0.40], [0.30, 0.32]).pvalue  # sagnn_no_ss vs sagnn (with SS)
     assert ss > 0.05
-    assert f"Δ -7.00, p={ss:.3g} (n.s.)" in (out / "scheduled_sampling.md").read_text()
+    assert f"Δ +7.00, p={ss:.3g} (n.s.)" in (out / "scheduled_sampling.md").read_text()
 
 
 def test_flat_metrics_for_dvc(built) -> None:
@@ -174,15 +175,23 @@ def test_csv_parses_back(built) -> None:
     ]  # fmt: skip
 
 
-def test_scheduled_sampling_prefers_detections_only_variant(fake_eval, tmp_path) -> None:
+def test_fallback_variant_fills_a_row_and_says_so(fake_eval, tmp_path, monkeypatch) -> None:
+    spec = tables.TABLES[3]  # scheduled sampling: give its w/o SS row a fallback variant
+    row = dataclasses.replace(spec.rows[0], variants=("sagnn_gt", "sagnn_no_ss"))
+    patched = dataclasses.replace(spec, rows=(row, *spec.rows[1:]))
+    monkeypatch.setitem(
+        tables.TABLE_SETS, "simtown", (*tables.TABLES[:3], patched, *tables.TABLES[4:])
+    )
+    monkeypatch.setitem(tables.FALLBACK_NOTES, "sagnn_no_ss", "why it stands in")
     out = tmp_path / "t1"
     res = tables.make_tables(fake_eval.root, out, fake_eval.paper)
-    assert res[3].rows[0].variant == "sagnn"  # fallback, said so in the footnote
-    assert "filled by `sagnn` (curriculum=gt_only" in (out / "scheduled_sampling.md").read_text()
-    fake_eval.add("sagnn_no_ss", 0)
-    fake_eval.add("sagnn_no_ss", 1)
-    res = tables.make_tables(fake_eval.root, out, fake_eval.paper)
     assert res[3].rows[0].variant == "sagnn_no_ss"
+    text = (out / "scheduled_sampling.md").read_text()
+    assert "filled by `sagnn_no_ss` (why it stands in); `sagnn_gt` was not evaluated" in text
+    fake_eval.add("sagnn_gt", 0)
+    fake_eval.add("sagnn_gt", 1)
+    res = tables.make_tables(fake_eval.root, out, fake_eval.paper)
+    assert res[3].rows[0].variant == "sagnn_gt"
     assert "filled by" not in (out / "scheduled_sampling.md").read_text()
 
 

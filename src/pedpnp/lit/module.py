@@ -5,6 +5,20 @@ on the model's own detections (per frame, by the curriculum). Detections are mat
 within ``match_radius`` to get motion targets; unmatched detections stay in the head's input (they
 are graph nodes for SA-GNN) but carry no motion loss. Validation and test use detections only: the
 model never reads a ``gt_*`` field to make its predictions there.
+
+Operating point (``detection.operating_point``; the paper's "detection threshold given by the
+desired common recall"): with ``recall`` (the default), each validation pass finds the score at
+which the detector reaches ``metrics.recall_point`` of the detectable pedestrians and stores it in
+the buffer ``op_threshold`` (saved with every checkpoint). Every later pass, training's detection
+frames included, and the test of that checkpoint keep only the detections at or above it: the
+head's boxes, the graph, P_agg, the baselines' scene occupancy and every motion and
+undetected-occupancy metric see the cut set; detection AP is scored on all detections (its PR curve
+is what the threshold is read from). A validation pass uses the threshold of the previous one, so
+the first pass of a run, and any run in which the recall point was never reached, keeps every
+detection at or above ``detection.score_threshold`` (a warning says so once; ``op_found`` = 0 in
+the metrics). ``fixed`` is the earlier protocol: every detection at or above
+``detection.score_threshold`` feeds everything, and the motion metrics take their own recall-point
+threshold on the evaluated split.
 """
 
 from __future__ import annotations
@@ -17,13 +31,14 @@ from typing import Any
 import lightning as L
 import torch
 from torch import Tensor, nn
-from torchmetrics import MeanMetric
+from torchmetrics import MeanMetric, SumMetric
 
 from pedpnp.data.types import Batch
 from pedpnp.geometry import BEVGrid, world_to_actor
 from pedpnp.lit.callbacks import NonFiniteLossError
 from pedpnp.lit.curriculum import Curriculum
 from pedpnp.losses import (
+    REDUCTIONS,
     LossWeights,
     detection_class_loss,
     detection_reg_loss,
@@ -32,10 +47,12 @@ from pedpnp.losses import (
 )
 from pedpnp.metrics import (
     DetectionAP,
+    MissedCoverage,
     MotionAtRecall,
     MotionNLL,
     OccupancyAP,
     OccupancyCalibration,
+    OperatingPoint,
     UndetectedOccupancy,
     greedy_match,
 )
@@ -45,6 +62,7 @@ from pedpnp.precision import full_precision
 
 log = logging.getLogger(__name__)
 NAN_POLICIES = ("stop", "skip")
+OPERATING_POINTS = ("recall", "fixed")
 
 METRIC_DEFAULTS: dict[str, Any] = {
     "ap_thresholds": (0.5,),  # detection AP centre distances (m)
@@ -55,6 +73,7 @@ METRIC_DEFAULTS: dict[str, Any] = {
     "figures_every_n_epochs": 0,  # N > 0 every N val epochs; 0 last epoch only; < 0 never
     "num_panels": 2,  # qualitative BEV frames kept per figure epoch
     "dt": None,  # seconds per step, for figure labels (None: steps)
+    "coverage_threshold": 0.5,  # missed-pedestrian coverage: a cell counts at this probability
 }
 
 
@@ -80,7 +99,8 @@ class PnPModule(L.LightningModule):
         actor_grid: the RoI grid in the actor frame.
         detection: ``pos_radius``, ``min_points`` (pedestrians with fewer LiDAR points are not
             detection targets and not counted by detection AP), ``score_threshold``,
-            ``nms_radius``, ``max_detections``, ``pre_nms_top_k``, ``box_size``, ``header_width``.
+            ``nms_radius``, ``max_detections``, ``pre_nms_top_k``, ``box_size``, ``header_width``,
+            ``operating_point`` (``recall`` | ``fixed``, see the module docstring).
         match_radius: centre distance for detection-to-truth matching (motion targets, metrics).
         ap_thresholds: detection-AP distance thresholds (kept for callers that pass no ``metrics``).
         metrics: the config's ``metrics`` block (see :data:`METRIC_DEFAULTS`); wins over
@@ -89,6 +109,7 @@ class PnPModule(L.LightningModule):
             :class:`~pedpnp.lit.callbacks.NonFiniteLossError` naming the term and the global step
             (before any update, so the weights are the last good ones); ``skip`` drops that
             step's update with a warning and counts it in ``train/skipped_steps``.
+        loss_reduction: ``sum`` (the paper's sums, per frame) or ``mean`` (see :mod:`pedpnp.losses`).
 
     Evaluation (val and test) logs the flat keys of :meth:`summary` under ``{stage}/`` and keeps
     the last results in ``self.results[stage]`` (scalars, curves, qualitative panels) for
@@ -113,16 +134,31 @@ class PnPModule(L.LightningModule):
         ap_thresholds: tuple[float, ...] = (0.5,),
         metrics: dict[str, Any] | None = None,
         nan_policy: str = "stop",
+        loss_reduction: str = "mean",
     ) -> None:
         super().__init__()
         if nan_policy not in NAN_POLICIES:
             raise ValueError(f"nan_policy = {nan_policy!r}: allowed: {', '.join(NAN_POLICIES)}")
+        if loss_reduction not in REDUCTIONS:
+            raise ValueError(
+                f"loss.reduction = {loss_reduction!r}: allowed: {', '.join(REDUCTIONS)}"
+            )
+        self.loss_reduction = loss_reduction
         self.nan_policy = nan_policy
         self.skipped_steps = 0
         self.backbone = backbone(lidar_channels=lidar_channels, map_channels=map_channels)
         self.scene_grid = input_grid.scaled(self.backbone.stride)
         self.input_grid, self.actor_grid = input_grid, actor_grid
         self.det_cfg = dict(detection)
+        self.operating_point = self.det_cfg.pop("operating_point", "recall")
+        if self.operating_point not in OPERATING_POINTS:
+            raise ValueError(
+                f"detection.operating_point = {self.operating_point!r}: allowed: "
+                f"{', '.join(OPERATING_POINTS)}"
+            )
+        # the recall-point score found on the last validation pass; NaN: none found yet
+        self.register_buffer("op_threshold", torch.tensor(math.nan))
+        self._op_warned = False
         self.detector = DetectionHeader(
             self.backbone.out_channels, self.det_cfg.pop("header_width", 128)
         )
@@ -137,6 +173,7 @@ class PnPModule(L.LightningModule):
         self.num_steps = num_steps
         cfg = {**METRIC_DEFAULTS, "ap_thresholds": tuple(ap_thresholds), **(metrics or {})}
         self.metric_cfg = cfg
+        cover = float(cfg["coverage_threshold"])
         self.metrics = nn.ModuleDict(
             {
                 stage: nn.ModuleDict(
@@ -151,8 +188,13 @@ class PnPModule(L.LightningModule):
                             num_steps, actor_grid, cfg["recall_point"], cfg["min_rmse_top_m"]
                         ),
                         "undetected": UndetectedOccupancy(num_steps, actor_grid),
+                        "op": OperatingPoint(cfg["recall_point"]),
+                        # scene output and P_agg on the pedestrians no kept detection matched
+                        "missed_scene": MissedCoverage(num_steps, self.scene_grid, cover),
+                        "missed_agg": MissedCoverage(num_steps, self.scene_grid, cover),
                         # share of occupied pixels: the AP of an uninformed predictor
                         "occupied": MeanMetric(),
+                        "frames": SumMetric(),
                     }
                 )
                 for stage in ("val", "test")
@@ -177,14 +219,53 @@ class PnPModule(L.LightningModule):
             max_detections=cfg.get("max_detections", 64),
         )
 
-    def forward(self, lidar: Tensor, map_raster: Tensor) -> tuple[Detections, HeadOutput]:
-        """Detections and forecasts from sensor data alone (the evaluation path)."""
+    def operating_threshold(self) -> float:
+        """The score below which detections are dropped before the head: the recall-point
+        threshold of the last validation pass, else ``detection.score_threshold`` (keep all)."""
+        lowest = float(self.det_cfg.get("score_threshold", 0.05))
+        tau = float(self.op_threshold)
+        if self.operating_point == "fixed" or math.isnan(tau):
+            return lowest
+        return max(tau, lowest)
+
+    @staticmethod
+    def cut(det: Detections, threshold: float) -> Detections:
+        """The detections scoring at least ``threshold``."""
+        keep = det.scores >= threshold
+        if bool(keep.all()):
+            return det
+        return Detections(det.boxes[keep], det.scores[keep], det.batch_idx[keep])
+
+    def infer(self, lidar: Tensor, map_raster: Tensor) -> tuple[Detections, Detections, HeadOutput]:
+        """``(all detections, detections at the operating point, forecasts from the latter)``."""
         context = self.backbone(lidar, map_raster)
         scores, offsets = self.detector(context)
-        det = self.detect(scores, offsets)
-        return det, self.head(context, det.boxes, det.batch_idx)
+        det_all = self.detect(scores, offsets)
+        det = self.cut(det_all, self.operating_threshold())
+        return det_all, det, self.head(context, det.boxes, det.batch_idx)
+
+    def forward(self, lidar: Tensor, map_raster: Tensor) -> tuple[Detections, HeadOutput]:
+        """Detections at the operating point and their forecasts, from sensor data alone."""
+        _, det, out = self.infer(lidar, map_raster)
+        return det, out
 
     # -- training ----------------------------------------------------------------------------
+    def on_fit_start(self) -> None:
+        """Fit the scheduled-sampling lengths to this run (``curriculum.fit_fraction``)."""
+        total = int(self.trainer.estimated_stepping_batches)
+        fitted = self.curriculum.fitted(total)
+        if fitted is not self.curriculum:
+            log.info(
+                "curriculum fitted to %d steps: 100 %% ground truth for %d steps, then -%g every "
+                "%d; detections only from step %d",
+                total,
+                fitted.warmup_steps,
+                fitted.drop,
+                fitted.step_every,
+                fitted.floor_step,
+            )
+        self.curriculum = fitted
+
     def _detectable(self, batch: Batch) -> Tensor:
         return batch.gt_num_points >= self.det_cfg.get("min_points", 1)
 
@@ -213,15 +294,18 @@ class PnPModule(L.LightningModule):
             b,
             pos_radius=self.det_cfg.get("pos_radius", 0.75),
         )
+        red = self.loss_reduction
         terms = {
-            "class": detection_class_loss(scores, targets.labels, self.hn_ratio),
-            "reg": detection_reg_loss(offsets, targets.offsets, targets.labels),
+            "class": detection_class_loss(scores, targets.labels, self.hn_ratio, reduction=red),
+            "reg": detection_reg_loss(offsets, targets.offsets, targets.labels, reduction=red),
         }
         boxes, frame_of, future, valid = self._training_boxes(batch, scores, offsets)
         out = self.head(context, boxes, frame_of)
         per_step, applies = out.motion.loss_world(future, boxes[:, :3])
-        terms["pred"] = motion_nll_loss(per_step, valid & applies)
-        terms["scene"] = scene_occupancy_loss(out.scene, batch.occupancy, self.hn_ratio)
+        terms["pred"] = motion_nll_loss(per_step, valid & applies, b, reduction=red)
+        terms["scene"] = scene_occupancy_loss(
+            out.scene, batch.occupancy, self.hn_ratio, reduction=red
+        )
         loss = self.weights.total(terms)
         bad = self._first_nonfinite({**terms, "total": loss})
         if bad is not None:
@@ -257,16 +341,20 @@ class PnPModule(L.LightningModule):
     ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """Boxes for the prediction head per the curriculum, with their motion targets.
 
+        Ground-truth frames feed the labelled pedestrians ``curriculum.gt_boxes`` selects;
+        detection frames the model's detections at the operating point.
         Returns ``boxes (N', 5)``, ``batch_idx (N',)``, ``future (N', T, 2)``, ``valid (N', T)``.
         """
         use_gt = self.curriculum.draw(self.global_step, batch.num_frames).to(scores.device)
         gt_keep = use_gt[batch.batch_idx]
+        if self.curriculum.gt_boxes == "detectable":
+            gt_keep = gt_keep & self._detectable(batch)
         boxes, frames = [batch.gt_boxes[gt_keep]], [batch.batch_idx[gt_keep]]
         futures, valids = [batch.gt_future[gt_keep]], [batch.gt_future_valid[gt_keep]]
         if not use_gt.all():
             with torch.no_grad():
                 det = self.detect(scores.detach(), offsets.detach())
-            keep = ~use_gt[det.batch_idx]
+            keep = ~use_gt[det.batch_idx] & (det.scores >= self.operating_threshold())
             det = Detections(det.boxes[keep], det.scores[keep], det.batch_idx[keep])
             match = self._match(det, batch)
             matched = match >= 0
@@ -283,18 +371,28 @@ class PnPModule(L.LightningModule):
 
     # -- evaluation --------------------------------------------------------------------------
     def _eval_step(self, batch: Batch, stage: str) -> None:
-        det, out = self(batch.lidar, batch.map)
+        det_all, det, out = self.infer(batch.lidar, batch.map)
         with full_precision(batch.lidar.device):  # the network may run in bf16, scoring does not
-            self._score(batch, det, out, stage)
+            self._score(batch, det, out, stage, det_all)
 
-    def _score(self, batch: Batch, det: Detections, out: HeadOutput, stage: str) -> None:
-        """Update ``stage``'s metrics (and figure panels) with one batch's outputs."""
+    def _score(
+        self,
+        batch: Batch,
+        det: Detections,
+        out: HeadOutput,
+        stage: str,
+        det_all: Detections | None = None,
+    ) -> None:
+        """Update ``stage``'s metrics (and figure panels) with one batch's outputs: ``det`` the
+        detections at the operating point (the head's input), ``det_all`` every decoded detection
+        (detection AP and the operating point; default ``det``)."""
         metrics = self.metrics[stage]
+        det_all = det if det_all is None else det_all
         detectable = self._detectable(batch)
         metrics["det"].update(
-            det.boxes[:, :2],
-            det.scores,
-            det.batch_idx,
+            det_all.boxes[:, :2],
+            det_all.scores,
+            det_all.batch_idx,
             batch.gt_boxes[:, :2],
             batch.batch_idx,
             gt_ignore=~detectable,
@@ -302,6 +400,7 @@ class PnPModule(L.LightningModule):
         metrics["scene"].update(out.scene, batch.occupancy)
         metrics["calib"].update(out.scene, batch.occupancy)
         metrics["occupied"].update(batch.occupancy.float().mean(), weight=batch.occupancy.numel())
+        metrics["frames"].update(float(batch.num_frames))
         pmf, poses = out.motion.pmf(), det.boxes[:, :3]
         agg = out.p_agg.clamp(0.0, 1.0)
         metrics["agg"].update(agg, batch.occupancy)
@@ -309,6 +408,15 @@ class PnPModule(L.LightningModule):
         # Motion: true positives are detections matched to detectable truths (the positives of
         # detection AP and of the recall point), futures taken into each detection's frame.
         pos_idx = torch.nonzero(detectable)[:, 0]
+        m_all = greedy_match(
+            det_all.boxes[:, :2],
+            det_all.scores,
+            det_all.batch_idx,
+            batch.gt_boxes[pos_idx, :2],
+            batch.batch_idx[pos_idx],
+            self.match_radius,
+        )
+        metrics["op"].update(det_all.scores, m_all >= 0, int(detectable.sum()))
         m = greedy_match(
             det.boxes[:, :2],
             det.scores,
@@ -339,6 +447,13 @@ class PnPModule(L.LightningModule):
         matched = torch.zeros(batch.gt_boxes.shape[0], dtype=torch.bool, device=poses.device)
         matched[match_all[match_all >= 0]] = True
         missed = ~matched
+        for name, probs in (("missed_scene", out.scene), ("missed_agg", agg)):
+            metrics[name].update(
+                probs.clamp(0.0, 1.0),
+                batch.gt_future[missed],
+                batch.gt_future_valid[missed],
+                batch.batch_idx[missed],
+            )
         metrics["undetected"].update(
             pmf,
             poses,
@@ -424,7 +539,7 @@ class PnPModule(L.LightningModule):
             v[f"{name}_final_map"] = float(res["final_map"])
             for t in range(T):
                 v[f"{name}_ap_step{t + 1}"] = float(res["ap_per_step"][t])
-            # recall at the lowest non-zero threshold (1 / ap_bins), mean over steps
+            # recall at the lowest threshold above the bottom bin (p >= ~1e-7), mean over steps
             v[f"{name}_max_recall"] = float(curves[name]["recall"][:, 1].nanmean())
         v["scene_base_rate"] = float(metrics["occupied"].compute())
         calib = metrics["calib"].compute()
@@ -433,7 +548,21 @@ class PnPModule(L.LightningModule):
         curves["calibration"] = {
             k: calib[k] for k in ("bin_accuracy", "bin_confidence", "bin_count")
         }
-        mr = metrics["motion_at_recall"].compute()
+        # the operating point: the threshold this pass applied, what it reached on this split,
+        # and the recall-point threshold of this split (on validation: the next pass's)
+        applied = self.operating_threshold()
+        v["op_threshold"] = applied
+        v["op_found"] = float(self.operating_point == "recall" and not self.op_threshold.isnan())
+        at = metrics["op"].at(applied)
+        v["op_recall"], v["op_precision"] = at["recall"], at["precision"]
+        frames = float(metrics["frames"].compute())
+        v["op_detections_per_frame"] = at["detections"] / frames if frames else math.nan
+        op = metrics["op"].compute()
+        v["det_recall_point_threshold"] = float(op["threshold"])
+        v["det_max_recall"] = float(op["max_recall"])
+        motion_at_recall = metrics["motion_at_recall"]
+        motion_at_recall.fixed_threshold = applied if self.operating_point == "recall" else None
+        mr = motion_at_recall.compute()
         m_top = int(self.metric_cfg["min_rmse_top_m"])
         for key, name in (
             ("nll", "nll"),
@@ -456,6 +585,15 @@ class PnPModule(L.LightningModule):
         for t in range(T):
             v[f"undetected_occupancy_step{t + 1}"] = float(und["per_step"][t])
         v["undetected_count"] = float(und["count"])
+        for name in ("scene", "agg"):
+            cov = metrics[f"missed_{name}"].compute()
+            for key, out_key in (("mean_prob", "prob"), ("recall", "recall")):
+                v[f"missed_{name}_{out_key}"] = float(cov[key])
+                v[f"missed_{name}_{out_key}_final"] = float(cov[f"{key}_final"])
+                for t in range(T):
+                    v[f"missed_{name}_{out_key}_step{t + 1}"] = float(cov[f"{key}_per_step"][t])
+        v["missed_pairs"] = float(cov["count"])
+        v["missed_pedestrians"] = float(cov["num_missed"])
         return v, curves
 
     def _log_epoch(self, stage: str) -> None:
@@ -491,6 +629,26 @@ class PnPModule(L.LightningModule):
 
     def on_validation_epoch_end(self) -> None:
         self._log_epoch("val")
+        if self._trainer is None or not self._trainer.sanity_checking:
+            self.update_operating_point(self.results["val"]["scalars"])
+
+    def update_operating_point(self, val_scalars: dict[str, float]) -> None:
+        """Store the recall-point threshold of a validation pass (``recall`` mode only); the next
+        passes and the test of the checkpoint saved after it cut detections there."""
+        if self.operating_point != "recall":
+            return
+        tau = val_scalars["det_recall_point_threshold"]
+        self.op_threshold.fill_(tau)
+        if math.isnan(tau) and not self._op_warned:
+            self._op_warned = True
+            log.warning(
+                "operating point: the detector did not reach recall %.2f on validation (max "
+                "recall %.3f); the next pass keeps every detection >= detection.score_threshold "
+                "(%g) and reports op_found = 0",
+                self.metric_cfg["recall_point"],
+                val_scalars["det_max_recall"],
+                self.det_cfg.get("score_threshold", 0.05),
+            )
 
     def on_test_epoch_end(self) -> None:
         self._log_epoch("test")

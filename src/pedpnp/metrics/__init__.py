@@ -1,18 +1,22 @@
 """Evaluation metrics; every one is a torchmetrics ``Metric`` with DDP-reducible states."""
 
 from pedpnp.metrics.calibration import OccupancyCalibration, calibration_errors
+from pedpnp.metrics.coverage import MissedCoverage
 from pedpnp.metrics.detection import DetectionAP, interpolated_average_precision
 from pedpnp.metrics.matching import greedy_match
 from pedpnp.metrics.motion import MotionAtRecall, MotionNLL, motion_errors, recall_threshold
 from pedpnp.metrics.occupancy import OccupancyAP, binned_average_precision, exact_average_precision
+from pedpnp.metrics.operating_point import OperatingPoint
 from pedpnp.metrics.undetected import UndetectedOccupancy, forecast_probability_at
 
 __all__ = [
     "DetectionAP",
+    "MissedCoverage",
     "MotionAtRecall",
     "MotionNLL",
     "OccupancyAP",
     "OccupancyCalibration",
+    "OperatingPoint",
     "UndetectedOccupancy",
     "binned_average_precision",
     "calibration_errors",

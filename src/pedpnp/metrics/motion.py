@@ -163,10 +163,17 @@ class MotionAtRecall(Metric):
     * ``threshold`` (``tau``), ``recall`` (achieved, >= the target), ``precision`` at ``tau``
       (over all detections kept), ``num_gt``.
 
+    ``fixed_threshold`` (attribute, default None) replaces the search for ``tau``: the caller sets
+    it when the detections were already cut at an operating point found elsewhere (validation), so
+    the means cover every true positive at or above it (``-inf``: all of them) and ``recall`` /
+    ``precision`` are what that threshold reached on this set.
+
     Edge cases: no truth, or the target recall never reached -> ``threshold`` NaN, every mean NaN,
     counts 0 (the comparison point does not exist; it is not silently moved). A mean over no pair
     is NaN. NaN scores, pmfs or targets of true positives raise ``ValueError``.
     """
+
+    fixed_threshold: float | None = None
 
     is_differentiable = False
     higher_is_better = False
@@ -256,7 +263,11 @@ class MotionAtRecall(Metric):
         T = self.num_steps
         num_gt = int(self.num_gt)
         tp_score = self._cat("tp_score").double()
-        tau = recall_threshold(tp_score, num_gt, self.recall)
+        tau = (
+            recall_threshold(tp_score, num_gt, self.recall)
+            if self.fixed_threshold is None
+            else float(self.fixed_threshold)
+        )
         keep = (
             tp_score >= tau if not math.isnan(tau) else torch.zeros_like(tp_score, dtype=torch.bool)
         )

@@ -7,7 +7,12 @@ import torch
 from torch import Tensor
 from torchmetrics import Metric
 
-from pedpnp.metrics._checks import bin_index, check_probabilities
+from pedpnp.metrics._checks import (
+    check_binary,
+    check_probabilities,
+    logit_bin_edges,
+    logit_bin_index,
+)
 
 
 def exact_average_precision(scores: np.ndarray | Tensor, labels: np.ndarray | Tensor) -> float:
@@ -42,13 +47,13 @@ def exact_average_precision(scores: np.ndarray | Tensor, labels: np.ndarray | Te
 
 
 def binned_average_precision(pos_hist: Tensor, neg_hist: Tensor) -> Tensor:
-    """AP from score histograms; ``(..., num_bins)`` counts over ascending equal-width bins.
+    """AP from score histograms; ``(..., num_bins)`` counts over ascending score bins (any edges).
 
     Thresholds are the bin lower edges visited from the top bin down (a pixel is predicted positive
-    at threshold ``k / num_bins`` when its bin index is ``>= k``), so this is exactly
-    :func:`exact_average_precision` of the scores quantised to their bins:
-    ``AP = sum_k pos_k / P * TP_k / (TP_k + FP_k)`` with ``TP_k``, ``FP_k`` the counts in bins
-    ``>= k``. Returns ``(...)`` float64; 0 where there is no positive.
+    at the lower edge of bin ``k`` when its bin index is ``>= k``), so this is exactly
+    :func:`exact_average_precision` of the scores quantised to their bins (each bin one tied
+    score): ``AP = sum_k pos_k / P * TP_k / (TP_k + FP_k)`` with ``TP_k``, ``FP_k`` the counts in
+    bins ``>= k``. Returns ``(...)`` float64; 0 where there is no positive.
     """
     pos = torch.flip(pos_hist.double(), [-1])
     neg = torch.flip(neg_hist.double(), [-1])
@@ -65,18 +70,46 @@ class OccupancyAP(Metric):
     """Per-step scene-occupancy AP over every valid pixel of every frame.
 
     States are two ``(num_steps, num_bins)`` long histograms (``sum`` reduce) of positive and
-    negative pixels over equal-width probability bins ``[k/n, (k+1)/n)`` (1.0 goes in the top bin),
-    so memory is constant in the number of pixels. AP per step is :func:`binned_average_precision`,
-    scikit-learn's step-wise definition applied to the scores rounded down to their bin. Ranking
-    inside a bin is lost (all its pixels become one tied threshold), which is why many bins are
-    needed: with the default 10000 the AP agrees with the exact value to ~1e-3 or better, whereas
-    e.g. 11 bins can be off by several points.
+    negative pixels, so memory is constant in the number of pixels. The bins are uniform in logit
+    space (:func:`~pedpnp.metrics._checks.logit_bin_index`): bin ``k`` holds
+    ``logit(p) = log(p / (1 - p))`` in ``[-L + k w, -L + (k + 1) w)`` with ``L = logit_max``
+    (default 16) and ``w = 2 L / num_bins`` (0.0032 for the default 10000 bins); logits below
+    ``-L`` (``p < 1.1e-7``, and ``p = 0``) go in the bottom bin, those from ``L - w`` up
+    (``p > 1 - 1.1e-7``, and ``p = 1``) in the top one. AP per step is
+    :func:`binned_average_precision`, scikit-learn's step-wise definition applied to the scores
+    rounded down to their bin.
+
+    Why logit bins: a confident model (a trained occupancy head: negatives' logits around -13 to
+    -9, i.e. ``p`` of 2e-6 to 1e-4) puts nearly every pixel below 1e-4, where equal-width
+    probability bins ``[k/n, (k+1)/n)`` lumped them all into the first bin and the AP came out
+    2.5e-2 to 5e-2 low. A logit bin has constant relative width in ``p`` near 0 (``w``, 0.32 %) and
+    in ``1 - p`` near 1, so the resolution follows the scores wherever they sit; near ``p = 1/2`` a
+    bin is ``w / 4 = 8e-4`` wide, coarser than 1e-4 equal-width bins but still accurate (below). A
+    hybrid (log-probability bins below some ``p``, linear above) would buy a little resolution in
+    the middle at the cost of a second split parameter and a kinked grid; the logit grid already
+    stays within 1e-3 everywhere tested. Clamping at ``+-L`` only ties pixels beyond
+    ``1.1e-7`` / ``1 - 1.1e-7`` (a float32 sigmoid saturates to 1 above logit ~16.6 anyway); ties
+    among negatives alone there cost nothing, as AP only evaluates precision at positives.
+
+    Accuracy: ranking inside a bin is lost (its pixels become one tied threshold whose precision
+    counts the whole bin), so where precision falls with the score the binned AP comes out low by
+    about half the change of precision across one bin, ``~ w / 2 * E_pos |d precision / d logit|``;
+    it scales with ``w``, so with fewer bins it grows (11 bins are off by several points). With the defaults, measured
+    against scikit-learn's exact ``average_precision_score``: ``|error| <= 3e-4`` on confident
+    outputs (negatives' logits U(-13, -9) or N(-11, 1), 1 % positives a few logits higher, or
+    overlapping them heavily) and ``<= 5e-4`` on moderate ones (logits N(-1 + 1.5 y, 1), 20 k
+    pixels a step); the tests assert ``< 1e-3``.
 
     ``compute()`` returns ``{"ap_per_step": (T,), "avg_map": mean over steps,
     "final_map": last step}`` (float64; a step without positives has AP 0, like scikit-learn
     >= 1.3; all pixels positive gives 1). :meth:`curves` gives the PR and recall-vs-threshold
-    curves. Probabilities of exactly 0 and 1 land in the bottom and top bins; NaN or values outside
-    [0, 1] raise ``ValueError``. Nothing updated: every AP is 0.
+    curves. NaN or probabilities outside [0, 1] raise ``ValueError``, and so do targets other than
+    0/1 (or bool). Nothing updated: every AP is 0.
+
+    Args:
+        num_steps: future steps ``T``.
+        num_bins: histogram bins per step (``metrics.ap_bins``).
+        logit_max: ``L``, the logit range ``[-L, L]`` the bins cover, in ``(0, 30]``.
     """
 
     is_differentiable = False
@@ -86,12 +119,17 @@ class OccupancyAP(Metric):
     pos_hist: Tensor
     neg_hist: Tensor
 
-    def __init__(self, num_steps: int, num_bins: int = 10000, **kwargs) -> None:
+    def __init__(
+        self, num_steps: int, num_bins: int = 10000, logit_max: float = 16.0, **kwargs
+    ) -> None:
         super().__init__(**kwargs)
         if num_steps < 1 or num_bins < 1:
             raise ValueError("OccupancyAP: num_steps and num_bins must be positive")
+        if not 0.0 < logit_max <= 30.0:  # beyond ~36 the top edges round to p = 1 in float64
+            raise ValueError(f"OccupancyAP: logit_max must lie in (0, 30], got {logit_max}")
         self.num_steps = int(num_steps)
         self.num_bins = int(num_bins)
+        self.logit_max = float(logit_max)
         shape = (self.num_steps, self.num_bins)
         self.add_state(
             "pos_hist", default=torch.zeros(shape, dtype=torch.long), dist_reduce_fx="sum"
@@ -105,7 +143,8 @@ class OccupancyAP(Metric):
 
         Args:
             probs: ``(B, T, H, W)`` occupancy probabilities in [0, 1].
-            target: ``(B, T, H, W)`` {0, 1} (or bool) occupancy.
+            target: ``(B, T, H, W)`` occupancy, 0/1 (bool, integer or float) at every pixel, masked
+                ones included; anything else raises ``ValueError``.
             valid_mask: optional bool mask broadcastable to ``probs`` (e.g. ``(B, 1, H, W)``);
                 pixels where it is False are not counted.
         """
@@ -116,10 +155,11 @@ class OccupancyAP(Metric):
         if target.shape != probs.shape:
             raise ValueError(f"OccupancyAP: target {tuple(target.shape)} != {tuple(probs.shape)}")
         check_probabilities("OccupancyAP", probs)
+        check_binary("OccupancyAP", target)
         T, nb = self.num_steps, self.num_bins
         dev = self.pos_hist.device
         # One bincount over (label, step, bin): id = label * T * nb + step * nb + bin (int32).
-        idx = bin_index(probs.detach().to(dev), nb)
+        idx = logit_bin_index(probs.detach().to(dev), nb, self.logit_max)
         idx += (torch.arange(T, device=dev, dtype=torch.int32) * nb).view(1, T, 1, 1)
         idx.add_(target.detach().to(dev).to(torch.int32), alpha=T * nb)
         if valid_mask is not None:
@@ -136,11 +176,15 @@ class OccupancyAP(Metric):
     def curves(self) -> dict[str, Tensor]:
         """Precision-recall and recall-vs-threshold curves per step, from the histograms.
 
-        Returns float64 ``thresholds (nb,)`` (the bin lower edges ``k / nb``, ascending; a pixel is
-        predicted positive at ``thresholds[k]`` when its score is at least that, so
-        ``thresholds[0] = 0`` predicts everything), ``precision (T, nb)``, ``recall (T, nb)``
-        (NaN for a step without positives), ``num_pos (T,)`` and ``num_neg (T,)``. Precision is
-        1 where nothing is predicted positive (the curve's left end, as scikit-learn does).
+        Returns float64 ``thresholds (nb,)``: the bins' lower edges in probability space,
+        ascending (:func:`~pedpnp.metrics._checks.logit_bin_edges`: ``thresholds[0] = 0``, which
+        predicts everything, and ``thresholds[k] ~ sigmoid(-L + k w)``, so ``thresholds[1]`` is
+        the lowest threshold above the bottom bin, ~1.13e-7 with the defaults, and
+        ``thresholds[-1] ~ 1 - 1.13e-7``); a pixel is predicted positive at ``thresholds[k]``
+        exactly when its probability is at least that. Also ``precision (T, nb)``,
+        ``recall (T, nb)`` (NaN for a step without positives), ``num_pos (T,)`` and
+        ``num_neg (T,)``. Precision is 1 where nothing is predicted positive (the curve's left
+        end, as scikit-learn does).
         """
         pos, neg = self.pos_hist.double(), self.neg_hist.double()
         tp = torch.flip(torch.cumsum(torch.flip(pos, [-1]), -1), [-1])  # pixels with bin >= k
@@ -150,9 +194,8 @@ class OccupancyAP(Metric):
         precision = torch.where(denom > 0, tp / denom.clamp_min(1.0), torch.ones_like(tp))
         nan = torch.full_like(tp, float("nan"))
         recall = torch.where(num_pos[:, None] > 0, tp / num_pos[:, None].clamp_min(1.0), nan)
-        thresholds = torch.arange(self.num_bins, dtype=torch.float64, device=pos.device)
         return {
-            "thresholds": thresholds / self.num_bins,
+            "thresholds": logit_bin_edges(self.num_bins, self.logit_max, device=pos.device),
             "precision": precision,
             "recall": recall,
             "num_pos": num_pos,

@@ -11,9 +11,17 @@ state ``h_S (D_S, H_s, W_s)`` on the scene grid. Per round k:
 3. scene->actor (``scene_actor``): ``F_scene(RoIAlign_i(h_S^{k-1}) || h_i)``, then ``F_deconv_scene``
    and ``U_actor`` again (Algorithm 1 pools the scene state of the previous round).
 
-Outputs: ``O_actor(h_I^K)`` (``actor_layers`` 3x3 conv-GN-ReLU layers and a 1x1 conv) -> categorical logits per future step; ``P_agg`` aggregates the actor pmfs
-into the scene; with a scene node the scene occupancy is ``O_scene(h_S^K || P_agg)``, otherwise
-``P_agg`` itself.
+Outputs: ``O_actor(h_I^K)`` (``actor_layers`` 3x3 conv-GN-ReLU layers and a 1x1 conv) ->
+categorical logits per future step; ``P_agg`` aggregates the actor pmfs into the scene; with a scene
+node the scene occupancy is ``O_scene(h_S^K, P_agg)``, otherwise ``P_agg`` itself.
+
+``O_scene(h_S, P_agg)`` is read as a residual on P_agg's logit:
+``sigmoid(logit(clamp(P_agg, eps, 1 - eps)) + R(h_S || P_agg))`` with ``R`` a 3x3 conv-GN-ReLU and a
+1x1 conv whose weights and bias start at zero, so an untrained scene node outputs P_agg (clamped to
+``[scene_floor, 1 - scene_floor]``) and training moves it only where the scene loss says: above
+P_agg where the detector missed a pedestrian, below it where a forecast was wrong. A scene node
+that starts from a default-initialised conv (sigmoid(0) = 0.5 everywhere) spends its budget
+unlearning that start and ranks worse than its own input.
 
 The ablation ladder of the paper is this class with switches (``conf/model/*.yaml``):
 ``fcn`` (all off, no CoordConv), ``fcn_coordconv``, ``sagnn_no_scene`` (actor->actor only),
@@ -160,6 +168,7 @@ class SAGNNHead(nn.Module):
         actor_scene: bool = True,
         scene_actor: bool = True,
         actor_layers: int = 2,
+        scene_floor: float = 1e-4,
     ) -> None:
         super().__init__()
         if actor_grid.height != actor_grid.width:
@@ -168,6 +177,9 @@ class SAGNNHead(nn.Module):
             raise ValueError("SAGNNHead: scene_actor needs the scene node (actor_scene=true)")
         if rounds < 0:
             raise ValueError(f"SAGNNHead: rounds must be >= 0, got {rounds}")
+        if not 0.0 < scene_floor < 0.5:
+            raise ValueError(f"SAGNNHead: scene_floor must lie in (0, 0.5), got {scene_floor}")
+        self.scene_floor = scene_floor
         self.scene_grid, self.actor_grid, self.num_steps = scene_grid, actor_grid, num_steps
         self.rounds, self.neighbours, self.radius = rounds, neighbours, radius
         self.coordconv, self.message_channels = coordconv, message_channels
@@ -189,6 +201,8 @@ class SAGNNHead(nn.Module):
             self.o_scene = nn.Sequential(
                 conv_gn_relu(ds + num_steps, ds), nn.Conv2d(ds, num_steps, 1)
             )
+            nn.init.zeros_(self.o_scene[-1].weight)  # the residual starts at 0: scene = P_agg
+            nn.init.zeros_(self.o_scene[-1].bias)
         if scene_actor and rounds:
             self.f_scene = VectorEncoder(ds + d, message_channels, size)
             self.f_deconv_scene = VectorDecoder(message_channels, d, size)
@@ -229,6 +243,9 @@ class SAGNNHead(nn.Module):
         h_s = self.scene_init(context) if self.actor_scene else None
         if n == 0:  # GroupNorm refuses empty batches
             logits = context.new_zeros(0, self.num_steps, *self.actor_grid.shape)
+            if self.actor_scene:  # the scene rounds still run, on empty canvases
+                for _ in range(self.rounds):
+                    h_s = self.u_scene(torch.zeros_like(h_s), h_s)
         else:
             feats = rotated_roi_align(context, self.scene_grid, poses, batch_idx, self.actor_grid)
             if self.coordconv:
@@ -253,5 +270,6 @@ class SAGNNHead(nn.Module):
         )
         if not self.actor_scene:
             return HeadOutput(motion=motion, scene=p_agg, p_agg=p_agg)
-        scene = torch.sigmoid(upcast(self.o_scene(torch.cat([h_s, p_agg], 1))))
+        residual = upcast(self.o_scene(torch.cat([h_s, p_agg.to(h_s.dtype)], 1)))
+        scene = torch.sigmoid(torch.logit(p_agg.float(), eps=self.scene_floor) + residual)
         return HeadOutput(motion=motion, scene=scene, p_agg=p_agg)

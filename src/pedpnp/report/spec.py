@@ -6,12 +6,12 @@ tables (filled from ``data=nuscenes``); :data:`TABLE_SETS` picks one by the pipe
 Variant names are the folders of ``eval/`` (``eval/<variant>/seed<k>/``): the model names for the
 main and ablation tables (default loss and curriculum), ``sagnn_w<λ1>-<λ2>-<λ3>-<λ4>`` for the
 loss rows (``conf/loss/w*.yaml``; the paper's (1, 1, 1, 0.5) row is plain ``sagnn``, whose
-``conf/loss/default.yaml`` is that row), and for scheduled sampling ``sagnn_ss``
-(``curriculum=paper``) against ``sagnn_no_ss`` (``curriculum=none``: detections from the first
-step, which ``conf/curriculum/none.yaml`` and ``sweeps/scheduled_sampling.yaml`` take as the
-paper's "w/o SS"). Plain ``sagnn`` trains on ground-truth boxes only (``curriculum=gt_only``, the
-repository default), a different "without": it fills the "w/o SS" row only when ``sagnn_no_ss``
-was not evaluated, and the table's footnote then says so.
+``conf/loss/default.yaml`` is that row), and for scheduled sampling plain ``sagnn`` (the default
+``curriculum=paper``, as every other row) against ``sagnn_no_ss`` (``curriculum=none``: detections
+from the first step, which ``conf/curriculum/none.yaml`` and ``sweeps/scheduled_sampling.yaml``
+take as the paper's "w/o SS"), the one row that trains without scheduled sampling. A row may name
+fallback variants after its own; a row filled by one says so in its table's footnote
+(:data:`FALLBACK_NOTES`).
 
 Motion columns are the final-step values (``motion_*_final``): the paper reports "the final time
 step predictions (7 s)". ACE and MCE are the steps-pooled ``scene_ace`` / ``scene_mce``.
@@ -155,10 +155,10 @@ TABLES: tuple[TableSpec, ...] = (
             Row(
                 "SA-GNN w/o SS",
                 r"\textsc{SA-GNN} w/o SS",
-                ("sagnn_no_ss", "sagnn"),
+                ("sagnn_no_ss",),
                 "sagnn_without_ss",
             ),
-            Row("SA-GNN with SS (Ours)", r"\textsc{SA-GNN} with SS (Ours)", ("sagnn_ss",), "sagnn"),
+            Row("SA-GNN with SS (Ours)", r"\textsc{SA-GNN} with SS (Ours)", ("sagnn",), "sagnn"),
         ),
         FULL,
         reference=1,
@@ -198,11 +198,9 @@ NUSCENES_TABLES: tuple[TableSpec, ...] = (
 #: The tables each ``data`` of the pipeline fills (``python -m pedpnp.report.tables --data``).
 TABLE_SETS: dict[str, tuple[TableSpec, ...]] = {"simtown": TABLES, "nuscenes": NUSCENES_TABLES}
 
-#: Why a row was filled by a fallback variant (the footnote's wording).
-FALLBACK_NOTES: dict[str, str] = {
-    "sagnn": "curriculum=gt_only: trained on ground-truth boxes only, not on detections from the "
-    "start (`sagnn_no_ss`, curriculum=none) as the paper's w/o SS row",
-}
+#: Why a row was filled by a fallback variant (the footnote's wording); no row of the current
+#: tables names one.
+FALLBACK_NOTES: dict[str, str] = {}
 
 
 def table(name: str) -> TableSpec:
