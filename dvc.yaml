@@ -1,5 +1,6 @@
 # The paper's tables and figures from nothing: `dvc repro` (params in params.yaml).
-# simulate -> train (variant x seed) -> evaluate (variant x seed) -> tables, figures.
+# simulate -> train (variant x seed) -> evaluate (variant x seed) -> tables, figures. `train_more` /
+# `evaluate_more` are the same stages over `more_variants` x `more_seeds`.
 stages:
   simulate:  # data=nuscenes reads your copy: set PEDPNP_NUSCENES_ROOT (README, nuScenes)
     cmd: python -m pedpnp.simulate data=${data} scale=${scale} data.cache_dir=data/${data}-${scale}
@@ -14,7 +15,7 @@ stages:
     outs:
       - data/${data}-${scale}
 
-  train:
+  train: &train
     matrix:
       variant: ${variants}
       seed: ${seeds}
@@ -35,7 +36,13 @@ stages:
     outs:
       - runs/${item.variant}/seed${item.seed}
 
-  evaluate:
+  train_more:  # the same stage for the rows that get fewer seeds (params.yaml)
+    <<: *train
+    matrix:
+      variant: ${more_variants}
+      seed: ${more_seeds}
+
+  evaluate: &evaluate
     matrix:
       variant: ${variants}
       seed: ${seeds}
@@ -54,6 +61,12 @@ stages:
       - scale
     outs:
       - eval/${item.variant}/seed${item.seed}
+
+  evaluate_more:
+    <<: *evaluate
+    matrix:
+      variant: ${more_variants}
+      seed: ${more_seeds}
 
   tables:
     cmd: >-

@@ -18,10 +18,12 @@ data: simtown
 # The paper's numbers, for the reference columns of every table.
 paper_tables: ../shared/paper/paper_tables.csv
 paper_detection: ../shared/paper/paper_detection_nuscenes.csv
-seeds: [0, 1, 2]
 # conf/variant options; each is one row of one of the paper's tables (tables may share a row).
+# `variants` train with every seed in `seeds`, `more_variants` with `more_seeds` (the λ and
+# scheduled-sampling rows: fewer seeds buy the main and ablation tables their third).
+seeds: [0, 1, 2]
 variants:
-  # ablation ladder (sagnn also closes the main table)
+  # ablation ladder (sagnn also closes the main table and is every other table's "Ours")
   - fcn
   - fcn_coordconv
   - sagnn_no_scene
@@ -33,6 +35,8 @@ variants:
   - drfnet
   - stgat
   - social_stgcnn
+more_seeds: [0, 1]
+more_variants:
   # multi-task weights (λ1..λ4); the default (1, 1, 1, 0.5) is `sagnn`
   - sagnn_w1-1-1-1
   - sagnn_w1-1-0.5-1

@@ -26,10 +26,11 @@ def _params() -> dict:
 def test_every_variant_composes_and_is_in_the_pipeline() -> None:
     params = _params()
     shipped = sorted(p.stem for p in (ROOT / "conf" / "variant").glob("*.yaml"))
-    assert sorted(params["variants"]) == shipped  # no variant config left out of the pipeline
+    listed = params["variants"] + params["more_variants"]
+    assert sorted(listed) == shipped  # no variant config left out of the pipeline, none twice
     with initialize_config_dir(version_base="1.3", config_dir=str(ROOT / "conf")):
         seen = set()
-        for name in params["variants"]:
+        for name in listed:
             cfg = compose("config", overrides=[f"+variant={name}"])
             key = (cfg.model._target_, str(cfg.model), str(cfg.loss), str(cfg.curriculum))
             assert key not in seen, f"variant {name} duplicates another variant's config"
@@ -70,7 +71,13 @@ def _pipeline_copy(work: Path, **overrides: object) -> Path:
 def test_dvc_repro_at_smoke_params(tmp_path: Path) -> None:
     """The shipped dvc.yaml over a copy of conf/ and src/ with smoke params: 2 variants x 2 seeds."""
     work = _pipeline_copy(
-        tmp_path / "pipe", scale="smoke", epochs=1, seeds=[0, 1], variants=["fcn", "sagnn"]
+        tmp_path / "pipe",
+        scale="smoke",
+        epochs=1,
+        seeds=[0, 1],
+        variants=["fcn", "sagnn"],
+        more_seeds=[0],
+        more_variants=["sagnn_no_ss"],
     )
 
     first = _dvc(["repro"], work)
@@ -94,7 +101,14 @@ def test_dvc_repro_at_smoke_params(tmp_path: Path) -> None:
         (r.data.tags["variant"], r.data.tags["seed"])
         for r in client.search_runs([exp.experiment_id])
     )
-    assert tags == [("fcn", "0"), ("fcn", "1"), ("sagnn", "0"), ("sagnn", "1")]
+    assert tags == [
+        ("fcn", "0"),
+        ("fcn", "1"),
+        ("sagnn", "0"),
+        ("sagnn", "1"),
+        ("sagnn_no_ss", "0"),
+    ]
+    assert (work / "eval/sagnn_no_ss/seed0/metrics.json").is_file()  # the train_more stage ran
 
     second = _dvc(["repro"], work)
     assert second.returncode == 0 and "Data and pipelines are up to date" in second.stdout
@@ -127,6 +141,7 @@ def test_dvc_repro_on_nuscenes_gives_the_nuscenes_tables(tmp_path: Path) -> None
         epochs=1,
         seeds=[0],
         variants=["fcn", "sagnn"],
+        more_variants=[],
     )
     run = _dvc(["repro"], work, PEDPNP_NUSCENES_ROOT=str(root))
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]

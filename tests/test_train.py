@@ -48,6 +48,12 @@ def test_smoke_training_logs_one_complete_mlflow_run(smoke_run):
         assert len(client.get_metric_history(run.info.run_id, key)) == 2, key  # one per epoch
     assert "test/scene_avg_map" in run.data.metrics
     assert 0.0 <= run.data.metrics["test/scene_avg_map"] <= 1.0
+    # the operating point the test ran at, and whether validation found one
+    metrics = run.data.metrics
+    assert metrics["test/op_found"] in (0.0, 1.0)
+    assert metrics["test/op_threshold"] >= 0.1  # never below detection.score_threshold
+    assert "test/op_recall" in metrics and "test/missed_scene_prob" in metrics
+    assert len(client.get_metric_history(run.info.run_id, "val/op_threshold")) == 2
     artifacts = {a.path for a in client.list_artifacts(run.info.run_id)}
     assert "config.yaml" in artifacts
 

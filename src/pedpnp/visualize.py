@@ -99,7 +99,7 @@ def recall_vs_threshold(curves: dict[str, Any], dt: float | None = None) -> Figu
         for t, colour in ((0, "tab:blue"), (T - 1, "tab:orange")):
             label = f"{'scene occupancy' if name == 'scene' else 'aggregated actors'}, "
             ax.plot(thr, rec[t], style, color=colour, label=label + _step_label(t, dt))
-    ax.set(xscale="log", xlim=(1e-4, 1), ylim=(0, 1.02), xlabel="probability threshold",
+    ax.set(xscale="log", xlim=(1e-7, 1), ylim=(0, 1.02), xlabel="probability threshold",
            ylabel="recall of occupied pixels", title="recall vs threshold")  # fmt: skip
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=7)

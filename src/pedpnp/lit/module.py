@@ -269,14 +269,16 @@ class PnPModule(L.LightningModule):
     def _detectable(self, batch: Batch) -> Tensor:
         return batch.gt_num_points >= self.det_cfg.get("min_points", 1)
 
-    def _match(self, det: Detections, batch: Batch) -> Tensor:
-        """``(D,)`` index of the matched truth of each detection, -1 when unmatched."""
+    def _match(self, det: Detections, batch: Batch, truths: Tensor | None = None) -> Tensor:
+        """``(D,)`` index (into ``truths``, default all truths) of the matched truth of each
+        detection, -1 when unmatched."""
+        idx = slice(None) if truths is None else truths
         return greedy_match(
             det.boxes[:, :2],
             det.scores,
             det.batch_idx,
-            batch.gt_boxes[:, :2],
-            batch.batch_idx,
+            batch.gt_boxes[idx, :2],
+            batch.batch_idx[idx],
             self.match_radius,
         )
 
@@ -408,23 +410,9 @@ class PnPModule(L.LightningModule):
         # Motion: true positives are detections matched to detectable truths (the positives of
         # detection AP and of the recall point), futures taken into each detection's frame.
         pos_idx = torch.nonzero(detectable)[:, 0]
-        m_all = greedy_match(
-            det_all.boxes[:, :2],
-            det_all.scores,
-            det_all.batch_idx,
-            batch.gt_boxes[pos_idx, :2],
-            batch.batch_idx[pos_idx],
-            self.match_radius,
-        )
+        m_all = self._match(det_all, batch, pos_idx)
         metrics["op"].update(det_all.scores, m_all >= 0, int(detectable.sum()))
-        m = greedy_match(
-            det.boxes[:, :2],
-            det.scores,
-            det.batch_idx,
-            batch.gt_boxes[pos_idx, :2],
-            batch.batch_idx[pos_idx],
-            self.match_radius,
-        )
+        m = self._match(det, batch, pos_idx)
         gt_index = torch.where(m >= 0, pos_idx[m.clamp_min(0)] if pos_idx.numel() else m, -1)
         tp = gt_index >= 0
         truth = gt_index[tp]

@@ -1,4 +1,5 @@
-"""Input checks shared by the metrics: NaN and out-of-range inputs fail loudly, never silently."""
+"""Input checks shared by the metrics: NaN and out-of-range inputs fail loudly, never silently;
+and the one helper that reads a ``cat`` state."""
 
 from __future__ import annotations
 
@@ -107,3 +108,11 @@ def logit_bin_edges(
         raise RuntimeError("logit_bin_edges: edges did not converge")
     edges[0] = 0.0
     return edges
+
+
+def cat_state(value: list[Tensor] | Tensor, device: torch.device) -> Tensor:
+    """A ``cat`` state as one tensor: the list of updates concatenated (before a DDP sync) or the
+    synced tensor itself; an empty 1-D tensor on ``device`` when nothing was added."""
+    if isinstance(value, list):
+        return torch.cat(value) if value else torch.zeros(0, device=device)
+    return value

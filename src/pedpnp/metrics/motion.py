@@ -9,7 +9,7 @@ from torch import Tensor
 from torchmetrics import Metric
 
 from pedpnp.geometry import BEVGrid
-from pedpnp.metrics._checks import check_finite
+from pedpnp.metrics._checks import cat_state, check_finite
 
 
 class MotionNLL(Metric):
@@ -253,10 +253,7 @@ class MotionAtRecall(Metric):
         self.num_gt += int(num_gt)
 
     def _cat(self, name: str) -> Tensor:
-        value = getattr(self, name)
-        if isinstance(value, list):
-            return torch.cat(value) if value else torch.zeros(0, device=self.num_gt.device)
-        return value
+        return cat_state(getattr(self, name), self.num_gt.device)
 
     def compute(self) -> dict[str, Tensor]:
         """See the class docstring; float64 values."""

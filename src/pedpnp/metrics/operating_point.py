@@ -15,7 +15,7 @@ import torch
 from torch import Tensor
 from torchmetrics import Metric
 
-from pedpnp.metrics._checks import check_finite
+from pedpnp.metrics._checks import cat_state, check_finite
 from pedpnp.metrics.motion import recall_threshold
 
 
@@ -59,10 +59,7 @@ class OperatingPoint(Metric):
         self.num_gt += int(num_gt)
 
     def _cat(self, name: str) -> Tensor:
-        value = getattr(self, name)
-        if isinstance(value, list):
-            return torch.cat(value) if value else torch.zeros(0, device=self.num_gt.device)
-        return value
+        return cat_state(getattr(self, name), self.num_gt.device)
 
     def compute(self) -> dict[str, Tensor]:
         """``{"threshold", "max_recall"}`` (float64); see the class docstring."""

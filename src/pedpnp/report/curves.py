@@ -1,7 +1,7 @@
 """``python -m pedpnp.report.curves --experiment curves --out docs/results/curves``: learning curves.
 
-Reads every FINISHED run of an MLflow experiment (one per ``variant`` tag; the newest wins) and
-plots validation metrics against optimiser steps, one line per variant:
+Reads every FINISHED run of an MLflow experiment (one per ``variant`` tag and ``loss.reduction``;
+the newest wins) and plots validation metrics against optimiser steps, one line per variant:
 
 * scene Avg. mAP (solid) and P_agg Avg. mAP (dashed) of the same run: whether the scene node
   adds to the per-actor forecasts it is handed;
@@ -65,6 +65,9 @@ def histories(tracking_uri: str, experiment: str) -> dict[str, dict[str, Any]]:
     out: dict[str, dict[str, Any]] = {}
     for run in sorted(runs, key=lambda r: r.info.start_time or 0, reverse=True):
         variant = run.data.tags.get("variant")
+        reduction = run.data.params.get("loss.reduction", "mean")
+        if variant is not None and reduction != "mean":
+            variant = f"{variant} (loss {reduction})"
         if variant is None or variant in out or "val/scene_avg_map" not in run.data.metrics:
             continue
         entry: dict[str, Any] = {"run_id": run.info.run_id}
