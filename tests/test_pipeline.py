@@ -145,7 +145,11 @@ def test_dvc_repro_on_nuscenes_gives_the_nuscenes_tables(tmp_path: Path) -> None
     )
     run = _dvc(["repro"], work, PEDPNP_NUSCENES_ROOT=str(root))
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
-    assert sorted(p.name for p in (work / "tables").glob("*.md")) == ["detection.md", "main.md"]
+    assert sorted(p.name for p in (work / "tables").glob("*.md")) == [
+        "detection.md",
+        "main.md",
+        "mechanism.md",
+    ]
     main = (work / "tables" / "main.md").read_text()
     assert "[nuScenes]" in main and "| 19.74 |" in main  # the paper's nuScenes SA-GNN Avg. mAP
     det = (work / "tables" / "detection.md").read_text().splitlines()

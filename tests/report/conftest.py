@@ -56,6 +56,14 @@ BASE = {
     "det_ap_1": 0.82,  # the nuScenes detection table's distances
     "det_ap_2": 0.84,
     "det_ap_4": 0.86,
+    # the mechanism table's columns
+    "agg_avg_map": 0.05,
+    "missed_scene_prob": 0.02,
+    "missed_agg_prob": 0.01,
+    "missed_scene_recall": 0.03,
+    "missed_agg_recall": 0.0,
+    "op_recall": 0.6,
+    "op_precision": 0.5,
 }
 OFFSET = {v: 0.01 * i for i, v in enumerate(AVG_MAP)}
 T, NB = 3, 50

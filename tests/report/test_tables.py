@@ -244,8 +244,8 @@ SHARED_PAPER = tables.DEFAULT_PAPER.parent
 def test_nuscenes_tables_carry_the_papers_nuscenes_numbers(fake_eval, tmp_path) -> None:
     out = tmp_path / "nus"
     res = tables.make_tables(fake_eval.root, out, tables.DEFAULT_PAPER, data="nuscenes")
-    assert [r.spec.name for r in res] == ["main", "detection"]
-    assert sorted(p.name for p in out.glob("*.md")) == ["detection.md", "main.md"]
+    assert [r.spec.name for r in res] == ["main", "detection", "mechanism"]
+    assert sorted(p.name for p in out.glob("*.md")) == ["detection.md", "main.md", "mechanism.md"]
     main = md_rows(out / "main.md")
     assert main["SA-GNN (Ours)"][main["header"].index("paper Avg. mAP")] == "19.74"
     assert main["STGAT"][main["header"].index("paper MCE")] == "55.80"
@@ -272,3 +272,25 @@ def test_unknown_data_is_refused(fake_eval, tmp_path, capsys) -> None:
     assert exc.value.code == 2 and "invalid choice: 'atg4d'" in capsys.readouterr().err
     with pytest.raises(tables.ReportError, match="unknown data 'ucy'; allowed: simtown, nuscenes"):
         tables.make_tables(fake_eval.root, tmp_path / "o", fake_eval.paper, data="ucy")
+
+
+def test_mechanism_table_compares_scene_and_p_agg_within_each_row(built, shared_eval) -> None:
+    """Scene Avg. mAP minus P_agg Avg. mAP per row, paired over that row's seeds (scipy)."""
+    out, _ = built
+    files = [shared_eval.root / "sagnn" / f"seed{s}" / "metrics.json" for s in (0, 1, 2)]
+    evals = [json.loads(f.read_text()) for f in files]
+    scene, agg = [m["scene_avg_map"] for m in evals], [m["agg_avg_map"] for m in evals]
+    want = stats.ttest_rel(scene, agg)
+    flat = json.loads((out / "metrics.json").read_text())
+    key = "mechanism/sagnn/scene_avg_map-agg_avg_map"
+    assert flat[f"{key}_p"] == pytest.approx(want.pvalue, rel=1e-12)
+    assert flat[f"{key}_delta"] == pytest.approx(
+        100 * statistics.mean(scene) - 100 * statistics.mean(agg)
+    )
+    md = (out / "mechanism.md").read_text()
+    assert "scene Avg. mAP − P_agg Avg. mAP" in md and "paper " not in md.split("\n\n")[1]
+    tex = (out / "mechanism.tex").read_text()
+    assert "Paper (" not in tex
+    with (out / "mechanism.csv").open() as f:
+        rows = {r["variant"]: r for r in csv.DictReader(f)}
+    assert float(rows["sagnn"][f"{key.split('/')[-1]}_p"]) == pytest.approx(want.pvalue)

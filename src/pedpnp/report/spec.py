@@ -2,6 +2,9 @@
 key fills each column, and which row every other row is tested against. :data:`TABLES` are the
 four ATG4D tables (filled from SimTown), :data:`NUSCENES_TABLES` the supplement's two nuScenes
 tables (filled from ``data=nuscenes``); :data:`TABLE_SETS` picks one by the pipeline's ``data``.
+Both sets end with :data:`MECHANISM`, which the paper does not have: the scene output against
+P_agg per row (overall AP and on the pedestrians missed at the operating point), compared within
+each row over its seeds (``TableSpec.pairs``).
 
 Variant names are the folders of ``eval/`` (``eval/<variant>/seed<k>/``): the model names for the
 main and ablation tables (default loss and curriculum), ``sagnn_w<λ1>-<λ2>-<λ3>-<λ4>`` for the
@@ -19,6 +22,7 @@ step predictions (7 s)". ACE and MCE are the steps-pooled ``scene_ace`` / ``scen
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 
@@ -29,7 +33,7 @@ class Column:
     key: str
     header: str
     latex: str
-    paper: str  # column of paper_tables.csv
+    paper: str  # column of paper_tables.csv; "" where the paper has no such column
     scale: float = 1.0
     higher_is_better: bool = False
 
@@ -61,6 +65,13 @@ class TableSpec:
     paper_file: str = "tables"
     paper_label: str = "ATG4D"
     paper_note: str = "its ATG4D numbers (a different dataset)"
+    #: within-row comparisons: for every row, column ``a`` against column ``b`` over its seeds
+    pairs: tuple[tuple[Column, Column], ...] = ()
+
+    @property
+    def has_paper(self) -> bool:
+        """Whether any column has a paper counterpart (else no paper block is shown)."""
+        return any(c.paper for c in self.columns)
 
     @property
     def key_headers(self) -> tuple[str, ...]:
@@ -94,6 +105,34 @@ DET_NUSCENES = tuple(
 )
 
 FULL = (AVG_MAP, FINAL_MAP, ACE, MCE, NLL, EXP_RMSE, ARGMAX_RMSE, MIN_RMSE)
+# The mechanism (no paper counterpart): the scene output against P_agg, overall and on the
+# pedestrians the detector missed at the operating point, and what the operating point reached.
+SCENE_MAP = _c("scene_avg_map", "scene Avg. mAP", r"scene Avg. mAP$\uparrow$", "", 100.0, True)
+AGG_MAP = _c("agg_avg_map", "P_agg Avg. mAP", r"$P_{agg}$ Avg. mAP$\uparrow$", "", 100.0, True)
+MISSED_SCENE = _c(
+    "missed_scene_prob", "missed: scene p", r"missed: scene $p\uparrow$", "", 100.0, True
+)
+MISSED_AGG = _c(
+    "missed_agg_prob", "missed: P_agg p", r"missed: $P_{agg}$ $p\uparrow$", "", 100.0, True
+)
+MISSED_SCENE_RECALL = _c(
+    "missed_scene_recall",
+    "missed: scene ≥0.5",
+    r"missed: scene $\geq$0.5$\uparrow$",
+    "",
+    100.0,
+    True,
+)
+MISSED_AGG_RECALL = _c(
+    "missed_agg_recall",
+    "missed: P_agg ≥0.5",
+    r"missed: $P_{agg}\geq$0.5$\uparrow$",
+    "",
+    100.0,
+    True,
+)
+OP_RECALL = _c("op_recall", "det recall", r"det recall", "", 100.0, True)
+OP_PRECISION = _c("op_precision", "det precision", r"det precision", "", 100.0, True)
 OURS = Row("SA-GNN (Ours)", r"\textsc{SA-GNN} (Ours)", ("sagnn",), "sagnn")
 
 
@@ -165,6 +204,34 @@ TABLES: tuple[TableSpec, ...] = (
     ),
 )
 
+MECHANISM = TableSpec(
+    "mechanism",
+    "Scene output vs P_agg, overall and on the pedestrians missed at the operating point "
+    "(no paper counterpart)",
+    tuple(
+        dataclasses.replace(r, paper_model=None)
+        for r in (*TABLES[0].rows[:-1], *TABLES[1].rows[:-1], OURS)
+    ),
+    (
+        SCENE_MAP,
+        AGG_MAP,
+        MISSED_SCENE,
+        MISSED_AGG,
+        MISSED_SCENE_RECALL,
+        MISSED_AGG_RECALL,
+        OP_RECALL,
+        OP_PRECISION,
+    ),
+    reference=9,
+    paper_note="none (the paper reports neither P_agg's AP nor the missed pedestrians' coverage)",
+    pairs=(
+        (SCENE_MAP, AGG_MAP),
+        (MISSED_SCENE, MISSED_AGG),
+        (MISSED_SCENE_RECALL, MISSED_AGG_RECALL),
+    ),
+)
+TABLES = (*TABLES, MECHANISM)
+
 _NUS_MAIN = TABLES[0]
 NUSCENES_TABLES: tuple[TableSpec, ...] = (
     TableSpec(
@@ -193,6 +260,7 @@ NUSCENES_TABLES: tuple[TableSpec, ...] = (
         "the map stream (ours detect with it); its other rows are other detectors (PointPillars "
         "49.7 to CenterPoint 82.2 AP@0.5m), not these heads",
     ),
+    MECHANISM,
 )
 
 #: The tables each ``data`` of the pipeline fills (``python -m pedpnp.report.tables --data``).

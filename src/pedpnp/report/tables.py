@@ -4,7 +4,8 @@
 Reads ``eval/<variant>/seed<k>/metrics.json`` and writes, for each table of the ``--data`` set
 (:data:`pedpnp.report.spec.TABLE_SETS`; ``simtown``: ``main``, ``ablation``, ``lambdas``,
 ``scheduled_sampling`` against the paper's ATG4D numbers; ``nuscenes``: ``main`` and ``detection``
-against its nuScenes numbers), ``<out>/<name>.md``, ``<name>.tex`` and ``<name>.csv``, and a flat
+against its nuScenes numbers; both: ``mechanism``, the scene output against P_agg, which has no
+paper counterpart), ``<out>/<name>.md``, ``<name>.tex`` and ``<name>.csv``, and a flat
 metrics file for ``dvc metrics show`` (``--metrics PATH``, default ``<out>/metrics.json``; outside
 ``<out>`` when ``<out>`` is itself a DVC output).
 
@@ -15,7 +16,10 @@ the paper's block from ``paper_tables.csv`` (ATG4D for SimTown, a different data
 compare trends, not values; nuScenes rows for nuScenes) or, for the nuScenes detection table,
 ``paper_detection_nuscenes.csv`` beside it. A row whose variant was not evaluated shows "—" and
 is listed in a footnote. Every row is tested against the table's reference row
-(:mod:`pedpnp.report.stats`) and the differences and p-values form a second table below the first.
+(:mod:`pedpnp.report.stats`) and the differences and p-values form a second table below the first;
+a table with ``pairs`` also compares two of its columns within each row (``mechanism``: scene
+output minus P_agg), paired over the row's seeds (``<a>-<b>_delta`` / ``_p`` in the CSV and the
+flat metrics).
 
 ``metrics.json`` is flat: ``<table>/<variant>/<key>_mean``, ``_std``, ``_n``, ``_delta``, ``_p``
 and ``<table>/<variant>/n_seeds``, in the tables' units (AP in percent); undefined values (std of
@@ -31,7 +35,7 @@ import json
 import math
 import sys
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -43,7 +47,7 @@ from pedpnp.report.evaldir import (
     metric,
     progress,
 )
-from pedpnp.report.spec import FALLBACK_NOTES, TABLE_SETS, TABLES, Row, TableSpec
+from pedpnp.report.spec import FALLBACK_NOTES, TABLE_SETS, TABLES, Column, Row, TableSpec
 from pedpnp.report.stats import ALPHA, Comparison, Summary, compare, summarize
 
 REPO_ROOT = Path(__file__).resolve().parents[3]
@@ -65,6 +69,8 @@ class RowResult:
     summaries: dict[str, Summary]
     paper: dict[str, float]
     tests: dict[str, Comparison] | None = None
+    #: ``{"<a>-<b>": column a against column b of this row, over its seeds}`` (``spec.pairs``)
+    pair_tests: dict[str, Comparison] = field(default_factory=dict)
 
     @property
     def n_seeds(self) -> int:
@@ -97,7 +103,9 @@ def load_paper(
     with path.open(newline="", encoding="utf-8") as f:
         rows = list(csv.DictReader(f))
     need = {"table", "dataset", "model", *LAMBDA_COLUMNS} if paper_file == "tables" else {"model"}
-    need |= {c.paper for spec in specs if spec.paper_file == paper_file for c in spec.columns}
+    need |= {
+        c.paper for spec in specs if spec.paper_file == paper_file for c in spec.columns if c.paper
+    }
     missing = need - set(rows[0] if rows else ())
     if missing:
         raise ReportError(f"{path}: missing columns {sorted(missing)}")
@@ -135,7 +143,7 @@ def paper_values(paper: list[dict[str, str]], spec: TableSpec, row: Row, path: P
             f"{path}: expected one {what}, model "
             f"{row.paper_model!r}{f', λ={row.lambdas}' if row.lambdas else ''}; found {len(hits)}"
         )
-    return {c.key: _float(hits[0][c.paper]) for c in spec.columns}
+    return {c.key: _float(hits[0][c.paper]) if c.paper else math.nan for c in spec.columns}
 
 
 def build_table(
@@ -164,7 +172,15 @@ def build_table(
     for i, r in enumerate(rows):
         if i != spec.reference:
             r.tests = {k: compare(v, ref.values[k]) for k, v in r.values.items()}
+        if r.variant is not None:
+            r.pair_tests = {
+                _pair_key(a, b): compare(r.values[a.key], r.values[b.key]) for a, b in spec.pairs
+            }
     return TableResult(spec, rows)
+
+
+def _pair_key(a: Column, b: Column) -> str:
+    return f"{a.key}-{b.key}"
 
 
 # ---------------------------------------------------------------------------------- rendering
@@ -181,7 +197,7 @@ def _key_cells(r: RowResult) -> list[str]:
 def _cells(res: TableResult, r: RowResult) -> list[str]:
     """Key cells, variant, n, ours, paper: the cells of one row of the main table."""
     ours = [r.summaries[c.key].format(c.scale) for c in res.spec.columns]
-    ref = [_num(r.paper[c.key]) for c in res.spec.columns]
+    ref = [_num(r.paper[c.key]) for c in res.spec.columns] if res.spec.has_paper else []
     n = str(r.n_seeds) if r.variant else "—"
     return [*_key_cells(r), r.variant or "—", n, *ours, *ref]
 
@@ -217,6 +233,11 @@ def notes(res: TableResult) -> list[str]:
     else:
         listed = "; ".join(f"{r.row.label} {c.header} (p={r.tests[c.key].p:.3g})" for r, c in sig)
         out.append(f"Significant at α={ALPHA:g}: {len(sig)} of {len(valid)} tested: {listed}.")
+    if spec.pairs:
+        out.append(
+            "Within-row: first column minus second for each row, over the seeds that gave both "
+            "(paired t; Welch or none as above); positive means the scene output is above P_agg."
+        )
     for r in res.rows:
         if r.variant and r.variant != r.row.variants[0]:
             why = FALLBACK_NOTES.get(r.variant, "a fallback variant")
@@ -245,9 +266,22 @@ def render_markdown(res: TableResult) -> str:
         "variant",
         "n",
         *(c.header for c in spec.columns),
-        *(f"paper {c.header}" for c in spec.columns),
+        *(f"paper {c.header}" for c in spec.columns if spec.has_paper),
     ]
     parts = [f"## {spec.caption}", "", _md_table(header, [_cells(res, r) for r in res.rows])]
+    paired = [r for r in res.rows if r.pair_tests]
+    if spec.pairs and paired:
+        parts += [
+            "",
+            "Within each row, first column minus second, and p-value (paired over seeds):",
+        ]
+        parts += [""]
+        head = ["row", *(f"{a.header} − {b.header}" for a, b in spec.pairs)]
+        cells = [
+            [r.row.label, *(r.pair_tests[_pair_key(a, b)].format(a.scale) for a, b in spec.pairs)]
+            for r in paired
+        ]
+        parts.append(_md_table(head, cells))
     tested = _tested(res)
     if tested:
         ref = res.reference
@@ -287,13 +321,19 @@ def render_latex(res: TableResult) -> str:
     significance table, as two ``table*`` floats."""
     spec = res.spec
     k, m = len(spec.key_headers), len(spec.columns)
-    colspec = "c" * k + "|l|r|" + "c" * m + "|" + "c" * m
+    blocks = 2 if spec.has_paper else 1
+    colspec = "c" * k + "|l|r|" + "|".join(["c" * m] * blocks)
     lead = [r"$\lambda_" + str(i + 1) + "$" for i in range(k)] if k > 1 else ["Model"]
+    paper_head = (
+        rf" & \multicolumn{{{m}}}{{c}}{{Paper ({spec.paper_label})}}" if spec.has_paper else ""
+    )
     head = [
         " & ".join([""] * (k + 2))
-        + rf" & \multicolumn{{{m}}}{{c|}}{{Ours (mean $\pm$ std over seeds)}}"
-        + rf" & \multicolumn{{{m}}}{{c}}{{Paper ({spec.paper_label})}} \\",
-        " & ".join([*lead, "Variant", "$n$", *[c.latex for c in spec.columns] * 2]) + r" \\",
+        + rf" & \multicolumn{{{m}}}{{c{'|' if spec.has_paper else ''}}}"
+        + r"{Ours (mean $\pm$ std over seeds)}"
+        + paper_head
+        + r" \\",
+        " & ".join([*lead, "Variant", "$n$", *[c.latex for c in spec.columns] * blocks]) + r" \\",
     ]
     body = []
     for r in res.rows:
@@ -352,6 +392,10 @@ def _row_numbers(res: TableResult, r: RowResult) -> dict[str, float]:
         out[f"{c.key}_paper"] = r.paper[c.key]
         out[f"{c.key}_delta"] = t.delta * c.scale if t else math.nan
         out[f"{c.key}_p"] = t.p if t else math.nan
+    for a, b in res.spec.pairs:
+        t = r.pair_tests.get(_pair_key(a, b))
+        out[f"{_pair_key(a, b)}_delta"] = t.delta * a.scale if t else math.nan
+        out[f"{_pair_key(a, b)}_p"] = t.p if t else math.nan
     return out
 
 
@@ -361,6 +405,7 @@ def render_csv(res: TableResult) -> str:
     lam = list(LAMBDA_COLUMNS) if res.spec.rows[0].lambdas else []
     fields = ["row", *lam, "variant", "n_seeds"]
     fields += [f"{c.key}_{f}" for c in res.spec.columns for f in CSV_FIELDS]
+    fields += [f"{_pair_key(a, b)}_{f}" for a, b in res.spec.pairs for f in ("delta", "p")]
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=fields, lineterminator="\n")
     w.writeheader()
