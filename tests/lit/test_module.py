@@ -257,3 +257,14 @@ def test_training_detections_are_cut_at_the_operating_point():
     module.op_threshold.fill_(0.65)
     boxes, *_ = module._training_boxes(batch, torch.zeros(2, 8, 8), torch.zeros(2, 4, 8, 8))
     assert len(boxes) == 3
+
+
+def test_fit_start_fits_scheduled_sampling_to_the_run():
+    from types import SimpleNamespace
+
+    module = make_module(Curriculum(fit_fraction=0.7))
+    module._trainer = SimpleNamespace(estimated_stepping_batches=800)
+    module.on_fit_start()
+    c = module.curriculum
+    assert (c.warmup_steps, c.step_every, c.floor_step) == (100, 50, 550)
+    assert c.gt_share(799) == 0.0  # the run ends on detections only
