@@ -6,7 +6,8 @@ the newest wins) and plots validation metrics against optimiser steps, one line 
 * scene Avg. mAP (solid) and P_agg Avg. mAP (dashed) of the same run: whether the scene node
   adds to the per-actor forecasts it is handed;
 * scene ACE (percent), motion NLL at the operating point (nats), and the scene output's mean
-  probability on the pedestrians the detector missed (solid; P_agg dashed).
+  probability on the pedestrians the detector missed (solid; P_agg dashed);
+* a dotted line where scheduled sampling reaches detections only (``train/gt_share`` = 0).
 
 Writes ``<out>/curves.png`` and ``<out>/curves.csv`` (``variant,run_id,step,key,value``)::
 
@@ -48,7 +49,7 @@ PANELS: tuple[tuple[str, tuple[tuple[str, str], ...], float], ...] = (
         1.0,
     ),
 )
-KEYS = tuple(key for _, lines, _ in PANELS for key, _ in lines)
+KEYS = (*(key for _, lines, _ in PANELS for key, _ in lines), "train/gt_share")
 
 
 def histories(tracking_uri: str, experiment: str) -> dict[str, dict[str, Any]]:
@@ -82,9 +83,14 @@ def histories(tracking_uri: str, experiment: str) -> dict[str, dict[str, Any]]:
 
 def figure(curves: dict[str, dict[str, Any]], title: str = "") -> Figure:
     """One panel per :data:`PANELS` entry, one colour per variant."""
-    fig, axes = plt.subplots(1, len(PANELS), figsize=(4.2 * len(PANELS), 3.6), squeeze=False)
+    fig, axes = plt.subplots(2, 2, figsize=(10.5, 7.5))
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
-    for ax, (name, lines, scale) in zip(axes[0], PANELS, strict=True):
+    # the first logged step at which every run trains on detections only (scheduled sampling)
+    zero = [min((s for s, v in e.get("train/gt_share", []) if v == 0.0), default=None)
+            for e in curves.values()]  # fmt: skip
+    for ax, (name, lines, scale) in zip(axes.flat, PANELS, strict=True):
+        for step in sorted({z for z in zero if z is not None}):
+            ax.axvline(step, color="grey", ls=":", lw=1)
         for i, (variant, entry) in enumerate(sorted(curves.items())):
             for key, style in lines:
                 pts = [(s, v * scale) for s, v in entry.get(key, []) if math.isfinite(v)]
@@ -95,7 +101,7 @@ def figure(curves: dict[str, dict[str, Any]], title: str = "") -> Figure:
         ax.set_title(name, fontsize=9)
         ax.set_xlabel("optimiser step")
         ax.grid(alpha=0.3)
-    axes[0][0].legend(fontsize=8)
+    axes[0][0].legend(fontsize=8, title="dotted line: detections only", title_fontsize=7)
     if title:
         fig.suptitle(title, fontsize=10)
     fig.tight_layout()
