@@ -39,8 +39,9 @@ def _step_label(t: int, dt: float | None) -> str:
 
 
 def pr_curves(curves: dict[str, Any], title: str, dt: float | None = None) -> Figure:
-    """Precision vs recall, one line per future step, from :meth:`OccupancyAP.curves`."""
-    precision, recall = _np(curves["precision"]), _np(curves["recall"])
+    """Precision vs recall, one line per future step, from :meth:`OccupancyAP.curves`; without the
+    threshold-0 point (every pixel predicted), so a curve ends at the recall of non-zero scores."""
+    precision, recall = _np(curves["precision"])[:, 1:], _np(curves["recall"])[:, 1:]
     T = precision.shape[0]
     colours = plt.cm.viridis(np.linspace(0, 1, max(T, 2)))
     fig, ax = plt.subplots(figsize=(5, 4.2), dpi=100)

@@ -46,8 +46,9 @@ def test_pr_plot_has_one_line_per_evaluated_variant(main_group, shared_eval) -> 
     assert labels[3].endswith("AP 30.0 %") and "final step (t = 3)" in ax.get_title()
     curves = np.load(shared_eval.root / "sagnn" / "seed0" / "curves.npz")
     x, y = ax.get_lines()[3].get_data()
-    np.testing.assert_array_equal(x, curves["scene.recall"][2])
-    np.testing.assert_array_equal(y, curves["scene.precision"][2])
+    # without the threshold-0 point (every pixel predicted: recall 1 whatever the model)
+    np.testing.assert_array_equal(x, curves["scene.recall"][2][1:])
+    np.testing.assert_array_equal(y, curves["scene.precision"][2][1:])
     notes = " ".join(t.get_text() for t in figs["pr_main"].texts)
     assert "not evaluated: SocialSTGCNN (social_stgcnn), MultiPath (multipath)" in notes
 
@@ -59,8 +60,8 @@ def test_pr_step_option(shared_eval) -> None:
     assert when == "step 1" and {r[0] for r in rows} == {"fcn", "fcn_coordconv", "sagnn"}
     fcn = np.load(shared_eval.root / "fcn" / "seed0" / "curves.npz")
     recall, precision = next(iter(pr.values()))
-    np.testing.assert_array_equal(recall, fcn["scene.recall"][0])
-    np.testing.assert_array_equal(precision, fcn["scene.precision"][0])
+    np.testing.assert_array_equal(recall, fcn["scene.recall"][0][1:])
+    np.testing.assert_array_equal(precision, fcn["scene.precision"][0][1:])
     assert next(iter(pr)).endswith("AP 11.0 %")  # scene_ap_step1 = 0.1 + offset 0.01
     with pytest.raises(figures.ReportError, match=r"--step 4 outside 1\.\.3"):
         figures.pr_curves_at(entries, step=4)

@@ -211,8 +211,11 @@ def pr_curves_at(
             raise ReportError(f"{cpath}: --step {t} outside 1..{T}")
         steps.add(t)
         ap = metric(m, f"scene_ap_step{t}", mpath)
-        pr[f"{e.name}: AP {100 * ap:.1f} %"] = (recall[t - 1], precision[t - 1])
-        rows += [(e.variant, *xy) for xy in thin(recall[t - 1], precision[t - 1]).tolist()]
+        # from index 1: the bottom bin's threshold 0 predicts every pixel (recall 1 trivially),
+        # so a curve ends at the recall of the model's non-zero scores
+        r, p = recall[t - 1][1:], precision[t - 1][1:]
+        pr[f"{e.name}: AP {100 * ap:.1f} %"] = (r, p)
+        rows += [(e.variant, *xy) for xy in thin(r, p).tolist()]
     when = "final step" if step is None else f"step {step}"
     if step is None and len(steps) == 1:
         when += f" (t = {steps.pop()})"
