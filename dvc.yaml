@@ -6,7 +6,8 @@ stages:
     cmd: python -m pedpnp.simulate data=${data} scale=${scale} data.cache_dir=data/${data}-${scale}
     deps:
       - src/pedpnp/data
-      - src/pedpnp/simulate.py
+      - src/pedpnp/cli/simulate.py
+      - src/pedpnp/core
       - conf/data
       - conf/scale/${scale}.yaml
     params:
@@ -91,7 +92,7 @@ stages:
     deps:
       - eval
       - src/pedpnp/report
-      - src/pedpnp/visualize.py
+      - src/pedpnp/viz
     outs:
       - figures:
           cache: false

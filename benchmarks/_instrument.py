@@ -4,7 +4,7 @@ Nothing here changes the model: labels are ``torch.profiler.record_function`` ra
 module hooks and instance-method wrappers the benchmark installs on its own model object.
 
 * :func:`label_components` labels ``backbone``, ``detector``, ``head`` (with ``graph``, the message
-  passing, nested inside it) and the loss functions of :mod:`pedpnp.lit.module` (``losses``).
+  passing, nested inside it) and the loss functions of :mod:`pedpnp.training.module` (``losses``).
 * :class:`FlopCounter` counts ``2 * C_in/groups * C_out * k_h * k_w * H_out * W_out`` per sample for
   every ``Conv1d/2d``, ``ConvTranspose2d`` and ``Linear`` call, under the innermost active label.
   Backward is counted as 1x forward (weight gradient) plus 1x forward when the input needs a
@@ -59,10 +59,10 @@ def _label_module(mod: nn.Module, name: str) -> None:
 
 
 def label_components(module: nn.Module) -> None:
-    """Install the labels on ``module`` (a :class:`~pedpnp.lit.module.PnPModule`) and wrap the loss
-    functions that :mod:`pedpnp.lit.module` calls (module globals, restored by nobody: benchmarks
+    """Install the labels on ``module`` (a :class:`~pedpnp.training.module.PnPModule`) and wrap the loss
+    functions that :mod:`pedpnp.training.module` calls (module globals, restored by nobody: benchmarks
     are their own processes)."""
-    import pedpnp.lit.module as lm
+    import pedpnp.training.module as lm
 
     _label_module(module.backbone, "backbone")
     _label_module(module.detector, "detector")

@@ -50,7 +50,7 @@ def main() -> None:
 
     import torch
 
-    from pedpnp.models.graph import knn_radius_graph
+    from pedpnp.models.layers import knn_radius_graph
 
     results: dict = {"actors": [], "grid": [], "fits": {}}
     for model in args.models:

@@ -35,7 +35,7 @@ detection:
   score_threshold: 0.1  # decoded detections below this are dropped before NMS
   # recall: after NMS keep the detections at or above the score at which the detector reached
   # metrics.recall_point on the last validation pass (the paper's common-recall operating point);
-  # fixed: keep every detection >= score_threshold (see pedpnp.lit.module)
+  # fixed: keep every detection >= score_threshold (see pedpnp.training.module)
   operating_point: recall
   nms_radius: 0.3       # distance NMS (paper)
   pre_nms_top_k: 256
@@ -64,4 +64,4 @@ hydra:
     chdir: false
   callbacks:
     mlflow_sweep:  # one parent MLflow run per multirun; creates the store before jobs start
-      _target_: pedpnp.tracking.MlflowSweepCallback
+      _target_: pedpnp.runs.logger.MlflowSweepCallback

@@ -1,5 +1,5 @@
 # The prediction head always trains on ground-truth boxes.
-_target_: pedpnp.lit.curriculum.Curriculum
+_target_: pedpnp.training.curriculum.Curriculum
 warmup_steps: 0
 step_every: 1
 drop: 0.0

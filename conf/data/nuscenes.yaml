@@ -8,7 +8,7 @@
 defaults:
   - _self_
   - optional nuscenes_scale@_here_: ${scale}
-_target_: pedpnp.data.nuscenes.NuScenesDataModule
+_target_: pedpnp.data.nuscenes.dataset.NuScenesDataModule
 root: ${oc.env:PEDPNP_NUSCENES_ROOT,null}
 version: v1.0-mini
 cache_dir: ${oc.env:PEDPNP_CACHE,.cache}

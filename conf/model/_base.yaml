@@ -1,6 +1,6 @@
 # Shared by the five SA-GNN ablation configs: one head, switches decide what runs.
 # Default sizes; every scale file (smoke, cpu, paper) overrides them.
-_target_: pedpnp.models.sagnn.SAGNNHead
+_target_: pedpnp.models.heads.sagnn.SAGNNHead
 _partial_: true
 state_channels: 32    # D_s, actor node state width
 emb_channels: 16      # F_emb output; F_actor sees 2 x this (paper: 2 x 96 = 192)

@@ -1,7 +1,7 @@
-# Baseline DRF-Net (pedpnp.models.baselines.drfnet): discrete residual flow over the actor grid.
+# Baseline DRF-Net (pedpnp.models.heads.baselines.drfnet): discrete residual flow over the actor grid.
 # Sizes are `scale=cpu`'s (those of _base.yaml, so every head gets the same budget); scale files override
-# the shared keys (see pedpnp.models.baselines.common for what each key sizes in this head).
-_target_: pedpnp.models.baselines.DRFNetHead
+# the shared keys (see pedpnp.models.heads.baselines.common for what each key sizes in this head).
+_target_: pedpnp.models.heads.baselines.DRFNetHead
 _partial_: true
 state_channels: 32
 emb_channels: 16      # tiled per-actor vector

@@ -1,7 +1,7 @@
-# Baseline MultiPath (pedpnp.models.baselines.multipath): k-means anchors, anchor CE + per-step Gaussian offsets.
+# Baseline MultiPath (pedpnp.models.heads.baselines.multipath): k-means anchors, anchor CE + per-step Gaussian offsets.
 # Sizes are `scale=cpu`'s (those of _base.yaml, so every head gets the same budget); scale files override
-# the shared keys (see pedpnp.models.baselines.common for what each key sizes in this head).
-_target_: pedpnp.models.baselines.MultiPathHead
+# the shared keys (see pedpnp.models.heads.baselines.common for what each key sizes in this head).
+_target_: pedpnp.models.heads.baselines.MultiPathHead
 _partial_: true
 state_channels: 32
 emb_channels: 16      # unused by this head

@@ -1,7 +1,7 @@
-# Baseline Social-STGCNN (pedpnp.models.baselines.social_stgcnn): ST-GCN on an inverse-distance kernel, TXP-CNN.
+# Baseline Social-STGCNN (pedpnp.models.heads.baselines.social_stgcnn): ST-GCN on an inverse-distance kernel, TXP-CNN.
 # Sizes are `scale=cpu`'s (those of _base.yaml, so every head gets the same budget); scale files override
-# the shared keys (see pedpnp.models.baselines.common for what each key sizes in this head).
-_target_: pedpnp.models.baselines.SocialSTGCNNHead
+# the shared keys (see pedpnp.models.heads.baselines.common for what each key sizes in this head).
+_target_: pedpnp.models.heads.baselines.SocialSTGCNNHead
 _partial_: true
 state_channels: 32
 emb_channels: 16      # per-step node feature width

@@ -1,7 +1,7 @@
-# Baseline SpAGNN (pedpnp.models.baselines.spagnn): vector GNN, pose-aware messages, one Gaussian per step.
+# Baseline SpAGNN (pedpnp.models.heads.baselines.spagnn): vector GNN, pose-aware messages, one Gaussian per step.
 # Sizes are `scale=cpu`'s (those of _base.yaml, so every head gets the same budget); scale files override
-# the shared keys (see pedpnp.models.baselines.common for what each key sizes in this head).
-_target_: pedpnp.models.baselines.SpAGNNHead
+# the shared keys (see pedpnp.models.heads.baselines.common for what each key sizes in this head).
+_target_: pedpnp.models.heads.baselines.SpAGNNHead
 _partial_: true
 state_channels: 32
 emb_channels: 16      # relative-pose embedding of the messages

@@ -1,7 +1,7 @@
-# Baseline STGAT (pedpnp.models.baselines.stgat): GAT over actors, noise-driven LSTM decoder, samples -> KDE.
+# Baseline STGAT (pedpnp.models.heads.baselines.stgat): GAT over actors, noise-driven LSTM decoder, samples -> KDE.
 # Sizes are `scale=cpu`'s (those of _base.yaml, so every head gets the same budget); scale files override
-# the shared keys (see pedpnp.models.baselines.common for what each key sizes in this head).
-_target_: pedpnp.models.baselines.STGATHead
+# the shared keys (see pedpnp.models.heads.baselines.common for what each key sizes in this head).
+_target_: pedpnp.models.heads.baselines.STGATHead
 _partial_: true
 state_channels: 32
 emb_channels: 16      # per attention head, and the displacement embedding

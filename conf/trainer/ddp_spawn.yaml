@@ -10,6 +10,6 @@ accelerator: auto
 devices: 2
 num_nodes: 1
 strategy:
-  _target_: pedpnp.lit.distributed.SpawnDDPStrategy
+  _target_: pedpnp.training.distributed.SpawnDDPStrategy
   find_unused_parameters: true  # see trainer/ddp.yaml
 sync_batchnorm: true

@@ -16,9 +16,10 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 
+from pedpnp.core.geometry import BEVGrid, rasterize_discs
+from pedpnp.core.paths import REPO_ROOT as _REPO
 from pedpnp.data.types import Frame, RawFrame, collate
 from pedpnp.data.voxelize import Voxelizer
-from pedpnp.geometry import BEVGrid, rasterize_discs
 
 
 class FrameDataset(Dataset):
@@ -26,7 +27,7 @@ class FrameDataset(Dataset):
 
     ``occupancy`` is ``(T, H_s, W_s)`` over ``scene_grid``: a cell is 1 at step t when its centre lies
     within ``occupancy_radius`` of a labelled pedestrian's centroid, or holds the centroid (see
-    :func:`~pedpnp.geometry.rasterize_discs`). Every labelled pedestrian counts, seen or not.
+    :func:`~pedpnp.core.geometry.rasterize_discs`). Every labelled pedestrian counts, seen or not.
     """
 
     def __init__(
@@ -132,7 +133,7 @@ class _CachedDataModule(L.LightningDataModule):
         generate_workers: int,
     ) -> None:
         super().__init__()
-        from pedpnp.data.sim import SimConfig
+        from pedpnp.data.simtown import SimConfig
 
         self.sim_cfg = SimConfig(**dict(sim))
         c = self.sim_cfg
@@ -156,7 +157,7 @@ class _CachedDataModule(L.LightningDataModule):
 
     @property
     def map_channels(self) -> int:
-        from pedpnp.data.sim import MAP_CHANNELS
+        from pedpnp.data.simtown import MAP_CHANNELS
 
         return len(MAP_CHANNELS)
 
@@ -165,7 +166,7 @@ class _CachedDataModule(L.LightningDataModule):
 
     def load(self, split: str) -> FrameDataset:
         """The split's :class:`FrameDataset` (scenes read once, kept in memory)."""
-        from pedpnp.data.sim import load_scene
+        from pedpnp.data.simtown import load_scene
 
         if split not in self.datasets:
             frames: list[RawFrame] = []
@@ -236,7 +237,7 @@ def _check_split_names(names: Sequence[str], key: str) -> None:
 class SimTownDataModule(_CachedDataModule):
     """SimTown splits by scene seed: ``splits = {split: [first_seed, num_scenes]}``.
 
-    ``sim`` holds :class:`~pedpnp.data.sim.SimConfig` fields; ``voxel`` holds ``z_min``, ``z_max``,
+    ``sim`` holds :class:`~pedpnp.data.simtown.SimConfig` fields; ``voxel`` holds ``z_min``, ``z_max``,
     ``z_res``; ``scene_stride`` is the backbone's down-sampling (the scene grid is the input grid
     at ``stride`` times its cell size).
     """
@@ -256,7 +257,7 @@ class SimTownDataModule(_CachedDataModule):
         super().__init__(
             sim, voxel, scene_stride, occupancy_radius, batch_size, num_workers, generate_workers
         )
-        from pedpnp.data.sim import sim_config_hash
+        from pedpnp.data.simtown import sim_config_hash
 
         _check_split_names(list(splits), "splits")
         self.splits = {k: (int(v[0]), int(v[1])) for k, v in splits.items()}
@@ -271,7 +272,7 @@ class SimTownDataModule(_CachedDataModule):
 
     def prepare_data(self) -> None:
         """Generate missing scenes of every split (resumes an interrupted generation)."""
-        from pedpnp.data.sim import write_split
+        from pedpnp.data.simtown import write_split
 
         for split in self.splits:
             write_split(
@@ -280,7 +281,6 @@ class SimTownDataModule(_CachedDataModule):
 
 
 #: The repository root of a source checkout (``src/pedpnp/data/`` -> three levels up).
-_REPO = Path(__file__).resolve().parents[3]
 
 
 def resolve_data_root(root: str | Path) -> Path:
@@ -293,12 +293,12 @@ def resolve_data_root(root: str | Path) -> Path:
 
 
 class UCYDataModule(_CachedDataModule):
-    """Real ETH/UCY tracks replayed through the sensor model (:mod:`pedpnp.data.tracks`).
+    """Real ETH/UCY tracks replayed through the sensor model (:mod:`pedpnp.data.ucy.tracks`).
 
     ``files = {split: [file names under root]}`` picks the recordings of each split. ``splits``
     (``{split: [first, count]}``, the same key the ``scale`` presets set for SimTown) limits a split
     to ``count`` scenes (``first`` is ignored: recorded data has no seeds; count < 0 = all).
-    ``sim`` holds :class:`~pedpnp.data.sim.SimConfig` fields, of which the grid, sensor, ego and
+    ``sim`` holds :class:`~pedpnp.data.simtown.SimConfig` fields, of which the grid, sensor, ego and
     timing ones are used (``dt`` must be the annotation step, 0.4 s; ``num_parked_cars`` = static
     occluders per scene); ``history_steps`` annotated steps must precede each t0.
     """
@@ -321,8 +321,8 @@ class UCYDataModule(_CachedDataModule):
         super().__init__(
             sim, voxel, scene_stride, occupancy_radius, batch_size, num_workers, generate_workers
         )
-        from pedpnp.data.sim.generate import _sha256
-        from pedpnp.data.tracks import tracks_config_hash
+        from pedpnp.data.simtown.generate import _sha256
+        from pedpnp.data.ucy.tracks import tracks_config_hash
 
         _check_split_names(list(files), "files")
         self.data_root = resolve_data_root(root)
@@ -347,7 +347,7 @@ class UCYDataModule(_CachedDataModule):
 
     def prepare_data(self) -> None:
         """Replay missing scenes of every split (resumes an interrupted run)."""
-        from pedpnp.data.tracks import write_track_split
+        from pedpnp.data.ucy.tracks import write_track_split
 
         for split, names in self.files.items():
             lim = self.limits[split]

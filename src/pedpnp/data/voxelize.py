@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pedpnp.geometry import BEVGrid
+from pedpnp.core.geometry import BEVGrid
 
 
 @dataclass(frozen=True)

@@ -8,7 +8,7 @@ import torch
 from torch import Tensor
 from torchmetrics import Metric
 
-from pedpnp.geometry import BEVGrid
+from pedpnp.core.geometry import BEVGrid
 from pedpnp.metrics._checks import check_finite, check_probabilities
 
 

@@ -3,7 +3,7 @@
 The paper evaluates every model at a common detection recall (70 %): detections below "the detection
 threshold given by the desired common recall" are dropped after NMS, and what remains feeds the
 prediction head, P_agg and every downstream metric. :class:`OperatingPoint` finds that threshold
-over a whole split (validation, in :class:`~pedpnp.lit.module.PnPModule`) and reports the recall and
+over a whole split (validation, in :class:`~pedpnp.training.module.PnPModule`) and reports the recall and
 precision that a given threshold reaches (on test).
 """
 

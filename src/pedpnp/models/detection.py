@@ -15,9 +15,9 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from pedpnp.geometry import BEVGrid
+from pedpnp.core.amp import upcast
+from pedpnp.core.geometry import BEVGrid
 from pedpnp.models.backbone import conv_gn_relu
-from pedpnp.precision import upcast
 
 
 class DetectionHeader(nn.Module):

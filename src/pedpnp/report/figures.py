@@ -10,7 +10,7 @@ For the variants of the paper's main comparison and of its ablation (the rows of
   ``pr_<group>/<variant>.csv`` (``recall,precision``), for ``dvc plots`` (which draws one series
   per file: it has no group-by-column template);
 * ``reliability_<group>.png``: the reliability diagrams side by side (one column per variant,
-  :func:`pedpnp.visualize.reliability_diagram`, ACE and MCE in the title);
+  :func:`pedpnp.viz.plots.reliability_diagram`, ACE and MCE in the title);
   ``reliability_<group>.csv`` (``variant,confidence,accuracy,count``, non-empty bins);
 * ``bev_<group>.png``: the qualitative panels, rows = variants, columns = scenarios
   (``figures/bev_00.png``, ``bev_01.png`` ... of each evaluation: the first test frames, the same
@@ -51,7 +51,7 @@ from pedpnp.report.evaldir import (
     progress,
 )
 from pedpnp.report.spec import table
-from pedpnp.visualize import reliability_diagram
+from pedpnp.viz.plots import reliability_diagram
 
 GROUPS = ("main", "ablation")
 CSV_POINTS = 200

@@ -39,6 +39,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from pedpnp.core.paths import REPO_ROOT
 from pedpnp.report.evaldir import (
     ReportError,
     atomic_write_text,
@@ -50,7 +51,6 @@ from pedpnp.report.evaldir import (
 from pedpnp.report.spec import FALLBACK_NOTES, TABLE_SETS, TABLES, Column, Row, TableSpec
 from pedpnp.report.stats import ALPHA, Comparison, Summary, compare, summarize
 
-REPO_ROOT = Path(__file__).resolve().parents[3]
 DEFAULT_PAPER = REPO_ROOT.parent / "shared" / "paper" / "paper_tables.csv"
 #: The paper's nuScenes detection table; by default looked for beside ``--paper``.
 DETECTION_PAPER_NAME = "paper_detection_nuscenes.csv"

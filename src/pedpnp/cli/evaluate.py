@@ -1,0 +1,308 @@
+"""``python -m pedpnp.evaluate ckpt=<checkpoint path or MLflow run id> [data=... scale=...]``.
+
+Runs the test split through :class:`~pedpnp.training.module.PnPModule`'s evaluation and writes, into
+``out_dir`` (default: the Hydra output dir ``outputs/evaluate/<time>/``):
+
+* ``metrics.json``: one flat object (the schema below) that the tables stage reads;
+* ``curves.npz``: the PR and reliability curves behind the figures (:func:`write_curves`);
+* ``figures/``: ``pr_scene.png`` and ``pr_agg.png`` (precision-recall per future step of the scene
+  occupancy and of the aggregated actor forecasts), ``reliability.png``,
+  ``recall_vs_threshold.png`` and ``bev_00.png`` ... (qualitative BEV panels, see
+  :func:`pedpnp.viz.plots.bev_panel`).
+
+With a run id, the run's checkpoint (``ckpt_select=best|last``) and its ``config.yaml`` are
+fetched from MLflow, metrics are logged to that run as ``eval/<key>`` and the files as artifacts
+under ``evaluation/``. With a path, the training config is looked for beside the checkpoint and one folder up (the
+Hydra output dir of ``pedpnp.train`` holds ``model.ckpt`` and ``checkpoints/``), and a new MLflow run named
+``evaluate`` receives the metrics and files (``log_mlflow=false`` turns MLflow off). Architecture
+keys (``grid``, ``actor_grid``, ``backbone``, ``model``, ``detection.header_width``) and ``seed``
+come from the training config when found, so the weights always fit and every test batch is
+reseeded as in the training run's own test (a sampling head, STGAT, scores the same in both); data
+and metric keys are this command's.
+
+``metrics.json`` schema (``schema = "pedpnp.metrics/1"``; numbers are floats, NaN is written as
+``null``; ``{t}`` is the 1-based future step, ``t * dt`` seconds ahead; ``{d}`` a detection-AP
+distance as in ``metrics.ap_thresholds``, e.g. ``0.5``; ``{M}`` is ``metrics.min_rmse_top_m``):
+
+==================================== =====================================================
+meta: ``schema``, ``split``,         strings / ints: what was evaluated, ``num_steps`` T,
+``ckpt``, ``run_id``, ``num_frames``, ``dt`` seconds per step, ``recall_point``
+``num_steps``, ``dt``, ``recall_point``
+``det_ap_{d}``                       detection AP at centre distance ``d`` m (ignoring
+                                     pedestrians without LiDAR points)
+``scene_avg_map``, ``scene_final_map``, scene-occupancy AP: mean over steps, last step, per
+``scene_ap_step{t}``                 step (10000-bin histogram, within 1e-3 of exact)
+``scene_base_rate``                  share of occupied pixels (AP of a constant predictor)
+``scene_max_recall``                 recall at the lowest non-zero threshold, step mean
+``scene_ace``, ``scene_mce``,        calibration errors (percent), steps pooled / last
+``scene_ace_final``, ``scene_mce_final``
+``agg_avg_map``, ``agg_final_map``,  the same AP and recall for ``P_agg``, the actor
+``agg_ap_step{t}``, ``agg_max_recall`` forecasts aggregated into the scene grid
+``motion_nll``, ``motion_expected_rmse``, motion metrics on true positives above the score at
+``motion_argmax_rmse``,              which detection recall is ``recall_point``: mean over
+``motion_min_rmse_{M}``              evaluable (actor, step) pairs; ``_final``: last step;
+(+ ``_final``, ``_step{t}``)         ``_step{t}`` per step. NLL in nats, errors in metres
+``motion_count``, ``motion_outside`` true positives evaluated; of them, truth off the grid
+``motion_threshold``, ``motion_recall``, the score threshold, achieved recall and precision
+``motion_precision``                 there (NaN threshold: recall never reached)
+``motion_nll_all_tp``,               NLL over all true positives, any score (and count)
+``motion_count_all_tp``
+``undetected_occupancy`` (+ ``_final``, probability the detected actors' forecasts put on the
+``_step{t}``), ``undetected_count``  missed pedestrians' futures (fraction), and how many
+``op_threshold``, ``op_found``       the operating point the head's detections were cut at
+                                     (found on validation; ``op_found`` 0: recall point
+                                     never reached, every detection >= the score threshold)
+``op_recall``, ``op_precision``,     what that threshold reached on this split, and the
+``op_detections_per_frame``          detections per frame it kept
+``det_recall_point_threshold``,      this split's own recall-point score, and the recall
+``det_max_recall``                   of every detection
+``missed_{m}_prob``, ``missed_{m}_recall`` (+ ``_final``, ``_step{t}``), ``m`` = ``scene`` or
+``agg``: the mean probability the scene output (or P_agg) puts on the cell of each missed
+pedestrian's true future position, and the share at or above ``metrics.coverage_threshold``;
+``missed_pairs``, ``missed_pedestrians`` how many (pedestrian, step) pairs and pedestrians
+==================================== =====================================================
+
+Operating point: the threshold is the checkpoint's buffer ``op_threshold``, found on the
+validation split by training. A checkpoint without it (written before the buffer existed) gets one
+validation pass here first, which finds it the same way.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import hydra
+import lightning as L
+import torch
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig, OmegaConf, open_dict
+
+from pedpnp.cli.train import build
+from pedpnp.core.paths import CONF_DIR
+from pedpnp.training.callbacks import StepSeeds
+from pedpnp.viz.plots import evaluation_figures, save_figures
+
+log = logging.getLogger(__name__)
+
+SCHEMA = "pedpnp.metrics/1"
+ARCH_KEYS = ("grid", "actor_grid", "backbone", "model", "detection.header_width")
+# taken from the training config with the architecture: the seed reseeds every test batch as the
+# training run's own test did, so a head that draws samples (STGAT) scores the same in both
+ADOPTED_KEYS = (*ARCH_KEYS, "seed")
+
+
+def _client(cfg: DictConfig) -> Any:
+    import mlflow
+
+    return mlflow.MlflowClient(tracking_uri=cfg.logger.tracking_uri)
+
+
+def _walk(client: Any, run_id: str, path: str | None = None) -> list[str]:
+    out: list[str] = []
+    for f in client.list_artifacts(run_id, path):
+        out += _walk(client, run_id, f.path) if f.is_dir else [f.path]
+    return out
+
+
+def resolve_checkpoint(cfg: DictConfig, work: Path) -> tuple[Path, str | None, Path | None]:
+    """``(checkpoint file, run id or None, training config.yaml or None)`` for ``cfg.ckpt``."""
+    ckpt = str(cfg.ckpt)
+    path = Path(ckpt)
+    if path.is_file():
+        # run_dir/model.ckpt (train's copy) or run_dir/checkpoints/<name>.ckpt
+        here = path.resolve().parent
+        found = [d / "config.yaml" for d in (here, here.parent) if (d / "config.yaml").is_file()]
+        return path, None, found[0] if found else None
+    if path.suffix == ".ckpt" or "/" in ckpt:
+        raise FileNotFoundError(f"evaluate: checkpoint {ckpt!r} does not exist")
+    import mlflow
+
+    client = _client(cfg)
+    try:
+        client.get_run(ckpt)
+    except Exception as err:  # MLflow raises its own exception types
+        raise ValueError(
+            f"evaluate: {ckpt!r} is neither a checkpoint file nor a run id in "
+            f"{cfg.logger.tracking_uri}"
+        ) from err
+    files = _walk(client, ckpt)
+    ckpts = sorted(f for f in files if f.endswith(".ckpt"))
+    if not ckpts:
+        raise FileNotFoundError(f"evaluate: run {ckpt} has no .ckpt artifact")
+    last = [f for f in ckpts if Path(f).name == "last.ckpt"]
+    best = [f for f in ckpts if Path(f).name != "last.ckpt"]
+    chosen = (last or best)[0] if cfg.ckpt_select == "last" else (best or last)[-1]
+    uri = cfg.logger.tracking_uri
+    local = mlflow.artifacts.download_artifacts(
+        run_id=ckpt, artifact_path=chosen, dst_path=str(work), tracking_uri=uri
+    )
+    train_cfg = None
+    if "config.yaml" in files:
+        train_cfg = Path(
+            mlflow.artifacts.download_artifacts(
+                run_id=ckpt, artifact_path="config.yaml", dst_path=str(work), tracking_uri=uri
+            )
+        )
+    log.info("run %s: evaluating artifact %s", ckpt, chosen)
+    return Path(local), ckpt, train_cfg
+
+
+def adopt_architecture(cfg: DictConfig, train_cfg_path: Path | None) -> None:
+    """Overwrite ``cfg``'s :data:`ADOPTED_KEYS` with the training run's (warning on a difference)."""
+    if train_cfg_path is None:
+        log.warning("evaluate: no training config found; the command-line config must match")
+        return
+    train = OmegaConf.load(train_cfg_path)
+    with open_dict(cfg):
+        for key in ADOPTED_KEYS:
+            value = OmegaConf.select(train, key)
+            if value is None:
+                continue
+            mine = OmegaConf.select(cfg, key)
+            if OmegaConf.to_container(OmegaConf.create({"v": mine}), resolve=True) != (
+                OmegaConf.to_container(OmegaConf.create({"v": value}), resolve=True)
+            ):
+                log.warning("evaluate: %s taken from the training config", key)
+            OmegaConf.update(cfg, key, value, merge=False)
+
+
+def _json_value(x: Any) -> Any:
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+def metrics_meta(
+    module: Any, ckpt: str, run_id: str | None, num_frames: int | None = None
+) -> dict[str, Any]:
+    """The meta fields of a test-split ``metrics.json`` (the schema above) for ``module``."""
+    meta: dict[str, Any] = {"split": "test", "ckpt": ckpt, "run_id": run_id}
+    if num_frames is not None:
+        meta["num_frames"] = num_frames
+    meta["num_steps"] = module.num_steps
+    meta["dt"] = module.metric_cfg.get("dt")
+    meta["recall_point"] = module.metric_cfg["recall_point"]
+    return meta
+
+
+def write_metrics(path: Path, meta: dict[str, Any], scalars: dict[str, float]) -> dict[str, Any]:
+    """Write ``metrics.json`` (the module docstring's schema); returns what was written."""
+    out = {"schema": SCHEMA, **meta, **{k: _json_value(float(v)) for k, v in scalars.items()}}
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(out, indent=1, sort_keys=False, allow_nan=False) + "\n")
+    tmp.replace(path)
+    return out
+
+
+def write_curves(path: Path, curves: dict[str, Any]) -> None:
+    """Write ``curves.npz``: every curve of :meth:`PnPModule.summary` as ``<group>.<name>`` arrays
+    (``scene.precision (T, nb)``, ``scene.recall``, ``scene.thresholds (nb,)``, the same for
+    ``agg``, and ``calibration.bin_accuracy / bin_confidence / bin_count``), for the figures stage.
+    """
+    import numpy as np
+
+    arrays = {
+        f"{group}.{name}": torch.as_tensor(value).detach().cpu().numpy()
+        for group, values in curves.items()
+        for name, value in values.items()
+    }
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez_compressed(tmp, **arrays)
+    tmp.replace(path)
+
+
+def log_to_mlflow(cfg: DictConfig, run_id: str | None, out_dir: Path, scalars: dict) -> str:
+    """Log ``eval/<key>`` metrics and ``out_dir`` as artifacts ``evaluation/``; returns the run."""
+    import mlflow
+    from mlflow.entities import Metric
+
+    client = _client(cfg)
+    new_run = run_id is None
+    if new_run:
+        exp = client.get_experiment_by_name(cfg.experiment_name)
+        exp_id = (
+            exp.experiment_id
+            if exp is not None
+            else client.create_experiment(
+                cfg.experiment_name, artifact_location=cfg.logger.artifact_location
+            )
+        )
+        run_id = client.create_run(
+            exp_id, run_name="evaluate", tags={"pedpnp.ckpt": str(cfg.ckpt)}
+        ).info.run_id
+    now = mlflow.utils.time.get_current_time_millis()
+    metrics = [
+        Metric(f"eval/{k}", float(v), now, 0) for k, v in scalars.items() if math.isfinite(v)
+    ]
+    for i in range(0, len(metrics), 500):
+        client.log_batch(run_id, metrics=metrics[i : i + 500])
+    client.log_artifacts(run_id, str(out_dir), "evaluation")
+    if new_run:
+        client.set_terminated(run_id)
+    return run_id
+
+
+def evaluate(cfg: DictConfig) -> dict[str, Any]:
+    """Evaluate ``cfg.ckpt`` on the test split; returns the ``metrics.json`` content."""
+    out_dir = Path(cfg.out_dir) if cfg.out_dir else Path(HydraConfig.get().runtime.output_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        ckpt_path, run_id, train_cfg = resolve_checkpoint(cfg, Path(tmp))
+        adopt_architecture(cfg, train_cfg)
+        datamodule, module = build(cfg)
+        state = torch.load(ckpt_path, map_location="cpu", weights_only=False)  # our own file
+    weights = state["state_dict"]
+    needs_op = "op_threshold" not in weights and module.operating_point == "recall"
+    if needs_op:
+        weights = {**weights, "op_threshold": module.op_threshold}
+    try:
+        module.load_state_dict(weights)
+    except RuntimeError as err:
+        raise RuntimeError(
+            f"evaluate: {ckpt_path} does not fit the configured model; pass the training "
+            "run's overrides (e.g. scale=smoke model=...)"
+        ) from err
+    module.collect_panels["test"] = True
+    module.metric_cfg["num_panels"] = int(cfg.num_panels)
+    trainer = L.Trainer(
+        accelerator=cfg.trainer.get("accelerator", "auto"),
+        devices=1,
+        logger=False,
+        callbacks=[StepSeeds(cfg.seed)],
+        deterministic=cfg.trainer.get("deterministic", "warn"),
+        precision=cfg.trainer.get("precision", "32-true"),  # not adopted: fp32 unless asked
+        enable_checkpointing=False,
+        enable_progress_bar=bool(cfg.trainer.get("enable_progress_bar", True)),
+    )
+    if needs_op:
+        log.warning(
+            "evaluate: %s holds no operating point; one validation pass finds it", ckpt_path
+        )
+        trainer.validate(module, datamodule=datamodule, verbose=False)
+    log.info("evaluate: operating point %.4f (op_found %d)", module.operating_threshold(),
+             int(not module.op_threshold.isnan()))  # fmt: skip
+    trainer.test(module, datamodule=datamodule, verbose=False)
+    result = module.results["test"]
+    meta = metrics_meta(module, str(cfg.ckpt), run_id, num_frames=len(datamodule.load("test")))
+    written = write_metrics(out_dir / "metrics.json", meta, result["scalars"])
+    write_curves(out_dir / "curves.npz", result["curves"])
+    paths = save_figures(evaluation_figures(result, dt=meta["dt"]), out_dir / "figures")
+    log.info("wrote %s and %d figures to %s", out_dir / "metrics.json", len(paths), out_dir)
+    if cfg.log_mlflow:
+        rid = log_to_mlflow(cfg, run_id, out_dir, result["scalars"])
+        log.info("logged to MLflow run %s", rid)
+    return written
+
+
+@hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="evaluate")
+def main(cfg: DictConfig) -> None:
+    evaluate(cfg)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,76 @@
+"""``python -m pedpnp.simulate``: write every split of the configured dataset to its cache.
+
+
+
+Composes the same ``conf/`` tree as :mod:`pedpnp.train` (``scale=...``, ``data=...``, any
+``data.*`` override) and calls the DataModule's ``prepare_data``: for SimTown, scene files written
+by parallel worker processes (``data.generate_workers``; ``workers=N`` here overrides it) with a
+progress bar, atomic writes, resume and a manifest per split (:func:`pedpnp.data.simtown.write_split`);
+for ``data=ucy``, the replayed-track files.
+
+Extra keys (no ``+`` needed; they are not part of the training config):
+
+* ``report=true``: afterwards print the dataset report (:mod:`pedpnp.data.summary`) and write a BEV
+  picture of one frame, to ``png=PATH`` (default: ``<hydra run dir>/<dataset>_frame.png``).
+* ``workers=N``: generation worker processes.
+
+Examples::
+
+    python -m pedpnp.simulate scale=cpu
+    python -m pedpnp.simulate scale=cpu report=true png=docs/simtown_frame.png
+    python -m pedpnp.simulate data=ucy scale=smoke report=true
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import hydra
+from hydra.core.hydra_config import HydraConfig
+from hydra.utils import instantiate
+from omegaconf import DictConfig, OmegaConf
+
+from pedpnp.core.paths import CONF_DIR
+
+_EXTRA = ("report", "png", "workers")
+
+
+def _plus_extras(argv: list[str]) -> list[str]:
+    """``report=true`` -> ``+report=true`` (and ``png``, ``workers``) so Hydra accepts them."""
+    return [f"+{a}" if a.split("=", 1)[0] in _EXTRA and "=" in a else a for a in argv]
+
+
+def run(cfg: DictConfig) -> dict:
+    """Generate the splits described by ``cfg.data``; report if ``cfg.report``."""
+    overrides = {}
+    if cfg.get("workers") is not None:
+        overrides["generate_workers"] = int(cfg.workers)
+    datamodule = instantiate(cfg.data, **overrides)
+    datamodule.prepare_data()
+    root = getattr(datamodule, "root", None)
+    print(f"{type(datamodule).__name__}: splits {list(datamodule.splits)} ready in {root}")
+    if not cfg.get("report", False):
+        return {}
+    from pedpnp.data.summary import run_report
+
+    png = cfg.get("png")
+    if png is None:
+        name = Path(str(root)).parent.name if root is not None else "dataset"
+        png = Path(HydraConfig.get().runtime.output_dir) / f"{name}_frame.png"
+    return run_report(datamodule, png=png)
+
+
+@hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="config")
+def _main(cfg: DictConfig) -> None:
+    OmegaConf.set_struct(cfg, False)
+    run(cfg)
+
+
+def main() -> None:
+    sys.argv = [sys.argv[0], *_plus_extras(sys.argv[1:])]
+    _main()
+
+
+if __name__ == "__main__":
+    main()

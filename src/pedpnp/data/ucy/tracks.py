@@ -1,0 +1,369 @@
+"""Real pedestrian tracks (ETH/UCY format) replayed through SimTown's sensor model (``data=ucy``).
+
+File format: one observation per line, ``frame_id ped_id x y`` separated by tabs or spaces, world
+metres, one annotated frame every ``frame_step`` ids (10 for ETH/UCY) = ``dt`` seconds (0.4 s).
+
+Replay. A file is cut into scenes of ``frames_per_scene`` prediction times t0 spaced
+``frame_stride`` seconds apart; each t0 has ``history_steps`` annotated steps behind it (8 = 3.2 s,
+the literature's observation window) and ``horizon / dt`` ahead (12 = 4.8 s). Per scene, seeded by
+``(file, scene)``: a LiDAR sensor (:class:`~pedpnp.data.simtown.SimConfig`'s sensor fields, same ray
+caster as SimTown) sits near the middle of the tracks, heading random, parked or creeping at up to
+``ego_speed[1]`` m/s (parked with probability ``ego_stop_prob``); ``num_parked_cars`` static boxes
+(cars, kiosks, pillars) stand where no track passes within 0.5 m during the scene. Pedestrians are
+cylinders (radius 0.3 m, height 1.5-1.9 m per track). Sweeps are taken every ``sweep_dt`` seconds
+(positions linearly interpolated between annotations; a track absent at a sweep is not drawn) and
+compensated into the t0 ego frame. The map is empty: every channel of
+:data:`~pedpnp.data.simtown.MAP_CHANNELS` is zero, so models built for SimTown run unchanged.
+
+Labels: every track annotated at t0 whose centroid is inside the input grid; heading = direction of
+motion over the neighbouring annotations (0 if it never moves); ``gt_future[j]`` is the file's
+position at ``t0 + (j + 1) dt`` in the t0 ego frame, invalid where the track is not annotated.
+``extras["behaviour"]`` carries bit 32 (``behind_parked``: the sensor-to-centroid segment crosses a
+static box), ``extras["track_id"]`` the file's pedestrian id.
+
+Default splits (``conf/data/ucy.yaml``, by file, following the leave-Zara03-out habit): train
+``crowds_zara01 + crowds_zara02 + students001``, val ``students003``, test ``crowds_zara03``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from pedpnp.core.geometry import wrap_angle
+from pedpnp.data.lidar import render_sweep
+from pedpnp.data.simtown.generate import (
+    B_BEHIND_PARKED,
+    OCC_PARKED,
+    POINT_QUANTUM,
+    DataFileError,
+    SimConfig,
+    _dequantise,
+    _sha256,
+    load_scene,
+    save_scene,
+    write_json_atomic,
+)
+from pedpnp.data.simtown.world import (
+    MAP_CHANNELS,
+    boxes_to_ego,
+    segment_hits_boxes,
+    world_to_ego,
+)
+from pedpnp.data.types import RawFrame
+
+TRACKS_VERSION = 1
+PED_RADIUS = 0.3
+
+
+_FIX = "; fix or remove that row (nothing was written to the cache)"
+
+
+def read_tracks(path: str | os.PathLike[str]) -> np.ndarray:
+    """Rows ``(R, 4)`` float64 ``frame_id, ped_id, x, y`` of an ETH/UCY file; blank lines skipped.
+
+    A malformed row (not 4 fields, not numbers, not finite) raises
+    :class:`~pedpnp.data.simtown.generate.DataFileError` naming the file and the 1-based line number;
+    it is raised before anything is written to the cache.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as e:  # missing, unreadable, or not a text file
+        raise DataFileError(
+            f"{path}: cannot read as an ETH/UCY text file ({type(e).__name__}: {e})"
+        ) from e
+    rows = []
+    for i, line in enumerate(text.splitlines(), 1):
+        parts = line.split()
+        if not parts:
+            continue
+        if len(parts) != 4:
+            raise DataFileError(
+                f"{path}:{i}: expected 4 fields 'frame ped_id x y', got {len(parts)}: {line!r}"
+                f"{_FIX}"
+            )
+        try:
+            vals = [float(p) for p in parts]
+        except ValueError as e:
+            raise DataFileError(f"{path}:{i}: not a number in {line!r}{_FIX}") from e
+        if not np.isfinite(vals).all():
+            raise DataFileError(f"{path}:{i}: non-finite value in {line!r}{_FIX}")
+        rows.append(vals)
+    if not rows:
+        raise DataFileError(f"{path}: no observations")
+    return np.asarray(rows, np.float64)
+
+
+def dense_tracks(
+    rows: np.ndarray, source: str = "tracks"
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rows ``(R, 4)`` -> positions ``(F, P, 2)``, valid ``(F, P)`` bool and pedestrian ids ``(P,)``
+    over the annotated frames ``F`` (frame ids spaced by their smallest gap, missing ones kept)."""
+    fids = np.unique(rows[:, 0])
+    step = np.diff(fids).min() if fids.size > 1 else 1.0
+    fi = np.round((rows[:, 0] - fids[0]) / step).astype(np.int64)
+    if not np.allclose(fids[0] + fi * step, rows[:, 0]):
+        raise ValueError(f"{source}: frame ids are not on a regular grid of step {step}")
+    pids, pi = np.unique(rows[:, 1], return_inverse=True)
+    f = int(fi.max()) + 1
+    pos = np.zeros((f, pids.size, 2))
+    valid = np.zeros((f, pids.size), bool)
+    pos[fi, pi] = rows[:, 2:4]
+    valid[fi, pi] = True
+    return pos, valid, pids.astype(np.int64)
+
+
+def _interp(pos: np.ndarray, valid: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
+    """Positions ``(P, 2)`` at fractional annotated step ``t`` (linear between two valid
+    annotations) and validity ``(P,)``."""
+    f = pos.shape[0]
+    a = int(np.floor(t + 1e-9))
+    w = t - a
+    if a < 0 or a >= f:
+        return np.zeros((pos.shape[1], 2)), np.zeros(pos.shape[1], bool)
+    if w < 1e-9 or a + 1 >= f:
+        return pos[a], valid[a] & (w < 1e-9)
+    return (1 - w) * pos[a] + w * pos[a + 1], valid[a] & valid[a + 1]
+
+
+def scene_t0s(num_annotated: int, cfg: SimConfig, dt: float, history: int) -> np.ndarray:
+    """``(S, F)`` annotated-step indices of each scene's t0s (scenes tile the file)."""
+    per = round(cfg.frame_stride / dt)
+    steps = round(cfg.horizon / cfg.dt)
+    first, last = history - 1, num_annotated - 1 - steps
+    span = cfg.frames_per_scene * per
+    if last < first:
+        return np.zeros((0, cfg.frames_per_scene), np.int64)
+    n = (last - first) // span + 1
+    t0 = first + np.arange(n)[:, None] * span + np.arange(cfg.frames_per_scene)[None] * per
+    return t0[(t0 <= last).all(1)]
+
+
+def replay_scene(
+    pos: np.ndarray,
+    valid: np.ndarray,
+    pids: np.ndarray,
+    t0s: np.ndarray,
+    cfg: SimConfig,
+    dt: float,
+    seed: int,
+    scene_id: int = 0,
+    source: str = "ucy",
+) -> list[RawFrame]:
+    """The frames at annotated steps ``t0s (F,)`` of one file's tracks (see the module docstring)."""
+    rng = np.random.default_rng(seed)
+    grid, spec = cfg.grid, cfg.lidar
+    n_steps = round(cfg.horizon / cfg.dt)
+    if abs(cfg.dt - dt) > 1e-9:
+        raise ValueError(f"{source}: sim.dt={cfg.dt} must equal the annotation step {dt} s")
+    sw = cfg.sweep_dt / dt  # sweep spacing in annotated steps
+    lo, hi = int(t0s.min() - (cfg.num_sweeps - 1) * sw) - 1, int(t0s.max() + n_steps) + 1
+    window = slice(max(lo, 0), min(hi + 1, pos.shape[0]))
+    seen = pos[window][valid[window]]
+    centre = seen.mean(0) if seen.size else np.zeros(2)
+    height = np.random.default_rng([seed, 1]).uniform(1.5, 1.9, pids.size)
+
+    # ego: 4-12 m from the middle of the tracks where no track passes within 2.5 m, facing the
+    # middle (+-45 deg), parked or creeping
+    ang = rng.uniform(-np.pi, np.pi, 32)
+    rad = rng.uniform(4.0, 12.0, 32)
+    cands = centre + np.stack([rad * np.cos(ang), rad * np.sin(ang)], -1)
+    if seen.size:
+        clear = np.sqrt(((cands[:, None] - seen[None]) ** 2).sum(-1)).min(1)
+        pick = int(np.argmax(clear > 2.5)) if (clear > 2.5).any() else int(np.argmax(clear))
+    else:
+        pick = 0
+    start = cands[pick]
+    to_mid = centre - start
+    heading = float(np.arctan2(to_mid[1], to_mid[0]) + rng.uniform(-np.pi / 4, np.pi / 4))
+    speed = 0.0 if rng.random() < cfg.ego_stop_prob else float(rng.uniform(*cfg.ego_speed))
+    t_first = float(t0s[0] - (cfg.num_sweeps - 1) * sw)
+
+    def ego_at(t: float) -> np.ndarray:
+        d = speed * (t - t_first) * dt
+        return np.array([start[0] + d * np.cos(heading), start[1] + d * np.sin(heading), heading])
+
+    # static occluders where no track passes (inflated by 0.5 m), and not on the sensor
+    k = int(cfg.num_parked_cars)
+    cand = np.stack(
+        [
+            centre[0] + rng.uniform(-12, 12, 8 * k + 1),
+            centre[1] + rng.uniform(-12, 12, 8 * k + 1),
+            rng.uniform(-np.pi, np.pi, 8 * k + 1),
+            rng.uniform(1.0, 4.8, 8 * k + 1),
+            rng.uniform(0.6, 1.9, 8 * k + 1),
+            rng.uniform(1.0, 1.7, 8 * k + 1),
+        ],
+        -1,
+    )
+    grown = cand.copy()
+    grown[:, 3:5] += 1.0
+    path = np.stack([ego_at(t)[:2] for t in (t_first, float(t0s[-1]))])
+    keep_out = np.concatenate([seen.reshape(-1, 2), path], 0)  # (Q, 2)
+    c, s = np.cos(grown[:, 2]), np.sin(grown[:, 2])
+    d = keep_out[:, None, :] - grown[None, :, :2]
+    lx = d[..., 0] * c + d[..., 1] * s
+    ly = -d[..., 0] * s + d[..., 1] * c
+    blocked = ((np.abs(lx) <= grown[:, 3] / 2) & (np.abs(ly) <= grown[:, 4] / 2)).any(0)
+    boxes = cand[~blocked][:k]
+
+    sweep_times = np.unique(
+        np.round((t0s[:, None] - np.arange(cfg.num_sweeps)[None] * sw) * 1e6) / 1e6
+    )
+    sweeps = {}
+    for t in sweep_times:  # each sweep once, shared by every frame that uses it
+        xy, ok = _interp(pos, valid, float(t))
+        idx = np.flatnonzero(ok)
+        cyl = np.concatenate(
+            [xy[idx], np.full((idx.size, 1), PED_RADIUS), height[idx, None]], 1
+        ).reshape(-1, 4)
+        pts, cnt = render_sweep(spec, ego_at(float(t)), boxes, cyl, rng)
+        counts = np.zeros(pids.size, np.int32)
+        counts[idx] = cnt
+        sweeps[round(float(t), 6)] = (pts, counts)
+
+    frames = []
+    zero_map = np.zeros((len(MAP_CHANNELS), *grid.shape), np.uint8)
+    for f, s0 in enumerate(t0s):
+        e0 = ego_at(float(s0))
+        parts = []
+        for j in range(cfg.num_sweeps):
+            pw = sweeps[round(float(s0 - j * sw), 6)][0]
+            xy = world_to_ego(pw[:, :2], e0)
+            inside = grid.contains(xy)
+            parts.append(
+                np.concatenate([xy[inside], pw[inside, 2:3], np.full((inside.sum(), 1), j)], 1)
+            )
+        raw = np.concatenate(parts, 0)
+        points = np.empty(raw.shape, np.float32)
+        points[:, :3] = _dequantise(np.round(raw[:, :3] / POINT_QUANTUM))
+        points[:, 3] = raw[:, 3]
+        points = points[grid.contains(points[:, :2])]
+
+        xy0 = world_to_ego(pos[s0], e0)
+        lab = np.flatnonzero(valid[s0] & grid.contains(xy0))
+        # heading: from the previous to the next annotation where available
+        nxt = np.where(
+            valid[min(s0 + 1, len(pos) - 1), lab],
+            pos[min(s0 + 1, len(pos) - 1), lab].T,
+            pos[s0, lab].T,
+        ).T
+        prv = np.where(valid[max(s0 - 1, 0), lab], pos[max(s0 - 1, 0), lab].T, pos[s0, lab].T).T
+        d = nxt - prv
+        head = np.where(np.hypot(d[:, 0], d[:, 1]) > 1e-6, np.arctan2(d[:, 1], d[:, 0]), 0.0)
+        steps = s0 + 1 + np.arange(n_steps)
+        inb = steps < len(pos)
+        fut_w = pos[np.minimum(steps, len(pos) - 1)][:, lab]  # (T, N, 2)
+        fv = valid[np.minimum(steps, len(pos) - 1)][:, lab] & inb[:, None]
+        # an invalid step repeats the last valid position (as SimTown does after a despawn)
+        last = np.repeat(pos[s0, lab][None], n_steps, 0)
+        for j in range(n_steps):  # T steps, vectorised over pedestrians
+            last[j] = np.where(fv[j][:, None], fut_w[j], last[j - 1] if j else pos[s0, lab])
+        fut = world_to_ego(last, e0)
+        size = np.full(lab.size, 2 * PED_RADIUS)
+        gt_boxes = np.stack(
+            [xy0[lab, 0], xy0[lab, 1], wrap_angle(head - e0[2]), size, size], -1
+        ).reshape(-1, 5)
+        hit = segment_hits_boxes(e0[:2], pos[s0, lab], boxes).any(1)
+        occ = np.concatenate([boxes, np.full((len(boxes), 1), OCC_PARKED)], 1).reshape(-1, 7)
+        occ[:, :6] = boxes_to_ego(occ[:, :6], e0)
+        frame = RawFrame(
+            points=points,
+            map=zero_map.copy(),
+            gt_boxes=gt_boxes.astype(np.float32),
+            gt_future=np.ascontiguousarray(fut.transpose(1, 0, 2), np.float32),
+            gt_future_valid=np.ascontiguousarray(fv.T, bool),
+            gt_num_points=sweeps[round(float(s0), 6)][1][lab].astype(np.int32),
+            meta={
+                "scene_id": int(scene_id),
+                "t0": round(float(s0) * dt, 6),
+                "t0_step": int(s0),
+                "dataset": "ucy",
+                "source": source,
+                "map_channels": list(MAP_CHANNELS),
+                "grid": [grid.x_min, grid.x_max, grid.y_min, grid.y_max, grid.resolution],
+                "ego_pose_world": [float(v) for v in e0],
+            },
+            extras={
+                "behaviour": np.where(hit, B_BEHIND_PARKED, 0).astype(np.uint8),
+                "track_id": pids[lab].astype(np.int32),
+                "occluders": occ.astype(np.float32),
+            },
+        )
+        frame.validate(f"{source} scene {scene_id} frame {f}")
+        frames.append(frame)
+    return frames
+
+
+def tracks_config_hash(cfg: SimConfig, files: dict[str, list[str]], digests: dict[str, str]) -> str:
+    """Short sha256 of the sensor config, the split files and their contents."""
+    blob = json.dumps(
+        {"config": asdict(cfg), "files": files, "sha": digests, "version": TRACKS_VERSION},
+        sort_keys=True,
+    )
+    return hashlib.sha256(blob.encode()).hexdigest()[:12]
+
+
+def write_track_split(
+    cfg: SimConfig,
+    root: Path,
+    split: str,
+    files: list[Path],
+    history: int,
+    dt: float = 0.4,
+    max_scenes: int | None = None,
+    progress: bool = True,
+) -> Path:
+    """Replay ``files`` into ``root/split/scene_XXXXXX.npz`` (scenes numbered across the files in
+    order, at most ``max_scenes``) with a manifest; existing scene files are kept (resume)."""
+    from tqdm import tqdm
+
+    folder = Path(root) / split
+    folder.mkdir(parents=True, exist_ok=True)
+    jobs = []
+    for fi, path in enumerate(files):
+        pos, valid, pids = dense_tracks(read_tracks(path), str(path))
+        for si, t0s in enumerate(scene_t0s(pos.shape[0], cfg, dt, history)):
+            jobs.append((fi, si, path, t0s))
+    if max_scenes is not None:
+        jobs = jobs[: max(int(max_scenes), 0)]
+    cache: dict[int, tuple] = {}
+    names, frames_n, peds = {}, 0, 0
+    for num, (fi, si, path, t0s) in enumerate(
+        tqdm(jobs, desc=f"ucy {split}", disable=not progress)
+    ):
+        out = folder / f"scene_{num:06d}.npz"
+        if not out.exists():
+            if fi not in cache:
+                cache = {fi: dense_tracks(read_tracks(path), str(path))}
+            pos, valid, pids = cache[fi]
+            frames = replay_scene(
+                pos, valid, pids, t0s, cfg, dt, seed=[fi, si, TRACKS_VERSION], scene_id=num,
+                source=Path(path).name,
+            )  # fmt: skip
+            save_scene(frames, out)
+        names[out.name] = _sha256(out)
+    for name in names:
+        fr = load_scene(folder / name)
+        frames_n += len(fr)
+        peds += sum(len(f.gt_boxes) for f in fr)
+    manifest = {
+        "dataset": "ucy",
+        "version": TRACKS_VERSION,
+        "config": asdict(cfg),
+        "sources": [str(Path(p).name) for p in files],
+        "split": split,
+        "scene_count": len(names),
+        "frame_count": frames_n,
+        "pedestrian_count": peds,
+        "map_channels": list(MAP_CHANNELS),
+        "files": names,
+    }
+    write_json_atomic(folder / "manifest.json", manifest)
+    return folder

@@ -1,0 +1,190 @@
+"""Motion output types of the baselines, each scored on the actor grid through one discretiser.
+
+* :class:`MixtureMotion`: a Gaussian mixture per future step (K = 1: SpAGNN, Social-STGCNN; MultiPath
+  subclasses it with its anchor loss). ``pmf`` by dense sub-sampling; trained by the mixture NLL.
+* :class:`SampleMotion`: trajectory samples (STGAT). ``pmf`` by a per-step KDE; trained by the
+  variety loss (best of k).
+* :class:`GridMotion`: an exact categorical (DRF-Net), :class:`CategoricalMotion` with the same
+  ``pmf``/``loss_world`` signature as the others.
+
+All take actor-frame coordinates; ``nll`` scores the target's cell like :class:`CategoricalMotion`
+does, so the evaluation NLL is comparable across output types. ``loss_world`` accepts an optional
+``valid (N, T)`` mask; without it every step counts (the module masks the returned per-step loss).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor
+
+from pedpnp.core.amp import upcast
+from pedpnp.core.geometry import BEVGrid, world_to_actor
+from pedpnp.models.heads.baselines.common import gaussian_nll
+from pedpnp.models.motion.categorical import CategoricalMotion
+from pedpnp.models.motion.discretize import (
+    DEFAULT_SUBSAMPLE,
+    cap_mass,
+    covariance,
+    gaussian_mixture_pmf,
+    kde_mixture,
+    mixture_cell_mass,
+)
+
+
+class _GridScored:
+    """``pmf``/``nll``/``nll_world`` of a Gaussian mixture per step, with a per-(grid, subsample)
+    pmf cache; subclasses say which mixture (:meth:`_mixture`)."""
+
+    actor_grid: BEVGrid
+    subsample: int
+    _cache: dict
+
+    def _mixture(self) -> tuple[Tensor, Tensor, Tensor]:
+        """``weights (N, T, K)``, ``mean (N, T, K, 2)``, ``cov (N, T, K, 2, 2)`` in the actor frame."""
+        raise NotImplementedError
+
+    def _cached_mixture(self) -> tuple[Tensor, Tensor, Tensor]:
+        """:meth:`_mixture`, built once for the pmf and the NLL."""
+        if "mixture" not in self._cache:
+            self._cache["mixture"] = self._mixture()
+        return self._cache["mixture"]
+
+    def _raw_pmf(self, grid: BEVGrid, subsample: int) -> Tensor:
+        """``(N, T, h, w)`` before the mass cap (cached)."""
+        key = ("raw", grid, subsample)
+        if key not in self._cache:
+            mix = self._cached_mixture()
+            self._cache[key] = gaussian_mixture_pmf(*mix, grid, subsample, cap=False)
+        return self._cache[key]
+
+    def pmf(self, actor_grid: BEVGrid | None = None, subsample: int | None = None) -> Tensor:
+        """``(N, T, h, w)`` cell masses on ``actor_grid`` (default: the head's), each <= 1 in total."""
+        key = (actor_grid or self.actor_grid, subsample or self.subsample)
+        if key not in self._cache:
+            self._cache[key] = cap_mass(self._raw_pmf(*key))
+        return self._cache[key]
+
+    def nll(self, targets: Tensor) -> tuple[Tensor, Tensor]:
+        """Cell NLL of actor-frame ``targets (N, T, 2)`` -> ``(nll (N, T), inside (N, T))``.
+
+        The mass of the target's cell by the pmf's sub-sampling rule and with the pmf's mass cap,
+        but without its 5-sigma windows (:func:`mixture_cell_mass`): a target in the far tail
+        of every component scores its density, not the ``eps`` floor of an empty cell.
+        """
+        grid, s = self.actor_grid, self.subsample
+        mass = self._raw_pmf(grid, s).flatten(2).sum(-1)  # (N, T)
+        p = mixture_cell_mass(*self._cached_mixture(), grid, targets, s) / mass.clamp_min(1.0)
+        inside = grid.contains(targets)
+        nll = -torch.log(p.clamp_min(1e-30))
+        return torch.where(inside, nll, torch.zeros_like(nll)), inside
+
+    def nll_world(self, future: Tensor, poses: Tensor) -> tuple[Tensor, Tensor]:
+        """:meth:`nll` of ego-frame ``future (N, T, 2)`` for actors at ``poses (N, 3)``."""
+        return self.nll(world_to_actor(poses, future))
+
+
+def _steps_mask(future: Tensor, valid: Tensor | None) -> Tensor:
+    """Which ``(N, T)`` steps count: ``valid`` if given, else every finite step."""
+    finite = torch.isfinite(future).all(-1)
+    return finite if valid is None else finite & valid.bool()
+
+
+@dataclass(eq=False)
+class MixtureMotion(_GridScored):
+    """A Gaussian mixture per step with trajectory-level weights, in each actor's frame.
+
+    ``logits (N, K)`` mixture weights (shared by all steps, as MultiPath's trajectory modes),
+    ``mean (N, K, T, 2)``, ``std (N, K, T, 2)``, ``rho (N, K, T)``.
+    """
+
+    logits: Tensor
+    mean: Tensor
+    std: Tensor
+    rho: Tensor
+    actor_grid: BEVGrid
+    subsample: int = DEFAULT_SUBSAMPLE
+    _cache: dict = field(default_factory=dict, repr=False)
+
+    def __post_init__(self) -> None:  # scored in float32 (pedpnp.core.amp)
+        self.logits, self.mean = upcast(self.logits), upcast(self.mean)
+        self.std, self.rho = upcast(self.std), upcast(self.rho)
+
+    def _mixture(self) -> tuple[Tensor, Tensor, Tensor]:
+        t = self.mean.shape[2]
+        weights = torch.softmax(self.logits, -1)[:, None, :].expand(-1, t, -1)  # (N, T, K)
+        mean = self.mean.transpose(1, 2)  # (N, T, K, 2)
+        cov = covariance(self.std, self.rho).transpose(1, 2)  # (N, T, K, 2, 2)
+        return weights, mean, cov
+
+    def component_nll(self, targets: Tensor) -> Tensor:
+        """``(N, K, T)`` NLL of actor-frame ``targets (N, T, 2)`` under each component."""
+        return gaussian_nll(targets[:, None], self.mean, self.std, self.rho)
+
+    def loss_world(
+        self, future: Tensor, poses: Tensor, valid: Tensor | None = None
+    ) -> tuple[Tensor, Tensor]:
+        """Per-step mixture NLL ``-log sum_k pi_k N(y_t; mu_kt, Sigma_kt)`` (K = 1: Gaussian NLL).
+
+        Returns ``(loss (N, T), applies (N, T))``; non-finite targets do not apply.
+        """
+        applies = _steps_mask(future, valid)
+        y = torch.nan_to_num(world_to_actor(poses, torch.nan_to_num(future)))
+        log_pi = torch.log_softmax(self.logits, -1)[:, :, None]  # (N, K, 1)
+        loss = -torch.logsumexp(log_pi - self.component_nll(y), 1)
+        return torch.where(applies, loss, torch.zeros_like(loss)), applies
+
+
+@dataclass(eq=False)
+class SampleMotion(_GridScored):
+    """Trajectory samples ``(N, S, T, 2)`` in each actor's frame; pmf by a per-step KDE.
+
+    ``bandwidth`` and ``min_std`` as :func:`~pedpnp.models.motion.discretize.kde_covariance`.
+    """
+
+    samples: Tensor
+    actor_grid: BEVGrid
+    subsample: int = DEFAULT_SUBSAMPLE
+    bandwidth: str | float = "scott"
+    min_std: float = 0.05
+    _cache: dict = field(default_factory=dict, repr=False)
+
+    def __post_init__(self) -> None:
+        self.samples = upcast(self.samples)  # scored in float32 (pedpnp.core.amp)
+
+    def _mixture(self) -> tuple[Tensor, Tensor, Tensor]:
+        """The per-step KDE as an equal-weight mixture of its kernels (:func:`kde_mixture`)."""
+        per_step = self.samples.transpose(1, 2)  # (N, T, S, 2)
+        return kde_mixture(per_step, self.bandwidth, self.min_std)
+
+    def loss_world(
+        self, future: Tensor, poses: Tensor, valid: Tensor | None = None
+    ) -> tuple[Tensor, Tensor]:
+        """Variety loss: squared error per step of the sample with the lowest summed error.
+
+        Returns ``(loss (N, T), applies (N, T))``.
+        """
+        applies = _steps_mask(future, valid)
+        y = torch.nan_to_num(world_to_actor(poses, torch.nan_to_num(future)))
+        err = ((self.samples - y[:, None]) ** 2).sum(-1)  # (N, S, T)
+        err = torch.where(applies[:, None], err, torch.zeros_like(err))
+        best = err.sum(-1).argmin(1)  # (N,)
+        loss = err[torch.arange(err.shape[0], device=err.device), best]
+        return loss, applies
+
+
+class GridMotion(CategoricalMotion):
+    """:class:`CategoricalMotion` with the baselines' signatures (its pmf is exact)."""
+
+    def pmf(self, actor_grid: BEVGrid | None = None, subsample: int | None = None) -> Tensor:
+        """``(N, T, h, w)``; ``subsample`` is ignored (nothing to integrate)."""
+        return super().pmf(actor_grid)
+
+    def loss_world(
+        self, future: Tensor, poses: Tensor, valid: Tensor | None = None
+    ) -> tuple[Tensor, Tensor]:
+        """Categorical NLL per step (DRF-Net's loss); where the target leaves the grid it is 0."""
+        nll, inside = self.nll_world(torch.nan_to_num(future), poses)
+        applies = inside & _steps_mask(future, valid)
+        return torch.where(applies, nll, torch.zeros_like(nll)), applies

@@ -1,0 +1,645 @@
+"""The LightningModule: backbone + detector + a prediction head, the four losses, the metrics.
+
+Training: the detector learns from anchor targets; the prediction head runs on ground-truth boxes or
+on the model's own detections (per frame, by the curriculum). Detections are matched to ground truth
+within ``match_radius`` to get motion targets; unmatched detections stay in the head's input (they
+are graph nodes for SA-GNN) but carry no motion loss. Validation and test use detections only: the
+model never reads a ``gt_*`` field to make its predictions there.
+
+Operating point (``detection.operating_point``; the paper's "detection threshold given by the
+desired common recall"): with ``recall`` (the default), each validation pass finds the score at
+which the detector reaches ``metrics.recall_point`` of the detectable pedestrians and stores it in
+the buffer ``op_threshold`` (saved with every checkpoint). Every later pass, training's detection
+frames included, and the test of that checkpoint keep only the detections at or above it: the
+head's boxes, the graph, P_agg, the baselines' scene occupancy and every motion and
+undetected-occupancy metric see the cut set; detection AP is scored on all detections (its PR curve
+is what the threshold is read from). A validation pass uses the threshold of the previous one, so
+the first pass of a run, and any run in which the recall point was never reached, keeps every
+detection at or above ``detection.score_threshold`` (a warning says so once; ``op_found`` = 0 in
+the metrics). ``fixed`` is the earlier protocol: every detection at or above
+``detection.score_threshold`` feeds everything, and the motion metrics take their own recall-point
+threshold on the evaluated split.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Callable
+from typing import Any
+
+import lightning as L
+import torch
+from torch import Tensor, nn
+from torchmetrics import MeanMetric, SumMetric
+
+from pedpnp.core.amp import full_precision
+from pedpnp.core.geometry import BEVGrid, world_to_actor
+from pedpnp.data.types import Batch
+from pedpnp.metrics import (
+    DetectionAP,
+    MissedCoverage,
+    MotionAtRecall,
+    MotionNLL,
+    OccupancyAP,
+    OccupancyCalibration,
+    OperatingPoint,
+    UndetectedOccupancy,
+    greedy_match,
+)
+from pedpnp.models.detection import DetectionHeader, Detections, decode, encode_targets
+from pedpnp.models.motion.categorical import HeadOutput
+from pedpnp.training.callbacks import NonFiniteLossError
+from pedpnp.training.curriculum import Curriculum
+from pedpnp.training.losses import (
+    REDUCTIONS,
+    LossWeights,
+    detection_class_loss,
+    detection_reg_loss,
+    motion_nll_loss,
+    scene_occupancy_loss,
+)
+
+log = logging.getLogger(__name__)
+NAN_POLICIES = ("stop", "skip")
+OPERATING_POINTS = ("recall", "fixed")
+
+METRIC_DEFAULTS: dict[str, Any] = {
+    "ap_thresholds": (0.5,),  # detection AP centre distances (m)
+    "recall_point": 0.7,  # detection recall at which motion metrics are taken
+    "calibration_bins": 10,  # equal-width reliability bins
+    "ap_bins": 10000,  # score histogram bins of the scene AP (within 1e-3 of exact)
+    "min_rmse_top_m": 25,  # M of min_rmse@M
+    "figures_every_n_epochs": 0,  # N > 0 every N val epochs; 0 last epoch only; < 0 never
+    "num_panels": 2,  # qualitative BEV frames kept per figure epoch
+    "dt": None,  # seconds per step, for figure labels (None: steps)
+    "coverage_threshold": 0.5,  # missed-pedestrian coverage: a cell counts at this probability
+}
+
+
+def _panel_title(meta: dict[str, Any], frame: int) -> str:
+    """``"simtown scene 200000, t0 = 3.0 s"`` from a frame's ``meta`` (whatever keys it has)."""
+    parts = [
+        str(meta.get("dataset", "")),
+        f"scene {meta['scene_id']}" if "scene_id" in meta else "",
+    ]
+    if "t0" in meta:
+        parts.append(f"t0 = {meta['t0']:g} s")
+    return ", ".join(p for p in parts if p) or f"frame {frame}"
+
+
+class PnPModule(L.LightningModule):
+    """Joint perception and prediction.
+
+    Args:
+        backbone: called as ``backbone(lidar_channels=, map_channels=)`` -> a module with
+            ``out_channels`` and ``stride`` (see :class:`~pedpnp.models.backbone.TwoStreamBackbone`).
+        head: called as ``head(in_channels=, scene_grid=, actor_grid=, num_steps=)``.
+        input_grid: the LiDAR/map grid; the scene grid is it down-sampled by the backbone stride.
+        actor_grid: the RoI grid in the actor frame.
+        detection: ``pos_radius``, ``min_points`` (pedestrians with fewer LiDAR points are not
+            detection targets and not counted by detection AP), ``score_threshold``,
+            ``nms_radius``, ``max_detections``, ``pre_nms_top_k``, ``box_size``, ``header_width``,
+            ``operating_point`` (``recall`` | ``fixed``, see the module docstring).
+        match_radius: centre distance for detection-to-truth matching (motion targets, metrics).
+        ap_thresholds: detection-AP distance thresholds (kept for callers that pass no ``metrics``).
+        metrics: the config's ``metrics`` block (see :data:`METRIC_DEFAULTS`); wins over
+            ``ap_thresholds``.
+        nan_policy: what a NaN or infinite loss term does: ``stop`` raises
+            :class:`~pedpnp.training.callbacks.NonFiniteLossError` naming the term and the global step
+            (before any update, so the weights are the last good ones); ``skip`` drops that
+            step's update with a warning and counts it in ``train/skipped_steps``.
+        loss_reduction: ``sum`` (the paper's sums, per frame) or ``mean`` (see :mod:`pedpnp.training.losses`).
+
+    Evaluation (val and test) logs the flat keys of :meth:`summary` under ``{stage}/`` and keeps
+    the last results in ``self.results[stage]`` (scalars, curves, qualitative panels) for
+    :mod:`pedpnp.evaluate`; figures go to MLflow every ``figures_every_n_epochs`` validation epochs.
+    """
+
+    def __init__(
+        self,
+        backbone: Callable[..., nn.Module],
+        head: Callable[..., nn.Module],
+        input_grid: BEVGrid,
+        actor_grid: BEVGrid,
+        lidar_channels: int,
+        map_channels: int,
+        num_steps: int,
+        detection: dict[str, Any],
+        loss: LossWeights,
+        curriculum: Curriculum,
+        lr: float = 1e-3,
+        match_radius: float = 0.5,
+        hard_negative_ratio: float = 3.0,
+        ap_thresholds: tuple[float, ...] = (0.5,),
+        metrics: dict[str, Any] | None = None,
+        nan_policy: str = "stop",
+        loss_reduction: str = "mean",
+    ) -> None:
+        super().__init__()
+        if nan_policy not in NAN_POLICIES:
+            raise ValueError(f"nan_policy = {nan_policy!r}: allowed: {', '.join(NAN_POLICIES)}")
+        if loss_reduction not in REDUCTIONS:
+            raise ValueError(
+                f"loss.reduction = {loss_reduction!r}: allowed: {', '.join(REDUCTIONS)}"
+            )
+        self.loss_reduction = loss_reduction
+        self.nan_policy = nan_policy
+        self.skipped_steps = 0
+        self.backbone = backbone(lidar_channels=lidar_channels, map_channels=map_channels)
+        self.scene_grid = input_grid.scaled(self.backbone.stride)
+        self.input_grid, self.actor_grid = input_grid, actor_grid
+        self.det_cfg = dict(detection)
+        self.operating_point = self.det_cfg.pop("operating_point", "recall")
+        if self.operating_point not in OPERATING_POINTS:
+            raise ValueError(
+                f"detection.operating_point = {self.operating_point!r}: allowed: "
+                f"{', '.join(OPERATING_POINTS)}"
+            )
+        # the recall-point score found on the last validation pass; NaN: none found yet
+        self.register_buffer("op_threshold", torch.tensor(math.nan))
+        self._op_warned = False
+        self.detector = DetectionHeader(
+            self.backbone.out_channels, self.det_cfg.pop("header_width", 128)
+        )
+        self.head = head(
+            in_channels=self.backbone.out_channels,
+            scene_grid=self.scene_grid,
+            actor_grid=actor_grid,
+            num_steps=num_steps,
+        )
+        self.weights, self.curriculum = loss, curriculum
+        self.lr, self.match_radius, self.hn_ratio = lr, match_radius, hard_negative_ratio
+        self.num_steps = num_steps
+        cfg = {**METRIC_DEFAULTS, "ap_thresholds": tuple(ap_thresholds), **(metrics or {})}
+        self.metric_cfg = cfg
+        cover = float(cfg["coverage_threshold"])
+        self.metrics = nn.ModuleDict(
+            {
+                stage: nn.ModuleDict(
+                    {
+                        "det": DetectionAP(thresholds=tuple(cfg["ap_thresholds"])),
+                        "scene": OccupancyAP(num_steps=num_steps, num_bins=cfg["ap_bins"]),
+                        # P_agg of the actor forecasts: the recall-vs-threshold comparison
+                        "agg": OccupancyAP(num_steps=num_steps, num_bins=cfg["ap_bins"]),
+                        "calib": OccupancyCalibration(num_steps, cfg["calibration_bins"]),
+                        "motion": MotionNLL(num_steps=num_steps),
+                        "motion_at_recall": MotionAtRecall(
+                            num_steps, actor_grid, cfg["recall_point"], cfg["min_rmse_top_m"]
+                        ),
+                        "undetected": UndetectedOccupancy(num_steps, actor_grid),
+                        "op": OperatingPoint(cfg["recall_point"]),
+                        # scene output and P_agg on the pedestrians no kept detection matched
+                        "missed_scene": MissedCoverage(num_steps, self.scene_grid, cover),
+                        "missed_agg": MissedCoverage(num_steps, self.scene_grid, cover),
+                        # share of occupied pixels: the AP of an uninformed predictor
+                        "occupied": MeanMetric(),
+                        "frames": SumMetric(),
+                    }
+                )
+                for stage in ("val", "test")
+            }
+        )
+        self.results: dict[str, dict[str, Any]] = {}
+        self.collect_panels: dict[str, bool] = {"val": False, "test": False}
+        self._panels: dict[str, list[dict[str, Any]]] = {"val": [], "test": []}
+
+    # -- inference ---------------------------------------------------------------------------
+    def detect(self, scores: Tensor, offsets: Tensor) -> Detections:
+        """Decode the detector's maps into NMS-ed boxes (see :func:`decode`)."""
+        cfg = self.det_cfg
+        return decode(
+            scores,
+            offsets,
+            self.scene_grid,
+            box_size=tuple(cfg.get("box_size", (0.6, 0.6))),
+            score_threshold=cfg.get("score_threshold", 0.05),
+            pre_nms_top_k=cfg.get("pre_nms_top_k", 256),
+            nms_radius=cfg.get("nms_radius", 0.3),
+            max_detections=cfg.get("max_detections", 64),
+        )
+
+    def operating_threshold(self) -> float:
+        """The score below which detections are dropped before the head: the recall-point
+        threshold of the last validation pass, else ``detection.score_threshold`` (keep all)."""
+        lowest = float(self.det_cfg.get("score_threshold", 0.05))
+        tau = float(self.op_threshold)
+        if self.operating_point == "fixed" or math.isnan(tau):
+            return lowest
+        return max(tau, lowest)
+
+    @staticmethod
+    def cut(det: Detections, threshold: float) -> Detections:
+        """The detections scoring at least ``threshold``."""
+        keep = det.scores >= threshold
+        if bool(keep.all()):
+            return det
+        return Detections(det.boxes[keep], det.scores[keep], det.batch_idx[keep])
+
+    def infer(self, lidar: Tensor, map_raster: Tensor) -> tuple[Detections, Detections, HeadOutput]:
+        """``(all detections, detections at the operating point, forecasts from the latter)``."""
+        context = self.backbone(lidar, map_raster)
+        scores, offsets = self.detector(context)
+        det_all = self.detect(scores, offsets)
+        det = self.cut(det_all, self.operating_threshold())
+        return det_all, det, self.head(context, det.boxes, det.batch_idx)
+
+    def forward(self, lidar: Tensor, map_raster: Tensor) -> tuple[Detections, HeadOutput]:
+        """Detections at the operating point and their forecasts, from sensor data alone."""
+        _, det, out = self.infer(lidar, map_raster)
+        return det, out
+
+    # -- training ----------------------------------------------------------------------------
+    def on_fit_start(self) -> None:
+        """Fit the scheduled-sampling lengths to this run (``curriculum.fit_fraction``)."""
+        total = int(self.trainer.estimated_stepping_batches)
+        fitted = self.curriculum.fitted(total)
+        if fitted is not self.curriculum:
+            log.info(
+                "curriculum fitted to %d steps: 100 %% ground truth for %d steps, then -%g every "
+                "%d; detections only from step %d",
+                total,
+                fitted.warmup_steps,
+                fitted.drop,
+                fitted.step_every,
+                fitted.floor_step,
+            )
+        self.curriculum = fitted
+
+    def _detectable(self, batch: Batch) -> Tensor:
+        return batch.gt_num_points >= self.det_cfg.get("min_points", 1)
+
+    def _match(self, det: Detections, batch: Batch, truths: Tensor | None = None) -> Tensor:
+        """``(D,)`` index (into ``truths``, default all truths) of the matched truth of each
+        detection, -1 when unmatched."""
+        idx = slice(None) if truths is None else truths
+        return greedy_match(
+            det.boxes[:, :2],
+            det.scores,
+            det.batch_idx,
+            batch.gt_boxes[idx, :2],
+            batch.batch_idx[idx],
+            self.match_radius,
+        )
+
+    def training_step(self, batch: Batch, batch_idx: int) -> Tensor | None:
+        """The weighted loss of one batch; ``None`` (no update) for a non-finite loss under
+        ``nan_policy=skip``."""
+        b = batch.num_frames
+        context = self.backbone(batch.lidar, batch.map)
+        scores, offsets = self.detector(context)
+        targets = encode_targets(
+            batch.gt_boxes,
+            batch.batch_idx,
+            self._detectable(batch),
+            self.scene_grid,
+            b,
+            pos_radius=self.det_cfg.get("pos_radius", 0.75),
+        )
+        red = self.loss_reduction
+        terms = {
+            "class": detection_class_loss(scores, targets.labels, self.hn_ratio, reduction=red),
+            "reg": detection_reg_loss(offsets, targets.offsets, targets.labels, reduction=red),
+        }
+        boxes, frame_of, future, valid = self._training_boxes(batch, scores, offsets)
+        out = self.head(context, boxes, frame_of)
+        per_step, applies = out.motion.loss_world(future, boxes[:, :3])
+        terms["pred"] = motion_nll_loss(per_step, valid & applies, b, reduction=red)
+        terms["scene"] = scene_occupancy_loss(
+            out.scene, batch.occupancy, self.hn_ratio, reduction=red
+        )
+        loss = self.weights.total(terms)
+        bad = self._first_nonfinite({**terms, "total": loss})
+        if bad is not None:
+            name, value = bad
+            where = (
+                f"non-finite loss: term {name!r} = {value} at global step {self.global_step} "
+                f"(epoch {self.current_epoch}, batch {batch_idx})"
+            )
+            if self.nan_policy == "stop":
+                raise NonFiniteLossError(f"{where}; stopped (nan_policy=stop)", self.global_step)
+            self.skipped_steps += 1
+            log.warning("%s; update skipped (nan_policy=skip)", where)
+            self.log("train/skipped_steps", float(self.skipped_steps), batch_size=b)
+            return None
+        self.log_dict({f"train/loss_{k}": v.detach() for k, v in terms.items()}, batch_size=b)
+        self.log("train/loss", loss.detach(), prog_bar=True, batch_size=b)
+        self.log("train/gt_share", self.curriculum.gt_share(self.global_step), batch_size=b)
+        return loss
+
+    @staticmethod
+    def _first_nonfinite(terms: dict[str, Tensor]) -> tuple[str, float] | None:
+        """``(name, value)`` of the first NaN or infinite term, else ``None``."""
+        values = torch.stack([v.detach().float().reshape(()) for v in terms.values()])
+        if bool(torch.isfinite(values).all()):  # one device sync per step
+            return None
+        for name, v in zip(terms, values.tolist(), strict=True):
+            if not math.isfinite(v):
+                return name, v
+        return None
+
+    def _training_boxes(
+        self, batch: Batch, scores: Tensor, offsets: Tensor
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """Boxes for the prediction head per the curriculum, with their motion targets.
+
+        Ground-truth frames feed the labelled pedestrians ``curriculum.gt_boxes`` selects;
+        detection frames the model's detections at the operating point.
+        Returns ``boxes (N', 5)``, ``batch_idx (N',)``, ``future (N', T, 2)``, ``valid (N', T)``.
+        """
+        use_gt = self.curriculum.draw(self.global_step, batch.num_frames).to(scores.device)
+        gt_keep = use_gt[batch.batch_idx]
+        if self.curriculum.gt_boxes == "detectable":
+            gt_keep = gt_keep & self._detectable(batch)
+        boxes, frames = [batch.gt_boxes[gt_keep]], [batch.batch_idx[gt_keep]]
+        futures, valids = [batch.gt_future[gt_keep]], [batch.gt_future_valid[gt_keep]]
+        if not use_gt.all():
+            with torch.no_grad():
+                det = self.detect(scores.detach(), offsets.detach())
+            keep = ~use_gt[det.batch_idx] & (det.scores >= self.operating_threshold())
+            det = Detections(det.boxes[keep], det.scores[keep], det.batch_idx[keep])
+            match = self._match(det, batch)
+            matched = match >= 0
+            boxes.append(det.boxes)
+            frames.append(det.batch_idx)
+            if batch.gt_future.shape[0]:
+                safe = match.clamp_min(0)
+                futures.append(batch.gt_future[safe])
+                valids.append(batch.gt_future_valid[safe] & matched[:, None])
+            else:  # no truth in the batch: detections are graph nodes without motion targets
+                futures.append(batch.gt_future.new_zeros(len(match), *batch.gt_future.shape[1:]))
+                valids.append(matched.new_zeros(len(match), batch.gt_future_valid.shape[1]))
+        return torch.cat(boxes), torch.cat(frames), torch.cat(futures), torch.cat(valids)
+
+    # -- evaluation --------------------------------------------------------------------------
+    def _eval_step(self, batch: Batch, stage: str) -> None:
+        det_all, det, out = self.infer(batch.lidar, batch.map)
+        with full_precision(batch.lidar.device):  # the network may run in bf16, scoring does not
+            self._score(batch, det, out, stage, det_all)
+
+    def _score(
+        self,
+        batch: Batch,
+        det: Detections,
+        out: HeadOutput,
+        stage: str,
+        det_all: Detections | None = None,
+    ) -> None:
+        """Update ``stage``'s metrics (and figure panels) with one batch's outputs: ``det`` the
+        detections at the operating point (the head's input), ``det_all`` every decoded detection
+        (detection AP and the operating point; default ``det``)."""
+        metrics = self.metrics[stage]
+        det_all = det if det_all is None else det_all
+        detectable = self._detectable(batch)
+        metrics["det"].update(
+            det_all.boxes[:, :2],
+            det_all.scores,
+            det_all.batch_idx,
+            batch.gt_boxes[:, :2],
+            batch.batch_idx,
+            gt_ignore=~detectable,
+        )
+        metrics["scene"].update(out.scene, batch.occupancy)
+        metrics["calib"].update(out.scene, batch.occupancy)
+        metrics["occupied"].update(batch.occupancy.float().mean(), weight=batch.occupancy.numel())
+        metrics["frames"].update(float(batch.num_frames))
+        pmf, poses = out.motion.pmf(), det.boxes[:, :3]
+        agg = out.p_agg.clamp(0.0, 1.0)
+        metrics["agg"].update(agg, batch.occupancy)
+
+        # Motion: true positives are detections matched to detectable truths (the positives of
+        # detection AP and of the recall point), futures taken into each detection's frame.
+        pos_idx = torch.nonzero(detectable)[:, 0]
+        m_all = self._match(det_all, batch, pos_idx)
+        metrics["op"].update(det_all.scores, m_all >= 0, int(detectable.sum()))
+        m = self._match(det, batch, pos_idx)
+        gt_index = torch.where(m >= 0, pos_idx[m.clamp_min(0)] if pos_idx.numel() else m, -1)
+        tp = gt_index >= 0
+        truth = gt_index[tp]
+        targets = world_to_actor(poses[tp], batch.gt_future[truth])
+        valid = batch.gt_future_valid[truth]
+        # the head's own NLL (the motion covers every detection: targets placed at the TP rows)
+        nll = None
+        if tp.any():
+            full = targets.new_zeros(tp.shape[0], *targets.shape[1:])
+            full[tp] = targets
+            nll, inside = out.motion.nll(full)
+            nll = nll[tp]
+            metrics["motion"].update(nll, valid & inside[tp])
+        metrics["motion_at_recall"].update(
+            det.scores, gt_index, pmf[tp], targets, valid, int(detectable.sum()), nll=nll
+        )
+
+        # Undetected occupancy: truths (seen by LiDAR or not) that no detection matched.
+        match_all = self._match(det, batch)
+        matched = torch.zeros(batch.gt_boxes.shape[0], dtype=torch.bool, device=poses.device)
+        matched[match_all[match_all >= 0]] = True
+        missed = ~matched
+        for name, probs in (("missed_scene", out.scene), ("missed_agg", agg)):
+            metrics[name].update(
+                probs.clamp(0.0, 1.0),
+                batch.gt_future[missed],
+                batch.gt_future_valid[missed],
+                batch.batch_idx[missed],
+            )
+        metrics["undetected"].update(
+            pmf,
+            poses,
+            det.batch_idx,
+            batch.gt_future[missed],
+            batch.gt_future_valid[missed],
+            batch.batch_idx[missed],
+        )
+        wants_panels = self.collect_panels.get(stage) or self._figure_epoch(stage)
+        if wants_panels and self.global_rank == 0:  # only rank 0 draws figures
+            self._keep_panels(stage, batch, det, pmf, out.scene, agg, missed)
+
+    def _figure_epoch(self, stage: str) -> bool:
+        """Whether this validation epoch renders figures (``figures_every_n_epochs``: N > 0 every
+        N epochs, 0 only at the last epoch, < 0 never)."""
+        n = int(self.metric_cfg["figures_every_n_epochs"])
+        trainer = self._trainer
+        if stage != "val" or n < 0 or trainer is None or trainer.sanity_checking:
+            return False
+        epoch = self.current_epoch
+        if n == 0:
+            return trainer.max_epochs is not None and epoch == trainer.max_epochs - 1
+        return (epoch + 1) % n == 0
+
+    def _keep_panels(
+        self,
+        stage: str,
+        batch: Batch,
+        det: Detections,
+        pmf: Tensor,
+        scene: Tensor,
+        agg: Tensor,
+        missed: Tensor,
+    ) -> None:
+        """Keep CPU copies of the first ``num_panels`` frames for the qualitative BEV panels."""
+        panels = self._panels[stage]
+        for f in range(batch.num_frames):
+            if len(panels) >= int(self.metric_cfg["num_panels"]):
+                return
+            gt, dsel = batch.batch_idx == f, det.batch_idx == f
+            panels.append(
+                {
+                    "lidar": batch.lidar[f].amax(0).float().cpu().numpy(),
+                    "map": batch.map[f].float().cpu().numpy(),
+                    "gt_boxes": batch.gt_boxes[gt].cpu().numpy(),
+                    "gt_future": batch.gt_future[gt].cpu().numpy(),
+                    "gt_future_valid": batch.gt_future_valid[gt].cpu().numpy(),
+                    "missed": missed[gt].cpu().numpy(),
+                    "det_boxes": det.boxes[dsel].detach().cpu().numpy(),
+                    "det_scores": det.scores[dsel].detach().cpu().numpy(),
+                    "pmf": pmf[dsel].detach().float().cpu().numpy(),
+                    "scene": scene[f].detach().float().cpu().numpy(),
+                    "agg": agg[f].detach().float().cpu().numpy(),
+                    "occupancy": batch.occupancy[f].float().cpu().numpy(),
+                    "input_grid": self.input_grid,
+                    "scene_grid": self.scene_grid,
+                    "actor_grid": self.actor_grid,
+                    "title": _panel_title(batch.meta[f] if batch.meta else {}, f),
+                }
+            )
+
+    def validation_step(self, batch: Batch, batch_idx: int) -> None:
+        self._eval_step(batch, "val")
+
+    def test_step(self, batch: Batch, batch_idx: int) -> None:
+        self._eval_step(batch, "test")
+
+    def summary(self, stage: str) -> tuple[dict[str, float], dict[str, Any]]:
+        """Compute every metric of ``stage``: flat scalars (the logged keys, without the stage
+        prefix; see :mod:`pedpnp.evaluate` for the schema) and the curves for the figures."""
+        metrics = self.metrics[stage]
+        T = self.num_steps
+        v: dict[str, float] = {}
+        for key, val in metrics["det"].compute().items():  # MLflow refuses "@" in names
+            v[f"det_{key.replace('@', '_')}"] = float(val)
+        scene, agg = metrics["scene"].compute(), metrics["agg"].compute()
+        curves = {}
+        for name in ("scene", "agg"):  # curves() is no compute(): reduce its states explicitly
+            with metrics[name].sync_context():  # a no-op without a process group
+                curves[name] = metrics[name].curves()
+        for name, res in (("scene", scene), ("agg", agg)):
+            v[f"{name}_avg_map"] = float(res["avg_map"])
+            v[f"{name}_final_map"] = float(res["final_map"])
+            for t in range(T):
+                v[f"{name}_ap_step{t + 1}"] = float(res["ap_per_step"][t])
+            # recall at the lowest threshold above the bottom bin (p >= ~1e-7), mean over steps
+            v[f"{name}_max_recall"] = float(curves[name]["recall"][:, 1].nanmean())
+        v["scene_base_rate"] = float(metrics["occupied"].compute())
+        calib = metrics["calib"].compute()
+        for key in ("ace", "mce", "ace_final", "mce_final"):
+            v[f"scene_{key}"] = float(calib[key])
+        curves["calibration"] = {
+            k: calib[k] for k in ("bin_accuracy", "bin_confidence", "bin_count")
+        }
+        # the operating point: the threshold this pass applied, what it reached on this split,
+        # and the recall-point threshold of this split (on validation: the next pass's)
+        applied = self.operating_threshold()
+        v["op_threshold"] = applied
+        v["op_found"] = float(self.operating_point == "recall" and not self.op_threshold.isnan())
+        at = metrics["op"].at(applied)
+        v["op_recall"], v["op_precision"] = at["recall"], at["precision"]
+        frames = float(metrics["frames"].compute())
+        v["op_detections_per_frame"] = at["detections"] / frames if frames else math.nan
+        op = metrics["op"].compute()
+        v["det_recall_point_threshold"] = float(op["threshold"])
+        v["det_max_recall"] = float(op["max_recall"])
+        motion_at_recall = metrics["motion_at_recall"]
+        motion_at_recall.fixed_threshold = applied if self.operating_point == "recall" else None
+        mr = motion_at_recall.compute()
+        m_top = int(self.metric_cfg["min_rmse_top_m"])
+        for key, name in (
+            ("nll", "nll"),
+            ("expected_rmse", "expected_rmse"),
+            ("argmax_rmse", "argmax_rmse"),
+            ("min_rmse", f"min_rmse_{m_top}"),
+        ):
+            v[f"motion_{name}"] = float(mr[key])
+            v[f"motion_{name}_final"] = float(mr[f"{key}_final"])
+            for t in range(T):
+                v[f"motion_{name}_step{t + 1}"] = float(mr[f"{key}_per_step"][t])
+        for key in ("count", "outside", "threshold", "recall", "precision"):
+            v[f"motion_{key}"] = float(mr[key])
+        all_tp = metrics["motion"].compute()
+        v["motion_nll_all_tp"] = float(all_tp["nll"])
+        v["motion_count_all_tp"] = float(all_tp["count"])
+        und = metrics["undetected"].compute()
+        v["undetected_occupancy"] = float(und["value"])
+        v["undetected_occupancy_final"] = float(und["value_final"])
+        for t in range(T):
+            v[f"undetected_occupancy_step{t + 1}"] = float(und["per_step"][t])
+        v["undetected_count"] = float(und["count"])
+        for name in ("scene", "agg"):
+            cov = metrics[f"missed_{name}"].compute()
+            for key, out_key in (("mean_prob", "prob"), ("recall", "recall")):
+                v[f"missed_{name}_{out_key}"] = float(cov[key])
+                v[f"missed_{name}_{out_key}_final"] = float(cov[f"{key}_final"])
+                for t in range(T):
+                    v[f"missed_{name}_{out_key}_step{t + 1}"] = float(cov[f"{key}_per_step"][t])
+        v["missed_pairs"] = float(cov["count"])
+        v["missed_pedestrians"] = float(cov["num_missed"])
+        return v, curves
+
+    def _log_epoch(self, stage: str) -> None:
+        values, curves = self.summary(stage)
+        self.log_dict(  # values are already reduced over DDP ranks (torchmetrics states), so
+            # sync_dist only averages equal numbers; it keeps Lightning from warning per key
+            {f"{stage}/{k}": torch.tensor(x, dtype=torch.float32) for k, x in values.items()},
+            sync_dist=True,
+        )
+        panels, self._panels[stage] = self._panels[stage], []
+        self.results[stage] = {"scalars": values, "curves": curves, "panels": panels}
+        if panels and stage == "val":
+            self._log_figures(stage)
+        for m in self.metrics[stage].values():
+            m.reset()
+
+    def _log_figures(self, stage: str) -> None:
+        """Render the figures of ``self.results[stage]`` into the MLflow run, if there is one."""
+        from lightning.pytorch.loggers import MLFlowLogger
+
+        loggers = [lg for lg in (self.loggers or []) if isinstance(lg, MLFlowLogger)]
+        if not loggers or self.global_rank != 0:
+            return
+        import matplotlib.pyplot as plt
+
+        from pedpnp.viz.plots import evaluation_figures
+
+        dt = self.metric_cfg.get("dt")
+        for name, fig in evaluation_figures(self.results[stage], dt=dt).items():
+            path = f"figures/{stage}/epoch{self.current_epoch:03d}/{name}.png"
+            loggers[0].experiment.log_figure(loggers[0].run_id, fig, path)
+            plt.close(fig)
+
+    def on_validation_epoch_end(self) -> None:
+        self._log_epoch("val")
+        if self._trainer is None or not self._trainer.sanity_checking:
+            self.update_operating_point(self.results["val"]["scalars"])
+
+    def update_operating_point(self, val_scalars: dict[str, float]) -> None:
+        """Store the recall-point threshold of a validation pass (``recall`` mode only); the next
+        passes and the test of the checkpoint saved after it cut detections there."""
+        if self.operating_point != "recall":
+            return
+        tau = val_scalars["det_recall_point_threshold"]
+        self.op_threshold.fill_(tau)
+        if math.isnan(tau) and not self._op_warned:
+            self._op_warned = True
+            log.warning(
+                "operating point: the detector did not reach recall %.2f on validation (max "
+                "recall %.3f); the next pass keeps every detection >= detection.score_threshold "
+                "(%g) and reports op_found = 0",
+                self.metric_cfg["recall_point"],
+                val_scalars["det_max_recall"],
+                self.det_cfg.get("score_threshold", 0.05),
+            )
+
+    def on_test_epoch_end(self) -> None:
+        self._log_epoch("test")
+
+    def configure_optimizers(self) -> torch.optim.Optimizer:
+        return torch.optim.Adam(self.parameters(), lr=self.lr)

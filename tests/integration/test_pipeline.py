@@ -1,0 +1,159 @@
+"""The DVC pipeline (dvc.yaml, params.yaml): its variants compose, and `dvc repro` at smoke params
+runs end to end, a second `dvc repro` is a no-op, and `dvc metrics show` / `dvc plots show` work."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+from hydra import compose, initialize_config_dir
+from tests.helpers.paths import ROOT, SHARED
+
+PAPER = SHARED / "paper" / "paper_tables.csv"
+PAPER_DETECTION = PAPER.with_name("paper_detection_nuscenes.csv")
+
+
+def _params() -> dict:
+    return yaml.safe_load((ROOT / "params.yaml").read_text())
+
+
+def test_every_variant_composes_and_is_in_the_pipeline() -> None:
+    params = _params()
+    shipped = sorted(p.stem for p in (ROOT / "conf" / "variant").glob("*.yaml"))
+    listed = params["variants"] + params["more_variants"]
+    assert sorted(listed) == shipped  # no variant config left out of the pipeline, none twice
+    with initialize_config_dir(version_base="1.3", config_dir=str(ROOT / "conf")):
+        seen = set()
+        for name in listed:
+            cfg = compose("config", overrides=[f"+variant={name}"])
+            key = (cfg.model._target_, str(cfg.model), str(cfg.loss), str(cfg.curriculum))
+            assert key not in seen, f"variant {name} duplicates another variant's config"
+            seen.add(key)
+        lam = compose("config", overrides=["+variant=sagnn_w1-1-0.5-1"]).loss.weights
+        assert (lam.class_, lam.reg, lam.pred, lam.scene) == (1.0, 1.0, 0.5, 1.0)
+        assert compose("config", overrides=["+variant=sagnn_no_ss"]).curriculum.start == 0.0
+
+
+def _dvc(args: list[str], cwd: Path, **env_extra: str) -> subprocess.CompletedProcess:
+    bin_dir = str(Path(sys.executable).parent)
+    env = {**os.environ, "PATH": f"{bin_dir}{os.pathsep}{os.environ['PATH']}", **env_extra}
+    env["PEDPNP_MLFLOW_DIR"] = str(cwd)
+    return subprocess.run(
+        [str(Path(bin_dir) / "dvc"), *args], cwd=cwd, env=env, capture_output=True, text=True
+    )
+
+
+def _pipeline_copy(work: Path, **overrides: object) -> Path:
+    """The shipped dvc.yaml over a copy of conf/ and src/ in ``work``, ``params`` over
+    params.yaml's, ``dvc init``-ed."""
+    work.mkdir()
+    for name in ("dvc.yaml", "conf", "sweeps", "src"):
+        src = ROOT / name
+        (
+            shutil.copytree(src, work / name, symlinks=True)
+            if src.is_dir()
+            else shutil.copy(src, work)
+        )
+    params = {**_params(), "paper_tables": str(PAPER), "paper_detection": str(PAPER_DETECTION)}
+    (work / "params.yaml").write_text(yaml.safe_dump({**params, **overrides}))
+    assert _dvc(["init", "--no-scm", "-q"], work).returncode == 0
+    return work
+
+
+@pytest.mark.skipif(not PAPER.is_file(), reason="needs ../shared/paper/paper_tables.csv")
+@pytest.mark.timeout(900)  # 8 trainings + evaluations: ~3 min on 2 cores, more when shared
+def test_dvc_repro_at_smoke_params(tmp_path: Path) -> None:
+    """The shipped dvc.yaml over a copy of conf/ and src/ with smoke params: 2 variants x 2 seeds."""
+    work = _pipeline_copy(
+        tmp_path / "pipe",
+        scale="smoke",
+        epochs=1,
+        seeds=[0, 1],
+        variants=["fcn", "sagnn"],
+        more_seeds=[0],
+        more_variants=["sagnn_no_ss"],
+    )
+
+    first = _dvc(["repro"], work)
+    assert first.returncode == 0, first.stdout[-3000:] + first.stderr[-3000:]
+    for variant in ("fcn", "sagnn"):
+        for seed in (0, 1):
+            metrics = json.loads((work / f"eval/{variant}/seed{seed}/metrics.json").read_text())
+            assert metrics["schema"] == "pedpnp.metrics/1" and "scene_avg_map" in metrics
+            assert (work / f"runs/{variant}/seed{seed}/model.ckpt").is_file()
+    main = (work / "tables" / "main.md").read_text()
+    assert "SA-GNN" in main or "sagnn" in main.lower()
+    for name in ("main", "ablation", "lambdas", "scheduled_sampling"):
+        for ext in ("md", "tex", "csv"):
+            assert (work / "tables" / f"{name}.{ext}").is_file()
+
+    import mlflow
+
+    client = mlflow.MlflowClient(tracking_uri=f"sqlite:///{work / 'mlflow.db'}")
+    exp = client.get_experiment_by_name("pipeline-simtown-smoke")
+    tags = sorted(
+        (r.data.tags["variant"], r.data.tags["seed"])
+        for r in client.search_runs([exp.experiment_id])
+    )
+    assert tags == [
+        ("fcn", "0"),
+        ("fcn", "1"),
+        ("sagnn", "0"),
+        ("sagnn", "1"),
+        ("sagnn_no_ss", "0"),
+    ]
+    assert (work / "eval/sagnn_no_ss/seed0/metrics.json").is_file()  # the train_more stage ran
+
+    second = _dvc(["repro"], work)
+    assert second.returncode == 0 and "Data and pipelines are up to date" in second.stdout
+
+    shown = _dvc(["metrics", "show", "--json"], work)
+    assert shown.returncode == 0 and "sagnn" in shown.stdout
+    plots = _dvc(["plots", "show", "-o", str(tmp_path / "plots")], work)
+    assert plots.returncode == 0, plots.stderr[-2000:]
+    assert (tmp_path / "plots" / "index.html").is_file()
+
+
+@pytest.mark.slow  # about 2 min: the nuScenes fixture, 2 trainings and evaluations
+@pytest.mark.skipif(not PAPER_DETECTION.is_file(), reason="needs the paper's detection CSV")
+def test_dvc_repro_on_nuscenes_gives_the_nuscenes_tables(tmp_path: Path) -> None:
+    """``data: nuscenes`` runs the same stages on a nuScenes copy (the tiny fixture database) and
+    the tables stage writes the supplement's comparison and detection AP at 0.5/1/2/4 m, with the
+    paper's nuScenes numbers as the reference block."""
+    from tests.helpers.nuscenes_fixture import write_tiny_nuscenes
+
+    root = write_tiny_nuscenes(tmp_path / "nuscenes")
+    work = _pipeline_copy(
+        tmp_path / "pipe",
+        data="nuscenes",
+        scale="smoke",
+        epochs=1,
+        seeds=[0],
+        variants=["fcn", "sagnn"],
+        more_variants=[],
+    )
+    run = _dvc(["repro"], work, PEDPNP_NUSCENES_ROOT=str(root))
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+    assert sorted(p.name for p in (work / "tables").glob("*.md")) == [
+        "detection.md",
+        "main.md",
+        "mechanism.md",
+    ]
+    main = (work / "tables" / "main.md").read_text()
+    assert "[nuScenes]" in main and "| 19.74 |" in main  # the paper's nuScenes SA-GNN Avg. mAP
+    det = (work / "tables" / "detection.md").read_text().splitlines()
+    header = next(line for line in det if line.startswith("| Model"))
+    assert [h.strip() for h in header.split("|")[4:8]] == ["AP@0.5m", "AP@1m", "AP@2m", "AP@4m"]
+    ours = next(line for line in det if line.startswith("| SA-GNN (Ours)"))
+    cells = [c.strip() for c in ours.split("|")[1:-1]]
+    assert cells[1:3] == ["sagnn", "1"] and cells[-4:] == ["72.10", "72.70", "73.10", "73.90"]
+    aps = [float(c) for c in cells[3:7]]
+    assert all(0.0 <= a <= 100.0 for a in aps) and aps == sorted(aps)  # AP grows with distance
+    evaluated = json.loads((work / "eval" / "sagnn" / "seed0" / "metrics.json").read_text())
+    assert {"det_ap_0.5", "det_ap_1", "det_ap_2", "det_ap_4"} <= set(evaluated)

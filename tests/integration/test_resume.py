@@ -1,0 +1,236 @@
+"""A killed or pre-empted run continues from its last checkpoint, in the same MLflow run, and ends
+exactly where an uninterrupted run ends (CPU, same seed): weights, optimiser state, global step,
+test metrics, and the per-step training losses (which include scheduled sampling's draws)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import mlflow
+import pytest
+import torch
+
+from pedpnp.runs.logger import (
+    CONFIG_HASH_TAG,
+    OUT_DIR_TAG,
+    RUN_RECORD,
+    ResumeError,
+    find_resume,
+)
+
+# 4 batches per epoch, a checkpoint every step, scheduled sampling moving every step
+# (scale=smoke: warmup 1, step_every 1), so a kill lands mid-epoch with random draws in play.
+ARGS = [
+    "scale=smoke",
+    "trainer.max_epochs=2",
+    "data.splits.train=[0,4]",
+    "ckpt_every_n_steps=1",
+    "curriculum=paper",
+    "trainer.enable_progress_bar=false",
+]
+
+
+def _env(root: Path, cache: Path) -> dict[str, str]:
+    return dict(os.environ, PEDPNP_CACHE=str(cache), PEDPNP_MLFLOW_DIR=str(root))
+
+
+def _train(
+    root: Path, cache: Path, *extra: str, timeout: float = 300
+) -> subprocess.CompletedProcess:
+    root.mkdir(parents=True, exist_ok=True)
+    return subprocess.run(
+        [sys.executable, "-m", "pedpnp.train", *ARGS, *extra],
+        cwd=root,
+        env=_env(root, cache),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,  # Hydra logs to stdout, Lightning to stderr
+        text=True,
+        timeout=timeout,
+    )
+
+
+def _start(root: Path, cache: Path, *extra: str) -> subprocess.Popen:
+    root.mkdir(parents=True, exist_ok=True)
+    with open(root / "first.log", "w") as log:  # a file: a full pipe would block the child
+        return subprocess.Popen(
+            [sys.executable, "-m", "pedpnp.train", *ARGS, *extra],
+            cwd=root,
+            env=_env(root, cache),
+            stdout=log,
+            stderr=subprocess.STDOUT,
+        )
+
+
+def _wait_for(pattern: str, root: Path, proc: subprocess.Popen, timeout: float = 240) -> Path:
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        hits = sorted(root.glob(pattern))
+        if hits:
+            return hits[0]
+        if proc.poll() is not None:
+            raise AssertionError(f"run ended (rc {proc.returncode}) before {pattern}")
+        time.sleep(0.05)
+    raise AssertionError(f"no {pattern} after {timeout} s")
+
+
+def _numbers(path: Path) -> dict[str, float]:
+    data = json.loads(path.read_text())
+    return {k: v for k, v in data.items() if isinstance(v, float | int) and not isinstance(v, bool)}
+
+
+def _assert_same_metrics(a: Path, b: Path) -> float:
+    ma, mb = _numbers(a), _numbers(b)
+    assert ma.keys() == mb.keys() and len(ma) > 20
+    worst = 0.0
+    for key, va in ma.items():
+        vb = mb[key]
+        if math.isnan(va) or math.isnan(vb):
+            assert math.isnan(va) and math.isnan(vb), key
+            continue
+        worst = max(worst, abs(va - vb))
+        assert abs(va - vb) <= 1e-6, (key, va, vb)
+    return worst
+
+
+def _assert_same_state(a: Path, b: Path) -> int:
+    ca = torch.load(a, map_location="cpu", weights_only=False)
+    cb = torch.load(b, map_location="cpu", weights_only=False)
+    assert ca["global_step"] == cb["global_step"] and ca["epoch"] == cb["epoch"]
+    for key, value in ca["state_dict"].items():
+        other = cb["state_dict"][key]  # NaN == NaN: the operating point may be none yet
+        assert torch.equal(value.isnan(), other.isnan()), key
+        assert torch.equal(value.nan_to_num(), other.nan_to_num()), key
+    sa, sb = ca["optimizer_states"][0]["state"], cb["optimizer_states"][0]["state"]
+    assert sa.keys() == sb.keys()
+    for i in sa:
+        for name in ("exp_avg", "exp_avg_sq", "step"):
+            assert torch.equal(sa[i][name], sb[i][name]), (i, name)
+    return int(ca["global_step"])
+
+
+def _losses(root: Path) -> tuple[str, dict[int, set[float]]]:
+    client = mlflow.MlflowClient(tracking_uri=f"sqlite:///{root}/mlflow.db")
+    runs = client.search_runs([client.get_experiment_by_name("pedpnp").experiment_id])
+    assert len(runs) == 1, [r.info.run_id for r in runs]
+    run = runs[0]
+    assert run.info.status == "FINISHED"
+    assert run.data.params["seed"] == "0" and run.data.tags["seed"] == "0"  # seed logged
+    history: dict[int, set[float]] = {}
+    for m in client.get_metric_history(run.info.run_id, "train/loss"):
+        history.setdefault(m.step, set()).add(round(m.value, 9))
+    return run.info.run_id, history
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tmp_path_factory.mktemp("cache")
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory: pytest.TempPathFactory, cache: Path) -> Path:
+    """An uninterrupted run; returns its output folder."""
+    root = tmp_path_factory.mktemp("reference")
+    proc = _train(root, cache, f"hydra.run.dir={root}/run")
+    assert proc.returncode == 0, proc.stdout[-4000:]
+    return root / "run"
+
+
+@pytest.mark.slow  # about 60 s alone, 140 s on a loaded 2-core machine: three runs
+def test_sigkill_then_resume_matches_an_uninterrupted_run(tmp_path, cache, reference):
+    proc = _start(tmp_path, cache)
+    last = _wait_for("outputs/*/checkpoints/last.ckpt", tmp_path, proc)
+    proc.kill()  # SIGKILL: no handler runs
+    proc.wait(timeout=30)
+    out_dir = last.parents[1]
+    killed_at = torch.load(last, map_location="cpu", weights_only=False)["global_step"]
+    assert 1 <= killed_at < 7  # mid-run
+    assert not (out_dir / "metrics.json").exists()
+
+    resumed = _train(tmp_path, cache, "resume=true")
+    assert resumed.returncode == 0, resumed.stdout[-4000:]
+    assert "resuming MLflow run" in resumed.stdout
+    steps = _assert_same_state(
+        out_dir / "checkpoints" / "last.ckpt", reference / "checkpoints" / "last.ckpt"
+    )
+    assert (
+        steps
+        == torch.load(reference / "checkpoints" / "last.ckpt", weights_only=False)["global_step"]
+    )
+    worst = _assert_same_metrics(out_dir / "metrics.json", reference / "metrics.json")
+    print(f"killed at step {killed_at}; max |metric difference| {worst:.2e}")
+    run_id, history = _losses(tmp_path)
+    assert json.loads((out_dir / "metrics.json").read_text())["run_id"] == run_id
+    _, ref_history = _losses(reference.parent)
+    assert sorted(ref_history) == list(range(8))  # 2 epochs x 4 batches
+    # every step's loss in the one run, a step checkpointed before it was logged included
+    assert sorted(history) == list(range(8))
+    for step, values in history.items():  # a re-run step logs the same value again
+        assert values == ref_history[step], step
+
+
+@pytest.mark.slow  # about 45 s: two more runs
+def test_sigterm_saves_exits_143_and_resumes(tmp_path, cache, reference):
+    out = tmp_path / "run"  # a fixed output folder, as the DVC stage runs train
+    proc = _start(tmp_path, cache, f"hydra.run.dir={out}")
+    _wait_for("run/checkpoints/last.ckpt", tmp_path, proc)
+    proc.send_signal(signal.SIGTERM)
+    proc.wait(timeout=120)
+    err = (tmp_path / "first.log").read_text()
+    assert proc.returncode == 143, err[-3000:]
+    assert "SIGTERM: stopped at global step" in err and "resume=true" in err
+    saved = torch.load(out / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)
+    assert 1 <= saved["global_step"] < 8
+    client = mlflow.MlflowClient(tracking_uri=f"sqlite:///{tmp_path}/mlflow.db")
+    (run,) = client.search_runs([client.get_experiment_by_name("pedpnp").experiment_id])
+    assert run.info.status == "FAILED"  # until resumed
+
+    resumed = _train(tmp_path, cache, f"hydra.run.dir={out}", "resume=true")
+    assert resumed.returncode == 0, resumed.stdout[-4000:]
+    _assert_same_state(out / "checkpoints" / "last.ckpt", reference / "checkpoints" / "last.ckpt")
+    _assert_same_metrics(out / "metrics.json", reference / "metrics.json")
+    run_id, _ = _losses(tmp_path)
+    assert run_id == run.info.run_id
+
+
+def test_resume_without_an_earlier_run_is_refused(tmp_path):
+    with pytest.raises(
+        ResumeError, match=r"no run of this config \(hash abc\).*without resume=true"
+    ):
+        find_resume("abc", tmp_path, f"sqlite:///{tmp_path}/mlflow.db", "pedpnp")
+    # a fixed output folder recording another config is not resumed either
+    (tmp_path / RUN_RECORD).write_text(json.dumps({"run_id": "r1", "config_hash": "other"}))
+    with pytest.raises(ResumeError):
+        find_resume("abc", tmp_path, f"sqlite:///{tmp_path}/mlflow.db", "pedpnp")
+    (tmp_path / RUN_RECORD).write_text(json.dumps({"run_id": "r1", "config_hash": "abc"}))
+    assert find_resume("abc", tmp_path, "sqlite:////nonexistent/x.db", "pedpnp") == ("r1", tmp_path)
+
+
+def test_resume_finds_the_newest_run_of_the_config_in_mlflow(tmp_path):
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    client = mlflow.MlflowClient(tracking_uri=uri)
+    exp = client.create_experiment("pedpnp", artifact_location=str(tmp_path / "art"))
+    ids = []
+    for where, h in (("old", "abc"), ("other", "xyz"), ("new", "abc")):
+        tags = {CONFIG_HASH_TAG: h, OUT_DIR_TAG: str(tmp_path / where)}
+        ids.append(client.create_run(exp, tags=tags).info.run_id)
+        time.sleep(0.01)  # distinct start times
+    assert find_resume("abc", tmp_path / "cwd", uri, "pedpnp") == (ids[2], tmp_path / "new")
+    assert find_resume("xyz", tmp_path / "cwd", uri, "pedpnp") == (ids[1], tmp_path / "other")
+
+
+@pytest.mark.slow  # about 25 s: one more run
+def test_two_runs_with_the_same_seed_give_identical_metrics(tmp_path_factory, cache, reference):
+    root = tmp_path_factory.mktemp("again")
+    proc = _train(root, cache, f"hydra.run.dir={root}/run")
+    assert proc.returncode == 0, proc.stdout[-4000:]
+    _assert_same_state(
+        root / "run" / "checkpoints" / "last.ckpt", reference / "checkpoints" / "last.ckpt"
+    )
+    assert _assert_same_metrics(root / "run" / "metrics.json", reference / "metrics.json") == 0.0

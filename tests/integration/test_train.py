@@ -1,0 +1,65 @@
+"""End to end: `python -m pedpnp.train scale=smoke` leaves one complete MLflow run."""
+
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import mlflow
+import pytest
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, float]:
+    root = tmp_path_factory.mktemp("train")
+    env = dict(os.environ, PEDPNP_CACHE=str(root / "cache"), PEDPNP_MLFLOW_DIR=str(root))
+    t0 = time.perf_counter()
+    proc = subprocess.run(
+        [sys.executable, "-m", "pedpnp.train", "scale=smoke", "trainer.max_epochs=2"],
+        cwd=root,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    elapsed = time.perf_counter() - t0
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    return root, elapsed
+
+
+def test_smoke_training_is_fast(smoke_run):
+    _, elapsed = smoke_run
+    assert elapsed < 60, f"scale=smoke took {elapsed:.1f} s"
+
+
+def test_smoke_training_logs_one_complete_mlflow_run(smoke_run):
+    root, _ = smoke_run
+    client = mlflow.MlflowClient(tracking_uri=f"sqlite:///{root}/mlflow.db")
+    exp = client.get_experiment_by_name("pedpnp")
+    runs = client.search_runs([exp.experiment_id])
+    assert len(runs) == 1
+    run = runs[0]
+    assert run.info.status == "FINISHED"
+    params = run.data.params
+    assert params["model._target_"] == "pedpnp.models.heads.sagnn.SAGNNHead"
+    assert params["grid.resolution"] == "0.4"
+    for key in ("val/det_ap_0.5", "val/scene_avg_map", "val/scene_final_map", "val/motion_nll"):
+        assert len(client.get_metric_history(run.info.run_id, key)) == 2, key  # one per epoch
+    assert "test/scene_avg_map" in run.data.metrics
+    assert 0.0 <= run.data.metrics["test/scene_avg_map"] <= 1.0
+    # the operating point the test ran at, and whether validation found one
+    metrics = run.data.metrics
+    assert metrics["test/op_found"] in (0.0, 1.0)
+    assert metrics["test/op_threshold"] >= 0.1  # never below detection.score_threshold
+    assert "test/op_recall" in metrics and "test/missed_scene_prob" in metrics
+    assert len(client.get_metric_history(run.info.run_id, "val/op_threshold")) == 2
+    artifacts = {a.path for a in client.list_artifacts(run.info.run_id)}
+    assert "config.yaml" in artifacts
+
+    def walk(path=None):
+        for f in client.list_artifacts(run.info.run_id, path):
+            yield from walk(f.path) if f.is_dir else [f.path]
+
+    ckpts = [p for p in walk() if p.endswith(".ckpt")]
+    assert ckpts, artifacts  # Lightning's MLflow logger uploads the checkpoints at the end

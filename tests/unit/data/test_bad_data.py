@@ -1,0 +1,133 @@
+"""Bad data files give one error naming the file (and the row), and nothing is overwritten: a
+truncated or corrupted cache shard, a file in the wrong format, an ETH/UCY file with a bad row."""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pedpnp.data.datamodule import SimTownDataModule
+from pedpnp.data.simtown import MAP_CHANNELS, SimConfig
+from pedpnp.data.simtown.generate import (
+    DataFileError,
+    load_scene,
+    save_scene,
+    sim_config_hash,
+    write_split,
+)
+from pedpnp.data.types import RawFrame
+from pedpnp.data.ucy.tracks import write_track_split
+
+SIM = dict(x_min=-12.0, x_max=12.0, y_min=-12.0, y_max=12.0, resolution=0.5, num_sweeps=1)
+SIM.update(horizon=1.0, dt=0.5, frames_per_scene=1, num_pedestrians=5, beams=8)
+SIM.update(azimuth_steps=90)
+
+
+def frame(rng: np.random.Generator, n: int = 3) -> RawFrame:
+    return RawFrame(
+        points=np.concatenate([rng.uniform(-6, 6, (500, 3)), np.zeros((500, 1))], 1).astype(
+            np.float32
+        ),
+        map=np.zeros((len(MAP_CHANNELS), 32, 32), np.uint8),
+        gt_boxes=np.concatenate([rng.uniform(-5, 5, (n, 3)), np.full((n, 2), 0.6)], 1).astype(
+            np.float32
+        ),
+        gt_future=rng.uniform(-5, 5, (n, 2, 2)).astype(np.float32),
+        gt_future_valid=np.ones((n, 2), bool),
+        gt_num_points=np.full(n, 5, np.int32),
+        meta={"scene_id": 0},
+        extras={
+            "behaviour": np.zeros(n, np.uint8),
+            "track_id": np.arange(n, dtype=np.int32),
+            "occluders": np.zeros((0, 7), np.float32),
+        },
+    )
+
+
+def sha(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def truncate(path: Path) -> None:
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+
+
+def corrupt(path: Path) -> None:
+    data = bytearray(path.read_bytes())
+    mid = len(data) // 2
+    data[mid : mid + 64] = bytes(64)  # zero 64 bytes inside a compressed member
+    path.write_bytes(bytes(data))
+
+
+def wrong_format(path: Path) -> None:
+    path.write_text("frame ped x y\n0 1 2.0 3.0\n")  # a text file where a scene should be
+
+
+def other_npz(path: Path) -> None:
+    with open(path, "wb") as fh:
+        np.savez(fh, points=np.zeros((3, 3)))  # an .npz, but not a SimTown scene
+
+
+DAMAGE = {"truncated": truncate, "corrupted": corrupt, "wrong format": wrong_format}
+DAMAGE["another npz"] = other_npz
+
+
+@pytest.mark.parametrize("how", list(DAMAGE))
+def test_a_bad_cache_shard_is_named_and_kept(tmp_path, how):
+    path = tmp_path / "scene_000000.npz"
+    save_scene([frame(np.random.default_rng(0))], path)
+    assert len(load_scene(path)) == 1
+    DAMAGE[how](path)
+    before = sha(path)
+    with pytest.raises(DataFileError) as err:
+        load_scene(path)
+    msg = str(err.value)
+    assert msg.startswith(str(path)) and f"delete {path}" in msg and "\n" not in msg
+    assert sha(path) == before  # left as it was, for inspection
+
+
+def test_training_data_with_a_bad_shard_stops_without_regenerating_it(tmp_path):
+    """Through the DataModule (what ``pedpnp.train`` calls): resume-generation keeps the bad
+    file, the manifest step names it, nothing is overwritten."""
+    cfg = SimConfig(**SIM)
+    dm = SimTownDataModule(
+        sim=SIM,
+        voxel=dict(z_min=0.0, z_max=1.2, z_res=0.4),
+        splits={"train": [0, 2]},
+        cache_dir=str(tmp_path),
+    )
+    dm.prepare_data()
+    folder = tmp_path / "simtown" / sim_config_hash(cfg) / "train"
+    bad = folder / "scene_000001.npz"
+    truncate(bad)
+    before = {p.name: sha(p) for p in folder.iterdir()}
+    with pytest.raises(DataFileError, match=rf"{bad}: not a readable SimTown scene file.*delete"):
+        write_split(cfg, folder.parent, "train", [0, 1], progress=False)
+    with pytest.raises(DataFileError, match=str(bad)):
+        SimTownDataModule(
+            sim=SIM, voxel=dict(z_min=0.0, z_max=1.2, z_res=0.4), splits={"train": [0, 2]},
+            cache_dir=str(tmp_path),
+        ).load("train")  # fmt: skip
+    assert {p.name: sha(p) for p in folder.iterdir()} == before
+
+
+def test_a_malformed_eth_ucy_row_is_named_before_anything_is_written(tmp_path):
+    good = tmp_path / "good.txt"
+    good.write_text("".join(f"{10 * f}\t1\t{0.1 * f:.2f}\t0.0\n" for f in range(40)))
+    bad = tmp_path / "bad.txt"
+    bad.write_text("0\t1\t1.0\t2.0\n10\t1\t1.1\t2.1\n20\t1\t1.2\n")
+    binary = tmp_path / "binary.txt"
+    binary.write_bytes(b"\x89PNG\r\n\x1a\n\xff\xfe")
+    cfg = SimConfig(**{**SIM, "dt": 0.4, "sweep_dt": 0.4, "horizon": 0.8, "frame_stride": 0.4})
+    root = tmp_path / "cache"
+    with pytest.raises(DataFileError) as err:
+        write_track_split(cfg, root, "train", [good, bad], history=2, progress=False)
+    assert str(err.value).startswith(f"{bad}:3: expected 4 fields") and "fix or remove" in str(
+        err.value
+    )
+    with pytest.raises(DataFileError, match=rf"{binary}: cannot read as an ETH/UCY text file"):
+        write_track_split(cfg, root, "train", [binary], history=2, progress=False)
+    assert not list(root.rglob("scene_*.npz"))  # nothing written for the good file either

@@ -1,0 +1,75 @@
+"""ETH/UCY reader and replay: counts on the shared files, row errors, futures = file positions."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from tests.helpers.paths import SHARED
+
+from pedpnp.data.simtown import SimConfig
+from pedpnp.data.simtown.world import world_to_ego
+from pedpnp.data.ucy.tracks import dense_tracks, read_tracks, replay_scene, scene_t0s
+
+UCY = SHARED / "data" / "eth_ucy"
+ZARA1 = UCY / "crowds_zara01.txt"
+pytestmark = pytest.mark.skipif(not ZARA1.exists(), reason="shared UCY files not present")
+
+CFG = SimConfig(
+    x_min=-12.8, x_max=12.8, y_min=-12.8, y_max=12.8, resolution=0.4, num_sweeps=2,
+    sweep_dt=0.4, horizon=4.8, dt=0.4, frames_per_scene=2, frame_stride=4.0,
+    num_parked_cars=4, beams=16, azimuth_steps=360, ego_speed=(0.0, 0.5),
+)  # fmt: skip
+
+
+def test_reader_counts_on_zara01():
+    rows = read_tracks(ZARA1)
+    assert rows.shape == (5153, 4)
+    pos, valid, pids = dense_tracks(rows)
+    assert pids.size == 148 and valid.any(0).all()
+    fids = np.unique(rows[:, 0])
+    assert fids.size == 872 and np.diff(fids).min() == 10
+    # a regular 0.4 s grid from the first to the last frame id; 872 of its steps are annotated
+    assert pos.shape[0] == (fids[-1] - fids[0]) / 10 + 1 and valid.any(1).sum() == 872
+    assert valid.sum() == 5153
+
+
+def test_malformed_row_names_file_and_line(tmp_path):
+    bad = tmp_path / "bad.txt"
+    bad.write_text("0\t1\t1.0\t2.0\n10\t1\t1.1\t2.1\n20\t1\tx\t2.2\n")
+    with pytest.raises(ValueError, match=r"bad\.txt:3"):
+        read_tracks(bad)
+    short = tmp_path / "short.txt"
+    short.write_text("0 1 1.0 2.0\n\n10 1 1.1\n")
+    with pytest.raises(ValueError, match=r"short\.txt:3.*4 fields"):
+        read_tracks(short)
+
+
+def test_futures_are_the_files_positions_in_the_ego_frame():
+    rows = read_tracks(ZARA1)
+    pos, valid, pids = dense_tracks(rows)
+    t0s = scene_t0s(pos.shape[0], CFG, 0.4, history=8)
+    assert t0s.shape[1] == 2 and t0s.min() >= 7 and t0s.max() <= pos.shape[0] - 13
+    frames = replay_scene(pos, valid, pids, t0s[3], CFG, 0.4, seed=0)
+    fids = np.unique(rows[:, 0])
+    checked = 0
+    for fr in frames:
+        fr.validate()
+        assert fr.map.shape[0] > 0 and not fr.map.any()  # empty map
+        e0 = np.array(fr.meta["ego_pose_world"])
+        s0 = fr.meta["t0_step"]
+        assert fr.gt_future.shape[1] == 12
+        for i, pid in enumerate(fr.extras["track_id"]):
+            for j in range(12):
+                fid = fids[0] + (s0 + 1 + j) * (fids[1] - fids[0])
+                hit = rows[(rows[:, 0] == fid) & (rows[:, 1] == pid)]
+                assert bool(fr.gt_future_valid[i, j]) == (len(hit) == 1)
+                if len(hit):
+                    want = world_to_ego(hit[0, 2:4], e0)
+                    np.testing.assert_allclose(fr.gt_future[i, j], want, atol=1e-4)
+                    checked += 1
+        assert (fr.gt_num_points >= 0).all()
+    assert checked > 50
+    # somebody is seen by the sensor, and the replay is deterministic
+    assert sum(int((f.gt_num_points >= 10).sum()) for f in frames) > 0
+    again = replay_scene(pos, valid, pids, t0s[3], CFG, 0.4, seed=0)
+    assert all(np.array_equal(a.points, b.points) for a, b in zip(frames, again, strict=True))
