@@ -40,7 +40,7 @@ def run_case(
     import torch
     from hydra import compose, initialize_config_dir
 
-    from pedpnp.cli.train import build
+    from pedpnp.training.factory import build
 
     with initialize_config_dir(version_base="1.3", config_dir=str(HERE.parent / "conf")):
         cfg = compose("config", overrides=[f"scale={scale}", f"model={model}", *(overrides or [])])

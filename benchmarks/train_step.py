@@ -128,7 +128,7 @@ def run_model(
     """Every measurement of one model (see the module docstring)."""
     import torch
 
-    from pedpnp.cli.train import build
+    from pedpnp.training.factory import build
 
     torch.manual_seed(0)
     _, module = build(compose(scale, model))
@@ -220,7 +220,7 @@ def run_variant(scale: str, model: str, batches: list, args: argparse.Namespace,
     batches (so load affects both alike); median step times and the speed-up."""
     import torch
 
-    from pedpnp.cli.train import build
+    from pedpnp.training.factory import build
 
     steppers = {}
     for name, opts in (("fp32", {}), ("variant", kw)):
@@ -309,7 +309,7 @@ def main() -> None:
     warnings.filterwarnings("ignore", message=".*self.log.*")
     warnings.filterwarnings("ignore", message=".*self.trainer.*")
 
-    from pedpnp.cli.train import build
+    from pedpnp.training.factory import build
 
     dm, _ = build(compose(args.scale, args.models[0]))
     dm.prepare_data()

@@ -17,8 +17,8 @@ from hydra import compose, initialize_config_dir
 from tests.helpers.paths import CONF
 from torch import nn
 
-from pedpnp.cli.train import build
 from pedpnp.runs.config_check import ConfigError, check_config
+from pedpnp.training.factory import build
 
 # 3 frames per scene: the 3 test frames split 2 + 1 over the ranks, so a sampler that pads with a
 # repeated frame (Lightning's default) or a metric state that is not reduced changes the numbers.

@@ -9,7 +9,7 @@ from pathlib import Path
 import mlflow
 import pytest
 
-from pedpnp.cli.evaluate import SCHEMA
+from pedpnp.core.results import SCHEMA
 
 
 @pytest.mark.slow

@@ -69,7 +69,6 @@ validation pass here first, which finds it the same way.
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import tempfile
@@ -82,14 +81,15 @@ import torch
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf, open_dict
 
-from pedpnp.cli.train import build
 from pedpnp.core.paths import CONF_DIR
+from pedpnp.core.results import write_curves, write_metrics
 from pedpnp.training.callbacks import StepSeeds
+from pedpnp.training.factory import build
+from pedpnp.training.module import metrics_meta
 from pedpnp.viz.plots import evaluation_figures, save_figures
 
 log = logging.getLogger(__name__)
 
-SCHEMA = "pedpnp.metrics/1"
 ARCH_KEYS = ("grid", "actor_grid", "backbone", "model", "detection.header_width")
 # taken from the training config with the architecture: the seed reseeds every test batch as the
 # training run's own test did, so a head that draws samples (STGAT) scores the same in both
@@ -169,51 +169,6 @@ def adopt_architecture(cfg: DictConfig, train_cfg_path: Path | None) -> None:
             ):
                 log.warning("evaluate: %s taken from the training config", key)
             OmegaConf.update(cfg, key, value, merge=False)
-
-
-def _json_value(x: Any) -> Any:
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
-
-
-def metrics_meta(
-    module: Any, ckpt: str, run_id: str | None, num_frames: int | None = None
-) -> dict[str, Any]:
-    """The meta fields of a test-split ``metrics.json`` (the schema above) for ``module``."""
-    meta: dict[str, Any] = {"split": "test", "ckpt": ckpt, "run_id": run_id}
-    if num_frames is not None:
-        meta["num_frames"] = num_frames
-    meta["num_steps"] = module.num_steps
-    meta["dt"] = module.metric_cfg.get("dt")
-    meta["recall_point"] = module.metric_cfg["recall_point"]
-    return meta
-
-
-def write_metrics(path: Path, meta: dict[str, Any], scalars: dict[str, float]) -> dict[str, Any]:
-    """Write ``metrics.json`` (the module docstring's schema); returns what was written."""
-    out = {"schema": SCHEMA, **meta, **{k: _json_value(float(v)) for k, v in scalars.items()}}
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(out, indent=1, sort_keys=False, allow_nan=False) + "\n")
-    tmp.replace(path)
-    return out
-
-
-def write_curves(path: Path, curves: dict[str, Any]) -> None:
-    """Write ``curves.npz``: every curve of :meth:`PnPModule.summary` as ``<group>.<name>`` arrays
-    (``scene.precision (T, nb)``, ``scene.recall``, ``scene.thresholds (nb,)``, the same for
-    ``agg``, and ``calibration.bin_accuracy / bin_confidence / bin_count``), for the figures stage.
-    """
-    import numpy as np
-
-    arrays = {
-        f"{group}.{name}": torch.as_tensor(value).detach().cpu().numpy()
-        for group, values in curves.items()
-        for name, value in values.items()
-    }
-    tmp = path.with_suffix(".tmp.npz")
-    np.savez_compressed(tmp, **arrays)
-    tmp.replace(path)
 
 
 def log_to_mlflow(cfg: DictConfig, run_id: str | None, out_dir: Path, scalars: dict) -> str:

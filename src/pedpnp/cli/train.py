@@ -39,8 +39,8 @@ from lightning.pytorch.utilities import rank_zero_only
 from lightning.pytorch.utilities.exceptions import SIGTERMException
 from omegaconf import DictConfig, OmegaConf
 
-from pedpnp.core.geometry import BEVGrid
 from pedpnp.core.paths import CONF_DIR
+from pedpnp.core.results import write_metrics
 from pedpnp.data.simtown.generate import DataFileError
 from pedpnp.runs.config_check import ConfigError, check_config
 from pedpnp.runs.logger import (
@@ -60,7 +60,8 @@ from pedpnp.training.callbacks import (
     ResumeCheckpoint,
     StepSeeds,
 )
-from pedpnp.training.module import PnPModule
+from pedpnp.training.factory import build
+from pedpnp.training.module import PnPModule, metrics_meta
 
 log = logging.getLogger(__name__)
 
@@ -77,46 +78,12 @@ def flatten(cfg: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     return out
 
 
-def build(cfg: DictConfig) -> tuple[L.LightningDataModule, PnPModule]:
-    """The datamodule and the LightningModule described by ``cfg``."""
-    datamodule = instantiate(cfg.data)
-    if hasattr(datamodule, "seed"):  # the training order is a function of (seed, epoch)
-        datamodule.seed = int(cfg.seed)
-    a = cfg.actor_grid
-    actor_grid = BEVGrid.centred(a.height, a.width, a.resolution, a.offset_x)
-    module = PnPModule(
-        backbone=instantiate(cfg.backbone),
-        head=instantiate(cfg.model),
-        input_grid=datamodule.input_grid,
-        actor_grid=actor_grid,
-        lidar_channels=datamodule.voxelizer.channels,
-        map_channels=datamodule.map_channels,
-        num_steps=datamodule.num_steps,
-        detection=OmegaConf.to_container(cfg.detection, resolve=True),
-        loss=instantiate(cfg.loss.weights),
-        curriculum=instantiate(cfg.curriculum),
-        lr=cfg.optim.lr,
-        match_radius=cfg.match_radius,
-        hard_negative_ratio=cfg.loss.hard_negative_ratio,
-        metrics=OmegaConf.to_container(cfg.metrics, resolve=True),
-        nan_policy=cfg.get("nan_policy", "stop"),
-        loss_reduction=cfg.loss.get("reduction", "mean"),
-    )
-    if module.scene_grid != datamodule.scene_grid:
-        raise ValueError(
-            f"scene grid mismatch: backbone stride gives {module.scene_grid}, data.scene_stride "
-            f"gives {datamodule.scene_grid}; set data.scene_stride to the backbone's stride (4)"
-        )
-    return datamodule, module
-
-
 def write_outputs(
     out_dir: Path, checkpoint: L.pytorch.callbacks.ModelCheckpoint, module: PnPModule, run_id: str
 ) -> None:
     """The run's fixed-name outputs (what the DVC ``train`` stage declares): ``model.ckpt``, a
     copy of the checkpoint that was tested (best, else last), and ``metrics.json``, the test
     metrics in :mod:`pedpnp.evaluate`'s schema."""
-    from pedpnp.cli.evaluate import metrics_meta, write_metrics
 
     source = checkpoint.best_model_path or checkpoint.last_model_path
     if source:

@@ -32,7 +32,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 from matplotlib.figure import Figure
 
-from pedpnp.report.evaldir import ReportError, atomic_write, atomic_write_text, progress
+from pedpnp.core.io import atomic_write, atomic_write_text
+from pedpnp.report.evaldir import ReportError, progress
 
 #: ``(panel title, [(metric key, line style)], scale)``
 PANELS: tuple[tuple[str, tuple[tuple[str, str], ...], float], ...] = (

@@ -3,20 +3,15 @@ and writing outputs atomically (a temporary file in the same folder, then ``os.r
 
 from __future__ import annotations
 
-import json
-import math
-import os
 import re
 import sys
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-#: ``pedpnp.evaluate.SCHEMA`` (not imported: that module loads Lightning and MLflow, seconds that
-#: the report stages do not need; tests/report pins the two equal).
-SCHEMA = "pedpnp.metrics/1"
+from pedpnp.core.results import ResultsError, read_curves, read_metrics
+
 SEED_DIR = re.compile(r"^seed(\d+)$")
 
 
@@ -51,15 +46,11 @@ def discover(eval_dir: Path) -> dict[str, dict[int, Path]]:
 
 
 def load_metrics(path: Path) -> dict[str, Any]:
-    """``metrics.json`` (schema ``pedpnp.metrics/1``) with ``null`` read as NaN."""
+    """``metrics.json`` (:func:`pedpnp.core.results.read_metrics`), errors as :class:`ReportError`."""
     try:
-        data = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as err:
-        raise ReportError(f"{path}: cannot read metrics: {err}") from err
-    if not isinstance(data, dict) or data.get("schema") != SCHEMA:
-        got = data.get("schema") if isinstance(data, dict) else type(data).__name__
-        raise ReportError(f"{path}: schema is {got!r}, expected {SCHEMA!r}")
-    return {k: math.nan if v is None else v for k, v in data.items()}
+        return read_metrics(path)
+    except ResultsError as err:
+        raise ReportError(str(err)) from err
 
 
 def metric(metrics: dict[str, Any], key: str, path: Path) -> float:
@@ -70,27 +61,8 @@ def metric(metrics: dict[str, Any], key: str, path: Path) -> float:
 
 
 def load_curves(path: Path) -> dict[str, np.ndarray]:
-    """``curves.npz`` as ``{"scene.precision": (T, nb), ...}`` (see ``evaluate.write_curves``)."""
+    """``curves.npz`` (:func:`pedpnp.core.results.read_curves`), errors as :class:`ReportError`."""
     try:
-        with np.load(path) as z:
-            return {k: z[k] for k in z.files}
-    except (OSError, ValueError) as err:
-        raise ReportError(f"{path}: cannot read curves: {err}") from err
-
-
-def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
-    """Call ``write(tmp)`` on a temporary path beside ``path`` (same suffix, so writers that infer
-    the format from it work), then move it onto ``path``."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` atomically."""
-    atomic_write(path, lambda tmp: tmp.write_text(text, encoding="utf-8"))
+        return read_curves(path)
+    except ResultsError as err:
+        raise ReportError(str(err)) from err

@@ -40,16 +40,8 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.figure import Figure
 
-from pedpnp.report.evaldir import (
-    ReportError,
-    atomic_write,
-    atomic_write_text,
-    discover,
-    load_curves,
-    load_metrics,
-    metric,
-    progress,
-)
+from pedpnp.core.io import atomic_write, atomic_write_text
+from pedpnp.report.evaldir import ReportError, discover, load_curves, load_metrics, metric, progress
 from pedpnp.report.spec import table
 from pedpnp.viz.plots import reliability_diagram
 

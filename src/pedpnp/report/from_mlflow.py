@@ -21,7 +21,9 @@ import math
 from pathlib import Path
 from typing import Any
 
-from pedpnp.report.evaldir import SCHEMA, ReportError, atomic_write_text, progress
+from pedpnp.core.io import atomic_write_text
+from pedpnp.core.results import SCHEMA
+from pedpnp.report.evaldir import ReportError, progress
 
 PREFIX = "test/"
 

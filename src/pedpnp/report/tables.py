@@ -39,15 +39,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from pedpnp.core.io import atomic_write_text
 from pedpnp.core.paths import REPO_ROOT
-from pedpnp.report.evaldir import (
-    ReportError,
-    atomic_write_text,
-    discover,
-    load_metrics,
-    metric,
-    progress,
-)
+from pedpnp.report.evaldir import ReportError, discover, load_metrics, metric, progress
 from pedpnp.report.spec import FALLBACK_NOTES, TABLE_SETS, TABLES, Column, Row, TableSpec
 from pedpnp.report.stats import ALPHA, Comparison, Summary, compare, summarize
 

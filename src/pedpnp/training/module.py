@@ -643,3 +643,16 @@ class PnPModule(L.LightningModule):
 
     def configure_optimizers(self) -> torch.optim.Optimizer:
         return torch.optim.Adam(self.parameters(), lr=self.lr)
+
+
+def metrics_meta(
+    module: PnPModule, ckpt: str, run_id: str | None, num_frames: int | None = None
+) -> dict[str, Any]:
+    """The meta fields of a test-split ``metrics.json`` (docs/metrics.md) for ``module``."""
+    meta: dict[str, Any] = {"split": "test", "ckpt": ckpt, "run_id": run_id}
+    if num_frames is not None:
+        meta["num_frames"] = num_frames
+    meta["num_steps"] = module.num_steps
+    meta["dt"] = module.metric_cfg.get("dt")
+    meta["recall_point"] = module.metric_cfg["recall_point"]
+    return meta

@@ -54,7 +54,7 @@ def test_discretisers_give_the_same_pmf_under_autocast():
 
 @pytest.fixture(scope="module")
 def smoke_batches(tmp_path_factory):
-    from pedpnp.cli.train import build
+    from pedpnp.training.factory import build
 
     cache = tmp_path_factory.mktemp("cache")
     dm, _ = build(smoke_config("fcn", cache))
@@ -72,7 +72,7 @@ def smoke_config(model: str, cache: Path):
 
 def run(model: str, cache: Path, train_batch, test_batch, autocast: bool) -> dict:
     """One training step (with backward) and one test batch of a fresh seed-0 model."""
-    from pedpnp.cli.train import build
+    from pedpnp.training.factory import build
 
     torch.manual_seed(0)
     _, module = build(smoke_config(model, cache))

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import ast
 import csv
 import dataclasses
 import json
@@ -12,7 +11,7 @@ from pathlib import Path
 
 import pytest
 from scipy import stats
-from tests.helpers.paths import ROOT, SHARED
+from tests.helpers.paths import SHARED
 
 from pedpnp.report import tables
 from pedpnp.report.spec import TABLES
@@ -222,18 +221,8 @@ def test_cli_writes_tables(shared_eval, tmp_path, capsys) -> None:
     assert json.loads(metrics.read_text())["main/sagnn/n_seeds"] == 3
 
 
-def test_default_paper_path_and_schema() -> None:
-    repo = ROOT
+def test_default_paper_path() -> None:
     assert SHARED / "paper" / "paper_tables.csv" == tables.DEFAULT_PAPER
-    tree = ast.parse((repo / "src" / "pedpnp" / "cli" / "evaluate.py").read_text())
-    schema = next(
-        ast.literal_eval(n.value)
-        for n in tree.body
-        if isinstance(n, ast.Assign) and getattr(n.targets[0], "id", "") == "SCHEMA"
-    )
-    from pedpnp.report.evaldir import SCHEMA
-
-    assert schema == SCHEMA
 
 
 SHARED_PAPER = tables.DEFAULT_PAPER.parent

@@ -7,8 +7,8 @@ import pytest
 from hydra import compose, initialize_config_dir
 from tests.helpers.paths import CONF
 
-from pedpnp.cli.train import build
 from pedpnp.runs.config_check import ConfigError, check_config
+from pedpnp.training.factory import build
 
 # (overrides, text the message must contain)
 BAD = [
