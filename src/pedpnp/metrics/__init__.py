@@ -5,7 +5,7 @@ from pedpnp.metrics.coverage import MissedCoverage
 from pedpnp.metrics.detection import DetectionAP, interpolated_average_precision
 from pedpnp.metrics.matching import greedy_match
 from pedpnp.metrics.motion import MotionAtRecall, MotionNLL, motion_errors, recall_threshold
-from pedpnp.metrics.occupancy import OccupancyAP, binned_average_precision, exact_average_precision
+from pedpnp.metrics.occupancy import OccupancyAP, binned_average_precision
 from pedpnp.metrics.operating_point import OperatingPoint
 from pedpnp.metrics.undetected import UndetectedOccupancy, forecast_probability_at
 
@@ -20,7 +20,6 @@ __all__ = [
     "UndetectedOccupancy",
     "binned_average_precision",
     "calibration_errors",
-    "exact_average_precision",
     "forecast_probability_at",
     "greedy_match",
     "interpolated_average_precision",

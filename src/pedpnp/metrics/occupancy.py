@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import numpy as np
 import torch
 from torch import Tensor
 from torchmetrics import Metric
@@ -15,44 +14,13 @@ from pedpnp.metrics._checks import (
 )
 
 
-def exact_average_precision(scores: np.ndarray | Tensor, labels: np.ndarray | Tensor) -> float:
-    """Exact (un-interpolated) AP, scikit-learn's ``average_precision_score`` definition.
-
-    ``AP = sum_k (R_k - R_{k-1}) P_k`` over the distinct score thresholds in descending order
-    (equal scores enter together), ``R_0 = 0``. 0 when there is no positive. Sorts all ``N`` inputs,
-    so meant for tests and small evaluations.
-
-    Args:
-        scores: ``(N,)`` scores, higher means positive.
-        labels: ``(N,)`` {0, 1} (or bool) ground truth.
-    """
-    if isinstance(scores, Tensor):
-        scores = scores.detach().cpu().numpy()
-    if isinstance(labels, Tensor):
-        labels = labels.detach().cpu().numpy()
-    s = np.asarray(scores, dtype=np.float64).reshape(-1)
-    y = np.asarray(labels).reshape(-1).astype(np.float64)
-    num_pos = y.sum()
-    if num_pos == 0 or s.size == 0:
-        return 0.0
-    order = np.argsort(-s, kind="stable")
-    s, y = s[order], y[order]
-    ends = np.append(np.flatnonzero(s[1:] != s[:-1]), s.size - 1)
-    tp = np.cumsum(y)[ends]
-    fp = (ends + 1) - tp
-    precision = tp / (tp + fp)
-    recall = tp / num_pos
-    d_recall = np.diff(recall, prepend=0.0)
-    return float(np.sum(d_recall * precision))
-
-
 def binned_average_precision(pos_hist: Tensor, neg_hist: Tensor) -> Tensor:
     """AP from score histograms; ``(..., num_bins)`` counts over ascending score bins (any edges).
 
     Thresholds are the bin lower edges visited from the top bin down (a pixel is predicted positive
     at the lower edge of bin ``k`` when its bin index is ``>= k``), so this is exactly
-    :func:`exact_average_precision` of the scores quantised to their bins (each bin one tied
-    score): ``AP = sum_k pos_k / P * TP_k / (TP_k + FP_k)`` with ``TP_k``, ``FP_k`` the counts in
+    scikit-learn's ``average_precision_score`` of the scores quantised to their bins (each bin one
+    tied score): ``AP = sum_k pos_k / P * TP_k / (TP_k + FP_k)`` with ``TP_k``, ``FP_k`` the counts in
     bins ``>= k``. Returns ``(...)`` float64; 0 where there is no positive.
     """
     pos = torch.flip(pos_hist.double(), [-1])

@@ -3,7 +3,7 @@
 Each stream is four residual blocks (paper: LiDAR 2, 2, 3, 6 layers of 32, 64, 128, 256 filters;
 map 2, 2, 3, 3 layers of 16, 32, 64, 128 filters; strides 1, 2, 2, 2). A block is ``L`` 3x3
 conv-GroupNorm-ReLU layers, the first strided, with one skip connection around the block (a 1x1
-projection where shape changes). The stream output is the multi-resolution concatenation at 4x
+projection where shape changes; :class:`~pedpnp.models.layers.ResidualBlock`). The stream output is the multi-resolution concatenation at 4x
 down-sampling: blocks 1-2 average-pooled to it, block 3 as is, block 4 bilinearly up-sampled. The
 header is ``header_layers`` 3x3 convs of ``header_width`` filters; its output is the scene context
 ``C`` of shape ``(B, header_width, H/4, W/4)``.
@@ -18,40 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-
-def group_norm(channels: int, max_groups: int = 32) -> nn.GroupNorm:
-    """GroupNorm with the largest group count <= ``max_groups`` that divides ``channels``."""
-    return nn.GroupNorm(math.gcd(channels, max_groups), channels)
-
-
-def conv_gn_relu(c_in: int, c_out: int, stride: int = 1, kernel: int = 3) -> nn.Sequential:
-    """``kernel`` x ``kernel`` conv (no bias) + GroupNorm + ReLU."""
-    return nn.Sequential(
-        nn.Conv2d(c_in, c_out, kernel, stride, kernel // 2, bias=False),
-        group_norm(c_out),
-        nn.ReLU(inplace=True),
-    )
-
-
-class ResidualBlock(nn.Module):
-    """``layers`` conv-GN-ReLU layers (first one strided) with a skip around the whole block."""
-
-    def __init__(self, c_in: int, c_out: int, layers: int, stride: int) -> None:
-        super().__init__()
-        if layers < 1:
-            raise ValueError(f"ResidualBlock: layers must be >= 1, got {layers}")
-        body = [conv_gn_relu(c_in, c_out, stride)]
-        body += [conv_gn_relu(c_out, c_out) for _ in range(layers - 2)]
-        last = [nn.Conv2d(c_out, c_out, 3, 1, 1, bias=False), group_norm(c_out)]
-        self.body = nn.Sequential(*body, *last) if layers > 1 else nn.Sequential(*body)
-        self.skip: nn.Module = (
-            nn.Identity()
-            if stride == 1 and c_in == c_out
-            else nn.Sequential(nn.Conv2d(c_in, c_out, 1, stride, bias=False), group_norm(c_out))
-        )
-
-    def forward(self, x: Tensor) -> Tensor:
-        return F.relu(self.body(x) + self.skip(x))
+from pedpnp.models.layers import ResidualBlock, conv_gn_relu
 
 
 class Stream(nn.Module):

@@ -1,4 +1,4 @@
-"""OccupancyAP and exact_average_precision against scikit-learn."""
+"""OccupancyAP against scikit-learn's average_precision_score."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import torch
 from sklearn.metrics import average_precision_score
 from torch import Tensor
 
-from pedpnp.metrics import OccupancyAP, exact_average_precision
+from pedpnp.metrics import OccupancyAP
 from pedpnp.metrics._checks import logit_bin_edges, logit_bin_index
 
 L = 16.0  # OccupancyAP's default logit_max
@@ -148,24 +148,6 @@ def test_states_reduce_across_ranks() -> None:
     assert not torch.equal(r0.compute()["ap_per_step"], want)
 
 
-def test_exact_average_precision_equals_sklearn() -> None:
-    rng = np.random.default_rng(0)
-    for trial in range(30):
-        n = int(rng.integers(1, 400))
-        y = rng.random(n) < rng.uniform(0.05, 0.9)
-        s = rng.normal(size=n) + y * rng.uniform(0, 2)
-        if trial % 2:
-            s = s.round(1)  # many ties
-        if y.sum() == 0:
-            assert exact_average_precision(s, y) == 0.0
-            continue
-        want = average_precision_score(y, s)
-        assert exact_average_precision(s, y) == pytest.approx(want, abs=1e-9)
-        assert exact_average_precision(torch.tensor(s), torch.tensor(y)) == pytest.approx(
-            want, abs=1e-9
-        )
-
-
 @pytest.mark.parametrize("case", ["random", "tied", "all_negative", "all_positive", "zero_one"])
 def test_edge_cases_against_sklearn(case: str) -> None:
     """Binned AP on scores each alone in its bin equals sklearn exactly; the all-negative case is
@@ -188,8 +170,6 @@ def test_edge_cases_against_sklearn(case: str) -> None:
     with pytest.warns(UserWarning) if case == "all_negative" else _NullContext():
         want = _sk_per_step(probs, target)
     np.testing.assert_allclose(got, want, atol=1e-12)
-    exact = [exact_average_precision(probs[:, t], target[:, t]) for t in range(2)]
-    np.testing.assert_allclose(exact, want, atol=1e-12)
     if case == "all_negative":
         assert got.tolist() == [0.0, 0.0]
     if case == "all_positive":
@@ -268,7 +248,7 @@ def test_equal_width_bins_fail_on_confident_outputs(case: str, seed: int) -> Non
     probs, target = _confident(seed, case)
     for t in range(2):
         s, y = probs[:, t].reshape(-1).double(), target[:, t].reshape(-1)
-        old = exact_average_precision(torch.floor(s * 1e4), y)
+        old = average_precision_score(y.numpy(), torch.floor(s * 1e4).numpy())
         assert average_precision_score(y.numpy(), s.numpy()) - old > 1e-2
 
 

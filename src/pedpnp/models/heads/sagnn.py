@@ -37,8 +37,6 @@ Every warp is one ``grid_sample`` over all edges or all actors; there is no Pyth
 
 from __future__ import annotations
 
-import math
-
 import torch
 from torch import Tensor, nn
 
@@ -51,92 +49,15 @@ from pedpnp.core.geometry import (
     frame_slots,
     rotated_roi_align,
 )
-from pedpnp.models.backbone import conv_gn_relu
-from pedpnp.models.layers import knn_radius_graph
-from pedpnp.models.motion.categorical import CategoricalMotion, HeadOutput, coord_channels
-
-
-class ConvGRU(nn.Module):
-    """Convolutional GRU: ``h' = (1 - z) h + z tanh(W [x, r h])`` with 3x3 gates."""
-
-    def __init__(self, in_channels: int, hidden_channels: int, kernel: int = 3) -> None:
-        super().__init__()
-        self.gates = nn.Conv2d(
-            in_channels + hidden_channels, 2 * hidden_channels, kernel, 1, kernel // 2
-        )
-        self.cand = nn.Conv2d(
-            in_channels + hidden_channels, hidden_channels, kernel, 1, kernel // 2
-        )
-
-    def forward(self, x: Tensor, h: Tensor) -> Tensor:
-        """``x (N, C_in, H, W)``, ``h (N, C_h, H, W)`` -> ``(N, C_h, H, W)``."""
-        z, r = torch.sigmoid(self.gates(torch.cat([x, h], 1))).chunk(2, 1)
-        n = torch.tanh(self.cand(torch.cat([x, r * h], 1)))
-        return (1 - z) * h + z * n
-
-
-def _paper_shape(size: int) -> list[tuple[int, int, int, int]]:
-    """``(kernel, stride, padding, in_size)`` of F_actor's three layers at an actor grid of ``size``.
-
-    The paper's kernels 8, 8, 3 / strides 4, 4, 1 / paddings 2, 0, 0 reduce 64 to 1; on smaller grids
-    the 2nd and 3rd layers get just enough padding to keep one output cell; on larger ones an adaptive
-    pooling finishes the reduction.
-    """
-    layers, s = [], size
-    for k, st, p in ((8, 4, 2), (8, 4, 0), (3, 1, 0)):
-        if s + 2 * p < k:
-            p = math.ceil((k - s) / 2)
-        layers.append((k, st, p, s))
-        s = (s + 2 * p - k) // st + 1
-    return layers
-
-
-class VectorEncoder(nn.Module):
-    """F_actor / F_scene: a strided 3-layer CNN from ``(C_in, S, S)`` to a ``C_out`` vector."""
-
-    def __init__(self, in_channels: int, out_channels: int, size: int) -> None:
-        super().__init__()
-        self.shape = _paper_shape(size)
-        mods: list[nn.Module] = []
-        c = in_channels
-        for i, (k, st, p, _) in enumerate(self.shape):
-            mods.append(nn.Conv2d(c, out_channels, k, st, p))
-            if i < 2:
-                mods.append(nn.ReLU(inplace=True))
-            c = out_channels
-        self.net = nn.Sequential(*mods, nn.AdaptiveAvgPool2d(1), nn.Flatten())
-
-    def forward(self, x: Tensor) -> Tensor:
-        """``(E, C_in, S, S)`` -> ``(E, C_out)``."""
-        return self.net(x)
-
-
-class VectorDecoder(nn.Module):
-    """F_deconv: transposed convs mirroring :class:`VectorEncoder`, ``C_in`` vector -> ``(C_out, S, S)``."""
-
-    def __init__(self, in_channels: int, out_channels: int, size: int) -> None:
-        super().__init__()
-        shape = _paper_shape(size)
-        k3, _, p3, s2 = shape[2]
-        self.pooled = s2 + 2 * p3 - k3 + 1  # the last encoder layer's output size
-        layers: list[nn.Module] = []
-        cur = self.pooled
-        for i, (k, st, p, target) in enumerate(reversed(shape)):
-            op = target - ((cur - 1) * st - 2 * p + k)
-            if not 0 <= op < st and op != 0:
-                raise ValueError(f"F_deconv cannot mirror F_actor at actor grid size {size}")
-            last = i == len(shape) - 1
-            c_out = out_channels if last else in_channels
-            layers.append(nn.ConvTranspose2d(in_channels, c_out, k, st, p, output_padding=op))
-            if not last:
-                layers.append(nn.ReLU(inplace=True))
-            cur = target
-        self.net = nn.Sequential(*layers)
-
-    def forward(self, v: Tensor) -> Tensor:
-        """``(N, C_in)`` -> ``(N, C_out, S, S)``."""
-        x = v[:, :, None, None].expand(-1, -1, self.pooled, self.pooled)
-        return self.net(x)
+from pedpnp.models.layers import (
+    ConvGRU,
+    VectorDecoder,
+    VectorEncoder,
+    conv_gn_relu,
+    coord_channels,
+    knn_radius_graph,
+)
+from pedpnp.models.motion.categorical import CategoricalMotion, HeadOutput
 
 
 def two_layer_cnn(c_in: int, c_mid: int, c_out: int, final_act: bool = True) -> nn.Sequential:

@@ -1,4 +1,10 @@
-"""Categorical motion over the actor grid: the output type of FCN, SA-GNN and DRF-Net."""
+"""Categorical motion over the actor grid and what every head returns.
+
+* :class:`CategoricalMotion`: per-step softmax over the actor grid (FCN, SA-GNN); its pmf is exact.
+* :class:`GridMotion`: the same with the baselines' ``pmf``/``loss_world`` signatures (DRF-Net).
+* :class:`HeadOutput`: motion, scene occupancy and ``P_agg`` of a prediction head.
+* :func:`steps_mask`: which ``(N, T)`` steps a motion loss counts (shared by every motion type).
+"""
 
 from __future__ import annotations
 
@@ -63,6 +69,22 @@ class CategoricalMotion:
         return self.nll_world(future, poses)
 
 
+class GridMotion(CategoricalMotion):
+    """:class:`CategoricalMotion` with the baselines' signatures (its pmf is exact)."""
+
+    def pmf(self, actor_grid: BEVGrid | None = None, subsample: int | None = None) -> Tensor:
+        """``(N, T, h, w)``; ``subsample`` is ignored (nothing to integrate)."""
+        return super().pmf(actor_grid)
+
+    def loss_world(
+        self, future: Tensor, poses: Tensor, valid: Tensor | None = None
+    ) -> tuple[Tensor, Tensor]:
+        """Categorical NLL per step (DRF-Net's loss); where the target leaves the grid it is 0."""
+        nll, inside = self.nll_world(torch.nan_to_num(future), poses)
+        applies = inside & steps_mask(future, valid)
+        return torch.where(applies, nll, torch.zeros_like(nll)), applies
+
+
 @dataclass
 class HeadOutput:
     """What every prediction head returns: ``motion`` (with ``pmf``/``nll``), ``scene``
@@ -75,9 +97,7 @@ class HeadOutput:
     p_agg: Tensor
 
 
-def coord_channels(actor_grid: BEVGrid, n: int, device: torch.device) -> Tensor:
-    """CoordConv channels ``(n, 2, h_I, w_I)``: actor-frame x and y of each cell, in [-1, 1]."""
-    xy = actor_grid.cell_centres(device)  # (h, w, 2)
-    lo = torch.tensor([actor_grid.x_min, actor_grid.y_min], device=device)
-    hi = torch.tensor([actor_grid.x_max, actor_grid.y_max], device=device)
-    return (2 * (xy - lo) / (hi - lo) - 1).permute(2, 0, 1)[None].expand(n, -1, -1, -1)
+def steps_mask(future: Tensor, valid: Tensor | None) -> Tensor:
+    """Which ``(N, T)`` steps count: ``valid`` if given, else every finite step."""
+    finite = torch.isfinite(future).all(-1)
+    return finite if valid is None else finite & valid.bool()

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from pedpnp.core.geometry import BEVGrid, actor_to_actor, actor_to_scene, rotated_roi_align
-from pedpnp.models.heads.sagnn import SAGNNHead, VectorDecoder, VectorEncoder
+from pedpnp.models.heads.sagnn import SAGNNHead
 
 SCENE = BEVGrid(-16.0, 16.0, -16.0, 16.0, 1.0)
 ACTOR = BEVGrid.centred(16, 16, 0.5)
@@ -51,20 +51,6 @@ def test_actor_scene_round_trip_returns_the_blob():
     back = rotated_roi_align(scene, SCENE, pose, torch.tensor([0]), ACTOR)
     assert back[0, 0].argmax() == maps[0, 0].flatten().argmax() or back[0, 0, 10, 4] > 0.5
     assert back[0, 0, 10, 4] > 0.5 and back[0, 0, 2, 13] < 0.05
-
-
-@pytest.mark.parametrize("size", [16, 32, 64])
-def test_vector_message_shapes_follow_the_paper(size):
-    enc, dec = VectorEncoder(6, 10, size), VectorDecoder(10, 5, size)
-    v = enc(torch.randn(3, 6, size, size))
-    assert v.shape == (3, 10)
-    assert dec(v).shape == (3, 5, size, size)
-    if size == 64:  # the paper's kernels/strides/paddings reduce 64 x 64 exactly to 1 x 1
-        assert [(m.kernel_size[0], m.stride[0], m.padding[0]) for m in enc.net[::2][:3]] == [
-            (8, 4, 2),
-            (8, 4, 0),
-            (3, 1, 0),
-        ]
 
 
 def scene_setup(num: int = 4, seed: int = 0):

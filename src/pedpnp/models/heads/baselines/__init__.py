@@ -16,7 +16,9 @@ from pedpnp.models.heads.baselines.multipath import (
 from pedpnp.models.heads.baselines.social_stgcnn import SocialSTGCNNHead
 from pedpnp.models.heads.baselines.spagnn import SpAGNNHead
 from pedpnp.models.heads.baselines.stgat import STGATHead
-from pedpnp.models.motion.outputs import GridMotion, MixtureMotion, SampleMotion
+from pedpnp.models.motion.categorical import GridMotion
+from pedpnp.models.motion.mixture import MixtureMotion
+from pedpnp.models.motion.samples import SampleMotion
 
 __all__ = [
     "ActorEncoder",

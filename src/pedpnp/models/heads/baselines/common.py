@@ -5,7 +5,7 @@ trajectories is replaced by features from the shared backbone. :class:`ActorEnco
 extractor, the same for all five heads: rotated RoIAlign of ``C`` on each actor's grid (the same
 RoI features as SA-GNN), CoordConv channels, a 1x1 conv-GN-ReLU to ``state_channels``,
 ``actor_layers`` 3x3 conv-GN-ReLU layers, then F_actor's strided reduction
-(:class:`~pedpnp.models.heads.sagnn.VectorEncoder`) to a ``message_channels`` vector.
+(:class:`~pedpnp.models.layers.VectorEncoder`) to a ``message_channels`` vector.
 
 :class:`BaselineHead` takes the size keys the scale files set on ``model.*`` (so one
 ``scale=smoke|cpu|paper`` sizes every head alike); each key means:
@@ -32,15 +32,12 @@ nothing. ``scene_grad=True`` lets the scene BCE train through ``P_agg``, as the 
 
 from __future__ import annotations
 
-import math
-
 import torch
 from torch import Tensor, nn
 
 from pedpnp.core.geometry import BEVGrid, aggregate_occupancy, rotated_roi_align, wrap_angle
-from pedpnp.models.backbone import conv_gn_relu
-from pedpnp.models.heads.sagnn import VectorEncoder
-from pedpnp.models.motion.categorical import HeadOutput, coord_channels
+from pedpnp.models.layers import VectorEncoder, conv_gn_relu, coord_channels
+from pedpnp.models.motion.categorical import HeadOutput
 from pedpnp.models.motion.discretize import DEFAULT_SUBSAMPLE
 
 
@@ -86,17 +83,6 @@ class ActorEncoder(nn.Module):
         return fmap, self.reduce(fmap)
 
 
-def mlp(c_in: int, c_hidden: int, c_out: int, layers: int = 2) -> nn.Sequential:
-    """``layers`` linear layers with ReLU between them."""
-    mods: list[nn.Module] = []
-    c = c_in
-    for _ in range(layers - 1):
-        mods += [nn.Linear(c, c_hidden), nn.ReLU()]
-        c = c_hidden
-    mods.append(nn.Linear(c, c_out))
-    return nn.Sequential(*mods)
-
-
 def relative_pose(src: Tensor, dst: Tensor) -> Tensor:
     """Sender poses ``src (E, 3)`` in the frames of receivers ``dst (E, 3)``.
 
@@ -114,14 +100,6 @@ def gaussian_params(raw: Tensor, min_std: float) -> tuple[Tensor, Tensor]:
     std = min_std + nn.functional.softplus(raw[..., :2])
     rho = 0.95 * torch.tanh(raw[..., 2])
     return std, rho
-
-
-def gaussian_nll(target: Tensor, mean: Tensor, std: Tensor, rho: Tensor) -> Tensor:
-    """Bivariate-normal NLL of ``target (..., 2)``: ``mean, std (..., 2)``, ``rho (...)`` -> ``(...)``."""
-    z = (target - mean) / std
-    one_m = (1 - rho * rho).clamp_min(1e-6)
-    quad = (z[..., 0] ** 2 + z[..., 1] ** 2 - 2 * rho * z[..., 0] * z[..., 1]) / one_m
-    return math.log(2 * math.pi) + torch.log(std).sum(-1) + 0.5 * torch.log(one_m) + 0.5 * quad
 
 
 class BaselineHead(nn.Module):

@@ -23,9 +23,9 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from pedpnp.models.backbone import conv_gn_relu
 from pedpnp.models.heads.baselines.common import BaselineHead
-from pedpnp.models.motion.outputs import GridMotion
+from pedpnp.models.layers import conv_gn_relu
+from pedpnp.models.motion.categorical import GridMotion
 
 
 class DRFNetHead(BaselineHead):

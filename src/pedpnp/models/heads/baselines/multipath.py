@@ -30,8 +30,10 @@ import torch
 from torch import Tensor, nn
 
 from pedpnp.core.geometry import world_to_actor
-from pedpnp.models.heads.baselines.common import BaselineHead, gaussian_params, mlp
-from pedpnp.models.motion.outputs import MixtureMotion, _steps_mask
+from pedpnp.models.heads.baselines.common import BaselineHead, gaussian_params
+from pedpnp.models.layers import mlp
+from pedpnp.models.motion.categorical import steps_mask
+from pedpnp.models.motion.mixture import MixtureMotion
 
 
 def kmeans(points: Tensor, k: int, iters: int = 50, seed: int = 0) -> Tensor:
@@ -113,7 +115,7 @@ class AnchorMixtureMotion(MixtureMotion):
         self, future: Tensor, poses: Tensor, valid: Tensor | None = None
     ) -> tuple[Tensor, Tensor]:
         """``CE(closest anchor) / #steps + NLL_t(closest anchor)`` per step; ``(N, T)`` twice."""
-        applies = _steps_mask(future, valid)
+        applies = steps_mask(future, valid)
         y = torch.nan_to_num(world_to_actor(poses, torch.nan_to_num(future)))
         if self.bank is not None:
             on_grid = self.actor_grid.contains(y).all(1)

@@ -23,7 +23,7 @@ import torch
 from torch import Tensor, nn
 
 from pedpnp.models.heads.baselines.common import BaselineHead, gaussian_params
-from pedpnp.models.motion.outputs import MixtureMotion
+from pedpnp.models.motion.mixture import MixtureMotion
 
 
 def kernel_adjacency(xy: Tensor, batch_idx: Tensor, eps: float = 1e-3) -> Tensor:

@@ -22,9 +22,9 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from pedpnp.models.heads.baselines.common import BaselineHead, gaussian_params, mlp, relative_pose
-from pedpnp.models.layers import knn_radius_graph
-from pedpnp.models.motion.outputs import MixtureMotion
+from pedpnp.models.heads.baselines.common import BaselineHead, gaussian_params, relative_pose
+from pedpnp.models.layers import knn_radius_graph, mlp
+from pedpnp.models.motion.mixture import MixtureMotion
 
 
 class SpAGNNHead(BaselineHead):

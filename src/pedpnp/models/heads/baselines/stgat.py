@@ -23,9 +23,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from pedpnp.models.heads.baselines.common import BaselineHead, mlp
-from pedpnp.models.layers import knn_radius_graph
-from pedpnp.models.motion.outputs import SampleMotion
+from pedpnp.models.heads.baselines.common import BaselineHead
+from pedpnp.models.layers import knn_radius_graph, mlp
+from pedpnp.models.motion.samples import SampleMotion
 
 
 class GATLayer(nn.Module):

@@ -1,4 +1,4 @@
-"""Baseline motion outputs: the cell NLL of a Gaussian head against a brute-force midpoint rule."""
+"""Gaussian-mixture motion: gaussian_nll against scipy, the cell NLL against a brute-force midpoint rule."""
 
 import math
 
@@ -8,7 +8,7 @@ import torch
 from scipy.stats import multivariate_normal
 
 from pedpnp.core.geometry import BEVGrid
-from pedpnp.models.motion.outputs import MixtureMotion, SampleMotion
+from pedpnp.models.motion.mixture import MixtureMotion, gaussian_nll
 
 GRID = BEVGrid.centred(16, 16, 0.5)
 
@@ -28,6 +28,20 @@ def brute_cell_nll(weights, means, covs, target, s: int = 5) -> float:
     return -math.log(dens * 0.25)
 
 
+def test_gaussian_nll_matches_scipy():
+    g = torch.Generator().manual_seed(0)
+    target = torch.randn(5, 2, generator=g, dtype=torch.float64)
+    mean = torch.randn(5, 2, generator=g, dtype=torch.float64)
+    std = 0.2 + torch.rand(5, 2, generator=g, dtype=torch.float64)
+    rho = torch.rand(5, generator=g, dtype=torch.float64) * 1.8 - 0.9
+    got = gaussian_nll(target, mean, std, rho)
+    for i in range(5):
+        sx, sy, r = std[i, 0].item(), std[i, 1].item(), rho[i].item()
+        cov = np.array([[sx * sx, r * sx * sy], [r * sx * sy, sy * sy]])
+        want = -multivariate_normal(mean[i].numpy(), cov).logpdf(target[i].numpy())
+        assert got[i].item() == pytest.approx(want, rel=1e-9)
+
+
 def test_far_tail_target_scores_its_density_not_the_floor():
     # one narrow Gaussian (0.15 m) at the origin; a target 1.8 m away is 12 sigma out, beyond
     # the pmf's 5-sigma window: the pmf's cell is 0, the NLL still is the density's
@@ -45,17 +59,3 @@ def test_far_tail_target_scores_its_density_not_the_floor():
         want = brute_cell_nll([1.0], [np.zeros(2)], [cov], targets[0, t].numpy())
         assert nll[0, t].item() == pytest.approx(want, rel=1e-6)
     assert 20 < nll[0, 1].item() < 69  # finite, above the near target's, below -log(1e-30)
-
-
-def test_kde_nll_is_its_kernels_mixture_and_reads_the_pmf_in_the_bulk():
-    g = torch.Generator().manual_seed(0)
-    samples = torch.randn(2, 30, 1, 2, generator=g, dtype=torch.float64) * 0.8  # (N, S, T, 2)
-    motion = SampleMotion(samples, GRID)
-    targets = torch.tensor([[[0.3, -0.2]], [[0.0, 0.4]]], dtype=torch.float64)
-    nll, inside = motion.nll(targets)
-    pmf = motion.pmf()
-    for n in range(2):
-        r, c = GRID.pixel_index(targets[n, 0])
-        assert nll[n, 0].item() == pytest.approx(-math.log(pmf[n, 0, r, c].item()), rel=1e-6)
-    off, inside = motion.nll(torch.tensor([[[50.0, 0.0]], [[0.0, 0.0]]], dtype=torch.float64))
-    assert not inside[0, 0] and off[0, 0] == 0 and inside[1, 0]

@@ -1,19 +1,19 @@
-"""Motion output types of the baselines, each scored on the actor grid through one discretiser.
+"""Gaussian-mixture motion, scored on the actor grid through :mod:`pedpnp.models.motion.discretize`.
 
+* :func:`gaussian_nll`: the bivariate-normal NLL every Gaussian head trains with.
+* :class:`MixtureScoring`: ``pmf``/``nll``/``nll_world`` of any per-step Gaussian mixture (also the
+  base of :class:`~pedpnp.models.motion.samples.SampleMotion`, whose KDE is one).
 * :class:`MixtureMotion`: a Gaussian mixture per future step (K = 1: SpAGNN, Social-STGCNN; MultiPath
   subclasses it with its anchor loss). ``pmf`` by dense sub-sampling; trained by the mixture NLL.
-* :class:`SampleMotion`: trajectory samples (STGAT). ``pmf`` by a per-step KDE; trained by the
-  variety loss (best of k).
-* :class:`GridMotion`: an exact categorical (DRF-Net), :class:`CategoricalMotion` with the same
-  ``pmf``/``loss_world`` signature as the others.
 
-All take actor-frame coordinates; ``nll`` scores the target's cell like :class:`CategoricalMotion`
+``nll`` scores the target's cell like :class:`~pedpnp.models.motion.categorical.CategoricalMotion`
 does, so the evaluation NLL is comparable across output types. ``loss_world`` accepts an optional
 ``valid (N, T)`` mask; without it every step counts (the module masks the returned per-step loss).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import torch
@@ -21,19 +21,25 @@ from torch import Tensor
 
 from pedpnp.core.amp import upcast
 from pedpnp.core.geometry import BEVGrid, world_to_actor
-from pedpnp.models.heads.baselines.common import gaussian_nll
-from pedpnp.models.motion.categorical import CategoricalMotion
+from pedpnp.models.motion.categorical import steps_mask
 from pedpnp.models.motion.discretize import (
     DEFAULT_SUBSAMPLE,
     cap_mass,
     covariance,
     gaussian_mixture_pmf,
-    kde_mixture,
     mixture_cell_mass,
 )
 
 
-class _GridScored:
+def gaussian_nll(target: Tensor, mean: Tensor, std: Tensor, rho: Tensor) -> Tensor:
+    """Bivariate-normal NLL of ``target (..., 2)``: ``mean, std (..., 2)``, ``rho (...)`` -> ``(...)``."""
+    z = (target - mean) / std
+    one_m = (1 - rho * rho).clamp_min(1e-6)
+    quad = (z[..., 0] ** 2 + z[..., 1] ** 2 - 2 * rho * z[..., 0] * z[..., 1]) / one_m
+    return math.log(2 * math.pi) + torch.log(std).sum(-1) + 0.5 * torch.log(one_m) + 0.5 * quad
+
+
+class MixtureScoring:
     """``pmf``/``nll``/``nll_world`` of a Gaussian mixture per step, with a per-(grid, subsample)
     pmf cache; subclasses say which mixture (:meth:`_mixture`)."""
 
@@ -85,14 +91,8 @@ class _GridScored:
         return self.nll(world_to_actor(poses, future))
 
 
-def _steps_mask(future: Tensor, valid: Tensor | None) -> Tensor:
-    """Which ``(N, T)`` steps count: ``valid`` if given, else every finite step."""
-    finite = torch.isfinite(future).all(-1)
-    return finite if valid is None else finite & valid.bool()
-
-
 @dataclass(eq=False)
-class MixtureMotion(_GridScored):
+class MixtureMotion(MixtureScoring):
     """A Gaussian mixture per step with trajectory-level weights, in each actor's frame.
 
     ``logits (N, K)`` mixture weights (shared by all steps, as MultiPath's trajectory modes),
@@ -129,62 +129,8 @@ class MixtureMotion(_GridScored):
 
         Returns ``(loss (N, T), applies (N, T))``; non-finite targets do not apply.
         """
-        applies = _steps_mask(future, valid)
+        applies = steps_mask(future, valid)
         y = torch.nan_to_num(world_to_actor(poses, torch.nan_to_num(future)))
         log_pi = torch.log_softmax(self.logits, -1)[:, :, None]  # (N, K, 1)
         loss = -torch.logsumexp(log_pi - self.component_nll(y), 1)
         return torch.where(applies, loss, torch.zeros_like(loss)), applies
-
-
-@dataclass(eq=False)
-class SampleMotion(_GridScored):
-    """Trajectory samples ``(N, S, T, 2)`` in each actor's frame; pmf by a per-step KDE.
-
-    ``bandwidth`` and ``min_std`` as :func:`~pedpnp.models.motion.discretize.kde_covariance`.
-    """
-
-    samples: Tensor
-    actor_grid: BEVGrid
-    subsample: int = DEFAULT_SUBSAMPLE
-    bandwidth: str | float = "scott"
-    min_std: float = 0.05
-    _cache: dict = field(default_factory=dict, repr=False)
-
-    def __post_init__(self) -> None:
-        self.samples = upcast(self.samples)  # scored in float32 (pedpnp.core.amp)
-
-    def _mixture(self) -> tuple[Tensor, Tensor, Tensor]:
-        """The per-step KDE as an equal-weight mixture of its kernels (:func:`kde_mixture`)."""
-        per_step = self.samples.transpose(1, 2)  # (N, T, S, 2)
-        return kde_mixture(per_step, self.bandwidth, self.min_std)
-
-    def loss_world(
-        self, future: Tensor, poses: Tensor, valid: Tensor | None = None
-    ) -> tuple[Tensor, Tensor]:
-        """Variety loss: squared error per step of the sample with the lowest summed error.
-
-        Returns ``(loss (N, T), applies (N, T))``.
-        """
-        applies = _steps_mask(future, valid)
-        y = torch.nan_to_num(world_to_actor(poses, torch.nan_to_num(future)))
-        err = ((self.samples - y[:, None]) ** 2).sum(-1)  # (N, S, T)
-        err = torch.where(applies[:, None], err, torch.zeros_like(err))
-        best = err.sum(-1).argmin(1)  # (N,)
-        loss = err[torch.arange(err.shape[0], device=err.device), best]
-        return loss, applies
-
-
-class GridMotion(CategoricalMotion):
-    """:class:`CategoricalMotion` with the baselines' signatures (its pmf is exact)."""
-
-    def pmf(self, actor_grid: BEVGrid | None = None, subsample: int | None = None) -> Tensor:
-        """``(N, T, h, w)``; ``subsample`` is ignored (nothing to integrate)."""
-        return super().pmf(actor_grid)
-
-    def loss_world(
-        self, future: Tensor, poses: Tensor, valid: Tensor | None = None
-    ) -> tuple[Tensor, Tensor]:
-        """Categorical NLL per step (DRF-Net's loss); where the target leaves the grid it is 0."""
-        nll, inside = self.nll_world(torch.nan_to_num(future), poses)
-        applies = inside & _steps_mask(future, valid)
-        return torch.where(applies, nll, torch.zeros_like(nll)), applies
