@@ -37,8 +37,8 @@ def main() -> None:
     from hydra.utils import instantiate
     from omegaconf import OmegaConf
 
+    from pedpnp.data.cache import save_scene
     from pedpnp.data.simtown import simulate_scene
-    from pedpnp.data.simtown.generate import save_scene
 
     with initialize_config_dir(str(HERE.parent / "conf"), version_base="1.3"):
         cfg = compose("config", overrides=[f"scale={args.scale}"])

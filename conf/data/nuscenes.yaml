@@ -1,14 +1,15 @@
-# nuScenes (v1.0-mini or v1.0-trainval) through the Frame contract: src/pedpnp/data/nuscenes.py.
+# nuScenes (v1.0-mini or v1.0-trainval) through the Frame contract: src/pedpnp/data/nuscenes/.
 # `root` is required: data.root=/path/to/nuscenes (the folder holding v1.0-*/, samples/, sweeps/,
 # maps/) or PEDPNP_NUSCENES_ROOT. Keyframes at 2 Hz: dt = 0.5 s; horizon 4 s (the paper's nuScenes
-# setting). The input grid is data.sim's x/y range and resolution, centred on the ego car: the
+# setting). The input grid is data.spec's x/y range and resolution, centred on the ego car: the
 # scale's grid at smoke and cpu; at scale=paper the paper's nuScenes voxels (80 x 80 m at 0.1 m,
 # 0.2 m height bins; scene grid 200 x 200 at 0.4 m) from nuscenes_scale/paper.yaml. With data=nuscenes
-# the top-level `grid.*` keys are the scale's defaults; data.sim.* is what is used (as for UCY).
+# the top-level `grid.*` keys are the scale's defaults; data.spec.* is what is used (as for UCY).
+# The scale's data.sim.* (SimTown's simulator knobs) is accepted and unused here.
 defaults:
   - _self_
   - optional nuscenes_scale@_here_: ${scale}
-_target_: pedpnp.data.nuscenes.dataset.NuScenesDataModule
+_target_: pedpnp.data.nuscenes.datamodule.NuScenesDataModule
 root: ${oc.env:PEDPNP_NUSCENES_ROOT,null}
 version: v1.0-mini
 cache_dir: ${oc.env:PEDPNP_CACHE,.cache}
@@ -36,7 +37,7 @@ voxel:
   z_min: ${grid.z_min}
   z_max: ${grid.z_max}
   z_res: ${grid.z_res}
-sim:
+spec:              # the frame spec (pedpnp.data.spec.FrameSpec): the scale's grid.*
   x_min: ${grid.x_min}
   x_max: ${grid.x_max}
   y_min: ${grid.y_min}

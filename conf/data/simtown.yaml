@@ -1,5 +1,5 @@
 # SimTown, the built-in synthetic benchmark (generated on first use into cache_dir).
-_target_: pedpnp.data.datamodule.SimTownDataModule
+_target_: pedpnp.data.simtown.datamodule.SimTownDataModule
 cache_dir: ${oc.env:PEDPNP_CACHE,.cache}
 scene_stride: 4
 occupancy_radius: 0.3
@@ -15,7 +15,7 @@ voxel:
   z_min: ${grid.z_min}
   z_max: ${grid.z_max}
   z_res: ${grid.z_res}
-sim:
+spec:              # the frame spec (pedpnp.data.spec.FrameSpec): the scale's grid.*
   x_min: ${grid.x_min}
   x_max: ${grid.x_max}
   y_min: ${grid.y_min}
@@ -24,6 +24,7 @@ sim:
   num_sweeps: ${grid.num_sweeps}
   horizon: ${grid.horizon}
   dt: ${grid.dt}
+sim:               # the simulator's own knobs (pedpnp.data.simtown.SimKnobs)
   frames_per_scene: 8
   frame_stride: 1.0
   num_pedestrians: 40

@@ -2,7 +2,7 @@
 # Splits by file (leave-Zara03-out style). Point `root` (or PEDPNP_UCY_ROOT) at any folder of such files.
 # Timing follows the literature, not the scale: dt = 0.4 s (the annotation step), 12 future steps
 # (4.8 s), 8 history steps; the scale still sets the grid, sweeps and sensor sizes.
-_target_: pedpnp.data.datamodule.UCYDataModule
+_target_: pedpnp.data.ucy.datamodule.UCYDataModule
 root: ${oc.env:PEDPNP_UCY_ROOT,../shared/data/eth_ucy}
 cache_dir: ${oc.env:PEDPNP_CACHE,.cache}
 history_steps: 8
@@ -24,16 +24,17 @@ voxel:
   z_min: ${grid.z_min}
   z_max: ${grid.z_max}
   z_res: ${grid.z_res}
-sim:
+spec:              # the frame spec (pedpnp.data.spec.FrameSpec): the scale's grid, this timing
   x_min: ${grid.x_min}
   x_max: ${grid.x_max}
   y_min: ${grid.y_min}
   y_max: ${grid.y_max}
   resolution: ${grid.resolution}
   num_sweeps: ${grid.num_sweeps}
-  sweep_dt: 0.4        # one sweep per annotation (exact positions); 0.1 interpolates between them
   horizon: 4.8
   dt: 0.4
+sim:               # the sensor model's knobs (pedpnp.data.simtown.SimKnobs)
+  sweep_dt: 0.4        # one sweep per annotation (exact positions); 0.1 interpolates between them
   frames_per_scene: 8
   frame_stride: 4.0    # seconds between t0s of a scene
   num_parked_cars: 6   # static occluders per scene

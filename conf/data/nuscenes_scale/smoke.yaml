@@ -1,3 +1,3 @@
 # data=nuscenes at scale=smoke: the smoke scale's short horizon (seconds, for tests).
-sim:
+spec:
   horizon: ${grid.horizon}

@@ -1,17 +1,16 @@
 """``python -m pedpnp.simulate``: write every split of the configured dataset to its cache.
 
-
-
 Composes the same ``conf/`` tree as :mod:`pedpnp.train` (``scale=...``, ``data=...``, any
 ``data.*`` override) and calls the DataModule's ``prepare_data``: for SimTown, scene files written
 by parallel worker processes (``data.generate_workers``; ``workers=N`` here overrides it) with a
-progress bar, atomic writes, resume and a manifest per split (:func:`pedpnp.data.simtown.write_split`);
-for ``data=ucy``, the replayed-track files.
+progress bar, atomic writes, resume and a manifest per split (:func:`pedpnp.data.cache.write_split`);
+for ``data=ucy`` the replayed-track files, for ``data=nuscenes`` the converted keyframes.
 
 Extra keys (no ``+`` needed; they are not part of the training config):
 
 * ``report=true``: afterwards print the dataset report (:mod:`pedpnp.data.summary`) and write a BEV
-  picture of one frame, to ``png=PATH`` (default: ``<hydra run dir>/<dataset>_frame.png``).
+  picture of one frame (:func:`pedpnp.viz.scene.plot_frame`) to ``png=PATH`` (default:
+  ``<hydra run dir>/<dataset>_frame.png``).
 * ``workers=N``: generation worker processes.
 
 Examples::
@@ -52,13 +51,18 @@ def run(cfg: DictConfig) -> dict:
     print(f"{type(datamodule).__name__}: splits {list(datamodule.splits)} ready in {root}")
     if not cfg.get("report", False):
         return {}
-    from pedpnp.data.summary import run_report
+    from pedpnp.data.summary import pick_frame, run_report
+    from pedpnp.viz.scene import plot_frame
 
     png = cfg.get("png")
     if png is None:
         name = Path(str(root)).parent.name if root is not None else "dataset"
         png = Path(HydraConfig.get().runtime.output_dir) / f"{name}_frame.png"
-    return run_report(datamodule, png=png)
+    stats = run_report(datamodule)
+    first = next(iter(datamodule.splits))
+    path = plot_frame(pick_frame(datamodule.load(first).frames), png)
+    print(f"BEV picture of one {first} frame: {path.resolve()}")
+    return stats
 
 
 @hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="config")

@@ -324,3 +324,98 @@ def rasterize_discs(
 def wrap_angle(a: np.ndarray | Tensor) -> np.ndarray | Tensor:
     """Angles wrapped to ``[-pi, pi)``."""
     return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+# --------------------------------------------------------------------------------------------
+# NumPy: SE(2) poses, box footprints and rigid 3-D transforms (data preparation, plots)
+
+
+def ego_to_world(xy: np.ndarray, ego_pose: np.ndarray) -> np.ndarray:
+    """Points ``(..., 2)`` in the frame of the pose ``(x, y, heading)`` to world coordinates."""
+    c, s = np.cos(ego_pose[2]), np.sin(ego_pose[2])
+    x = xy[..., 0] * c - xy[..., 1] * s + ego_pose[0]
+    y = xy[..., 0] * s + xy[..., 1] * c + ego_pose[1]
+    return np.stack([x, y], -1)
+
+
+def world_to_ego(xy: np.ndarray, ego_pose: np.ndarray) -> np.ndarray:
+    """World points ``(..., 2)`` into the frame of the pose ``(x, y, heading)``."""
+    c, s = np.cos(ego_pose[2]), np.sin(ego_pose[2])
+    dx, dy = xy[..., 0] - ego_pose[0], xy[..., 1] - ego_pose[1]
+    return np.stack([dx * c + dy * s, -dx * s + dy * c], -1)
+
+
+def boxes_to_ego(boxes: np.ndarray, ego_pose: np.ndarray) -> np.ndarray:
+    """World boxes ``(B, >=3)`` cx, cy, heading, ... into the ego frame (centre and heading move,
+    the other columns are kept)."""
+    out = boxes.copy()
+    out[:, :2] = world_to_ego(boxes[:, :2], ego_pose)
+    out[:, 2] = (boxes[:, 2] - ego_pose[2] + np.pi) % (2 * np.pi) - np.pi
+    return out
+
+
+def box_corners(boxes: np.ndarray) -> np.ndarray:
+    """Footprint corners ``(N, 4, 2)`` of boxes ``(N, >=5)`` cx, cy, heading, length, width (front
+    left, front right, rear right, rear left)."""
+    x, y, h, length, width = (boxes[:, i] for i in range(5))
+    c, s = np.cos(h), np.sin(h)
+    dx = np.array([1, 1, -1, -1])[None] * length[:, None] / 2
+    dy = np.array([1, -1, -1, 1])[None] * width[:, None] / 2
+    return np.stack(
+        [
+            x[:, None] + c[:, None] * dx - s[:, None] * dy,
+            y[:, None] + s[:, None] * dx + c[:, None] * dy,
+        ],
+        -1,
+    )
+
+
+def quaternion_to_matrix(q: np.ndarray) -> np.ndarray:
+    """Rotation matrices ``(..., 3, 3)`` of quaternions ``(..., 4)`` ``[w, x, y, z]`` (normalised
+    first). ``R @ v`` rotates a vector from the local frame into the parent frame."""
+    q = np.asarray(q, np.float64)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        -2,
+    )
+
+
+@dataclass(frozen=True)
+class Rigid:
+    """A rigid 3-D transform local -> parent: ``p_parent = R @ p_local + t`` (``R (3, 3)``,
+    ``t (3,)``)."""
+
+    R: np.ndarray
+    t: np.ndarray
+
+    @staticmethod
+    def from_quaternion(rotation: np.ndarray, translation: np.ndarray) -> Rigid:
+        """From a ``[w, x, y, z]`` quaternion and a translation (metres)."""
+        return Rigid(quaternion_to_matrix(rotation), np.asarray(translation, float))
+
+    def inverse(self) -> Rigid:
+        """Parent -> local."""
+        return Rigid(self.R.T, -self.R.T @ self.t)
+
+    def __matmul__(self, other: Rigid) -> Rigid:
+        """``self @ other``: apply ``other`` first."""
+        return Rigid(self.R @ other.R, self.R @ other.t + self.t)
+
+    def apply(self, p: np.ndarray) -> np.ndarray:
+        """Points ``(..., 3)`` local -> parent."""
+        return p @ self.R.T + self.t
+
+    def apply_inverse(self, p: np.ndarray) -> np.ndarray:
+        """Points ``(..., 3)`` parent -> local (``(p - t) @ R``, no inverse built)."""
+        return (p - self.t) @ self.R
+
+    def xy_apply_inverse(self, xy: np.ndarray) -> np.ndarray:
+        """Parent points ``(..., 2)``, taken at the transform's height, into the local ``(x, y)``."""
+        z = np.full((*xy.shape[:-1], 1), self.t[2])
+        return self.apply_inverse(np.concatenate([xy, z], -1))[..., :2]

@@ -1,4 +1,4 @@
-"""Datasets of model-ready :class:`Frame` s and the LightningDataModules over SimTown and UCY.
+"""Datasets of model-ready :class:`Frame` s and the base LightningDataModule of every dataset.
 
 Caches live in ``cache_dir/<dataset>/<config hash>/<split>/scene_XXXXXX.npz``: generated on first
 use (with a progress bar), reused afterwards, and keyed by the config (and, for tracks, the files'
@@ -18,6 +18,8 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 
 from pedpnp.core.geometry import BEVGrid, rasterize_discs
 from pedpnp.core.paths import REPO_ROOT as _REPO
+from pedpnp.data.cache import load_scene
+from pedpnp.data.spec import FrameSpec, frame_spec
 from pedpnp.data.types import Frame, RawFrame, collate
 from pedpnp.data.voxelize import Voxelizer
 
@@ -115,16 +117,22 @@ class EpochSampler(DistributedSampler):
         yield from self.order(epoch)[skip:]
 
 
-class _CachedDataModule(L.LightningDataModule):
+class CachedDataModule(L.LightningDataModule):
     """Shared machinery: grids, voxelizer, in-memory splits and loaders over cached scene files.
 
-    Subclasses set ``self.root`` (the cache folder) and implement :meth:`prepare_data` and
-    :meth:`scene_files`.
+    ``spec`` is the :class:`~pedpnp.data.spec.FrameSpec` (or a mapping of its fields: ``data.spec``)
+    that sets the input grid, sweeps and horizon; ``voxel`` holds ``z_min``, ``z_max``, ``z_res``;
+    ``scene_stride`` is the backbone's down-sampling (the scene grid is the input grid at ``stride``
+    times its cell size). Subclasses set ``self.root`` (the cache folder) and
+    :attr:`map_channel_names`, and implement :meth:`prepare_data` and :meth:`scene_files`.
     """
+
+    #: The dataset's map raster channels, in order.
+    map_channel_names: tuple[str, ...] = ()
 
     def __init__(
         self,
-        sim: dict[str, Any],
+        spec: FrameSpec | dict[str, Any],
         voxel: dict[str, float],
         scene_stride: int,
         occupancy_radius: float,
@@ -133,13 +141,10 @@ class _CachedDataModule(L.LightningDataModule):
         generate_workers: int,
     ) -> None:
         super().__init__()
-        from pedpnp.data.simtown import SimConfig
-
-        self.sim_cfg = SimConfig(**dict(sim))
-        c = self.sim_cfg
-        self.input_grid = BEVGrid(c.x_min, c.x_max, c.y_min, c.y_max, c.resolution)
+        self.spec = frame_spec(spec)
+        self.input_grid = self.spec.grid
         self.scene_grid = self.input_grid.scaled(scene_stride)
-        self.voxelizer = Voxelizer(self.input_grid, num_sweeps=c.num_sweeps, **voxel)
+        self.voxelizer = Voxelizer(self.input_grid, num_sweeps=self.spec.num_sweeps, **voxel)
         self.occupancy_radius = occupancy_radius
         self.batch_size, self.num_workers = batch_size, num_workers
         self.generate_workers = generate_workers
@@ -153,21 +158,22 @@ class _CachedDataModule(L.LightningDataModule):
 
     @property
     def num_steps(self) -> int:
-        return round(self.sim_cfg.horizon / self.sim_cfg.dt)
+        """``T``: future steps per label."""
+        return self.spec.num_future
 
     @property
     def map_channels(self) -> int:
-        from pedpnp.data.simtown import MAP_CHANNELS
-
-        return len(MAP_CHANNELS)
+        """How many map raster channels the frames carry."""
+        if not self.map_channel_names:
+            raise NotImplementedError(f"{type(self).__name__} sets no map_channel_names")
+        return len(self.map_channel_names)
 
     def scene_files(self, split: str) -> list[Path]:
+        """The cache files of ``split``, in order."""
         raise NotImplementedError
 
     def load(self, split: str) -> FrameDataset:
         """The split's :class:`FrameDataset` (scenes read once, kept in memory)."""
-        from pedpnp.data.simtown import load_scene
-
         if split not in self.datasets:
             frames: list[RawFrame] = []
             for path in self.scene_files(split):
@@ -228,59 +234,11 @@ class _CachedDataModule(L.LightningDataModule):
         return self._loader("test", shuffle=False)
 
 
-def _check_split_names(names: Sequence[str], key: str) -> None:
+def check_split_names(names: Sequence[str], key: str) -> None:
+    """A ValueError naming ``data.<key>`` unless every name is train, val or test."""
     for name in names:
         if name not in ("train", "val", "test"):
             raise ValueError(f"data.{key}: unknown split {name!r}; allowed: train, val, test")
-
-
-class SimTownDataModule(_CachedDataModule):
-    """SimTown splits by scene seed: ``splits = {split: [first_seed, num_scenes]}``.
-
-    ``sim`` holds :class:`~pedpnp.data.simtown.SimConfig` fields; ``voxel`` holds ``z_min``, ``z_max``,
-    ``z_res``; ``scene_stride`` is the backbone's down-sampling (the scene grid is the input grid
-    at ``stride`` times its cell size).
-    """
-
-    def __init__(
-        self,
-        sim: dict[str, Any],
-        voxel: dict[str, float],
-        splits: dict[str, Sequence[int]],
-        cache_dir: str = ".cache",
-        scene_stride: int = 4,
-        occupancy_radius: float = 0.3,
-        batch_size: int = 2,
-        num_workers: int = 0,
-        generate_workers: int = 1,
-    ) -> None:
-        super().__init__(
-            sim, voxel, scene_stride, occupancy_radius, batch_size, num_workers, generate_workers
-        )
-        from pedpnp.data.simtown import sim_config_hash
-
-        _check_split_names(list(splits), "splits")
-        self.splits = {k: (int(v[0]), int(v[1])) for k, v in splits.items()}
-        self.root = Path(cache_dir) / "simtown" / sim_config_hash(self.sim_cfg)
-
-    def seeds(self, split: str) -> list[int]:
-        first, count = self.splits[split]
-        return list(range(first, first + count))
-
-    def scene_files(self, split: str) -> list[Path]:
-        return [self.root / split / f"scene_{seed:06d}.npz" for seed in self.seeds(split)]
-
-    def prepare_data(self) -> None:
-        """Generate missing scenes of every split (resumes an interrupted generation)."""
-        from pedpnp.data.simtown import write_split
-
-        for split in self.splits:
-            write_split(
-                self.sim_cfg, self.root, split, self.seeds(split), workers=self.generate_workers
-            )
-
-
-#: The repository root of a source checkout (``src/pedpnp/data/`` -> three levels up).
 
 
 def resolve_data_root(root: str | Path) -> Path:
@@ -290,76 +248,3 @@ def resolve_data_root(root: str | Path) -> Path:
     if path.is_absolute() or path.exists() or not (_REPO / path).exists():
         return path
     return _REPO / path
-
-
-class UCYDataModule(_CachedDataModule):
-    """Real ETH/UCY tracks replayed through the sensor model (:mod:`pedpnp.data.ucy.tracks`).
-
-    ``files = {split: [file names under root]}`` picks the recordings of each split. ``splits``
-    (``{split: [first, count]}``, the same key the ``scale`` presets set for SimTown) limits a split
-    to ``count`` scenes (``first`` is ignored: recorded data has no seeds; count < 0 = all).
-    ``sim`` holds :class:`~pedpnp.data.simtown.SimConfig` fields, of which the grid, sensor, ego and
-    timing ones are used (``dt`` must be the annotation step, 0.4 s; ``num_parked_cars`` = static
-    occluders per scene); ``history_steps`` annotated steps must precede each t0.
-    """
-
-    def __init__(
-        self,
-        sim: dict[str, Any],
-        voxel: dict[str, float],
-        files: dict[str, Sequence[str]],
-        root: str = "../shared/data/eth_ucy",
-        splits: dict[str, Sequence[int]] | None = None,
-        history_steps: int = 8,
-        cache_dir: str = ".cache",
-        scene_stride: int = 4,
-        occupancy_radius: float = 0.3,
-        batch_size: int = 2,
-        num_workers: int = 0,
-        generate_workers: int = 1,
-    ) -> None:
-        super().__init__(
-            sim, voxel, scene_stride, occupancy_radius, batch_size, num_workers, generate_workers
-        )
-        from pedpnp.data.simtown.generate import _sha256
-        from pedpnp.data.ucy.tracks import tracks_config_hash
-
-        _check_split_names(list(files), "files")
-        self.data_root = resolve_data_root(root)
-        self.files = {k: [str(f) for f in v] for k, v in files.items()}
-        self.history_steps = int(history_steps)
-        limits = dict(splits or {})
-        _check_split_names(list(limits), "splits")
-        self.limits = {k: int(limits[k][1]) if k in limits else -1 for k in self.files}
-        self.splits = {k: self.files[k] for k in self.files}
-        digests = {}
-        for names in self.files.values():
-            for name in names:
-                path = self.data_root / name
-                if not path.is_file():
-                    raise ValueError(
-                        f"data.files: {path} not found (set data.root or PEDPNP_UCY_ROOT to the "
-                        "folder holding the ETH/UCY files)"
-                    )
-                digests[name] = _sha256(path)
-        key = tracks_config_hash(self.sim_cfg, self.files, digests)
-        self.root = Path(cache_dir) / "ucy" / f"{key}-h{self.history_steps}"
-
-    def prepare_data(self) -> None:
-        """Replay missing scenes of every split (resumes an interrupted run)."""
-        from pedpnp.data.ucy.tracks import write_track_split
-
-        for split, names in self.files.items():
-            lim = self.limits[split]
-            write_track_split(
-                self.sim_cfg,
-                self.root,
-                split,
-                [self.data_root / n for n in names],
-                history=self.history_steps,
-                dt=self.sim_cfg.dt,
-                max_scenes=None if lim < 0 else lim,
-            )
-
-    def scene_files(self, split: str) -> list[Path]:
-        return sorted((self.root / split).glob("scene_*.npz"))

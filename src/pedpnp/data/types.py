@@ -13,6 +13,28 @@ import numpy as np
 import torch
 from torch import Tensor
 
+#: Per-actor behaviour bits in ``RawFrame.extras["behaviour"]`` (uint8): what the pedestrian is
+#: doing at t0 (SimTown's crowd; the UCY replay sets only ``B_BEHIND_PARKED``) and, for the three
+#: ``B_BEHIND_*`` bits, whether the 2D segment from the sensor to its centroid crosses the footprint
+#: of a parked car / a moving car / a building.
+B_CROSSING, B_JAYWALKING, B_GROUP, B_WAITING, B_STANDING = 1, 2, 4, 8, 16
+B_BEHIND_PARKED, B_BEHIND_MOVING, B_BEHIND_BUILDING = 32, 64, 128
+#: The bits by name (the dataset report's spelling).
+BITS: dict[str, int] = {
+    "crossing": B_CROSSING,
+    "jaywalking": B_JAYWALKING,
+    "in_group": B_GROUP,
+    "waiting": B_WAITING,
+    "standing": B_STANDING,
+    "behind_parked": B_BEHIND_PARKED,
+    "behind_moving": B_BEHIND_MOVING,
+    "behind_building": B_BEHIND_BUILDING,
+}
+#: Any of the occlusion bits.
+OCCLUDED = B_BEHIND_PARKED | B_BEHIND_MOVING | B_BEHIND_BUILDING
+#: Occluder kinds in ``RawFrame.extras["occluders"][:, 6]``.
+OCC_PARKED, OCC_MOVING = 1, 2
+
 
 @dataclass
 class RawFrame:

@@ -9,21 +9,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pedpnp.data.datamodule import SimTownDataModule
-from pedpnp.data.simtown import MAP_CHANNELS, SimConfig
-from pedpnp.data.simtown.generate import (
-    DataFileError,
-    load_scene,
-    save_scene,
-    sim_config_hash,
-    write_split,
-)
+from pedpnp.data.cache import DataFileError, load_scene, save_scene
+from pedpnp.data.simtown import MAP_CHANNELS, SimConfig, sim_config_hash, write_split
+from pedpnp.data.simtown.datamodule import SimTownDataModule
+from pedpnp.data.spec import SPEC_FIELDS
 from pedpnp.data.types import RawFrame
 from pedpnp.data.ucy.tracks import write_track_split
 
 SIM = dict(x_min=-12.0, x_max=12.0, y_min=-12.0, y_max=12.0, resolution=0.5, num_sweeps=1)
 SIM.update(horizon=1.0, dt=0.5, frames_per_scene=1, num_pedestrians=5, beams=8)
 SIM.update(azimuth_steps=90)
+SPEC = {k: v for k, v in SIM.items() if k in SPEC_FIELDS}
+KNOBS = {k: v for k, v in SIM.items() if k not in SPEC_FIELDS}
 
 
 def frame(rng: np.random.Generator, n: int = 3) -> RawFrame:
@@ -94,7 +91,8 @@ def test_training_data_with_a_bad_shard_stops_without_regenerating_it(tmp_path):
     file, the manifest step names it, nothing is overwritten."""
     cfg = SimConfig(**SIM)
     dm = SimTownDataModule(
-        sim=SIM,
+        spec=SPEC,
+        sim=KNOBS,
         voxel=dict(z_min=0.0, z_max=1.2, z_res=0.4),
         splits={"train": [0, 2]},
         cache_dir=str(tmp_path),
@@ -108,7 +106,7 @@ def test_training_data_with_a_bad_shard_stops_without_regenerating_it(tmp_path):
         write_split(cfg, folder.parent, "train", [0, 1], progress=False)
     with pytest.raises(DataFileError, match=str(bad)):
         SimTownDataModule(
-            sim=SIM, voxel=dict(z_min=0.0, z_max=1.2, z_res=0.4), splits={"train": [0, 2]},
+            spec=SPEC, sim=KNOBS, voxel=dict(z_min=0.0, z_max=1.2, z_res=0.4), splits={"train": [0, 2]},
             cache_dir=str(tmp_path),
         ).load("train")  # fmt: skip
     assert {p.name: sha(p) for p in folder.iterdir()} == before

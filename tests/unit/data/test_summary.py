@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pedpnp.data.summary import BITS, format_stats, plot_frame, split_stats
-from pedpnp.data.types import RawFrame
+from pedpnp.data.summary import format_stats, split_stats
+from pedpnp.data.types import BITS, RawFrame
+from pedpnp.viz.scene import plot_frame
 
 
 def _frame(xy, pts, beh):

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pedpnp.core.geometry import BEVGrid
+from pedpnp.core.geometry import BEVGrid, ego_to_world
 
 #: Map raster channels, in order (recorded in every frame's ``meta["map_channels"]``).
 MAP_CHANNELS = (
@@ -382,29 +382,6 @@ def _boxes_on_cells(wxy: np.ndarray, boxes: np.ndarray, ego_pose: np.ndarray) ->
     out = (in_r.astype(np.float32).T @ in_c.astype(np.float32)) > 0
     if (~quarter).any():
         out |= points_in_boxes(wxy, boxes[~quarter])
-    return out
-
-
-def ego_to_world(xy: np.ndarray, ego_pose: np.ndarray) -> np.ndarray:
-    """Points ``(..., 2)`` in the frame of the pose ``(x, y, heading)`` to world coordinates."""
-    c, s = np.cos(ego_pose[2]), np.sin(ego_pose[2])
-    x = xy[..., 0] * c - xy[..., 1] * s + ego_pose[0]
-    y = xy[..., 0] * s + xy[..., 1] * c + ego_pose[1]
-    return np.stack([x, y], -1)
-
-
-def world_to_ego(xy: np.ndarray, ego_pose: np.ndarray) -> np.ndarray:
-    """World points ``(..., 2)`` into the frame of the pose ``(x, y, heading)``."""
-    c, s = np.cos(ego_pose[2]), np.sin(ego_pose[2])
-    dx, dy = xy[..., 0] - ego_pose[0], xy[..., 1] - ego_pose[1]
-    return np.stack([dx * c + dy * s, -dx * s + dy * c], -1)
-
-
-def boxes_to_ego(boxes: np.ndarray, ego_pose: np.ndarray) -> np.ndarray:
-    """World boxes ``(B, 6)`` into the ego frame (centre and heading; sizes kept)."""
-    out = boxes.copy()
-    out[:, :2] = world_to_ego(boxes[:, :2], ego_pose)
-    out[:, 2] = (boxes[:, 2] - ego_pose[2] + np.pi) % (2 * np.pi) - np.pi
     return out
 
 

@@ -27,35 +27,21 @@ Default splits (``conf/data/ucy.yaml``, by file, following the leave-Zara03-out 
 
 from __future__ import annotations
 
-import hashlib
-import json
+import functools
 import os
 from dataclasses import asdict
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from pedpnp.core.geometry import wrap_angle
+from pedpnp.core.geometry import boxes_to_ego, world_to_ego, wrap_angle
+from pedpnp.core.io import stable_hash
+from pedpnp.data.cache import DataFileError, SceneJob, quantise, write_split
 from pedpnp.data.lidar import render_sweep
-from pedpnp.data.simtown.generate import (
-    B_BEHIND_PARKED,
-    OCC_PARKED,
-    POINT_QUANTUM,
-    DataFileError,
-    SimConfig,
-    _dequantise,
-    _sha256,
-    load_scene,
-    save_scene,
-    write_json_atomic,
-)
-from pedpnp.data.simtown.world import (
-    MAP_CHANNELS,
-    boxes_to_ego,
-    segment_hits_boxes,
-    world_to_ego,
-)
-from pedpnp.data.types import RawFrame
+from pedpnp.data.simtown.config import SimConfig
+from pedpnp.data.simtown.world import MAP_CHANNELS, segment_hits_boxes
+from pedpnp.data.types import B_BEHIND_PARKED, OCC_PARKED, RawFrame
 
 TRACKS_VERSION = 1
 PED_RADIUS = 0.3
@@ -68,7 +54,7 @@ def read_tracks(path: str | os.PathLike[str]) -> np.ndarray:
     """Rows ``(R, 4)`` float64 ``frame_id, ped_id, x, y`` of an ETH/UCY file; blank lines skipped.
 
     A malformed row (not 4 fields, not numbers, not finite) raises
-    :class:`~pedpnp.data.simtown.generate.DataFileError` naming the file and the 1-based line number;
+    :class:`~pedpnp.data.cache.DataFileError` naming the file and the 1-based line number;
     it is raised before anything is written to the cache.
     """
     path = Path(path)
@@ -242,7 +228,7 @@ def replay_scene(
             )
         raw = np.concatenate(parts, 0)
         points = np.empty(raw.shape, np.float32)
-        points[:, :3] = _dequantise(np.round(raw[:, :3] / POINT_QUANTUM))
+        points[:, :3] = quantise(raw[:, :3])
         points[:, 3] = raw[:, 3]
         points = points[grid.contains(points[:, :2])]
 
@@ -303,11 +289,27 @@ def replay_scene(
 
 def tracks_config_hash(cfg: SimConfig, files: dict[str, list[str]], digests: dict[str, str]) -> str:
     """Short sha256 of the sensor config, the split files and their contents."""
-    blob = json.dumps(
-        {"config": asdict(cfg), "files": files, "sha": digests, "version": TRACKS_VERSION},
-        sort_keys=True,
+    return stable_hash(
+        {"config": asdict(cfg), "files": files, "sha": digests, "version": TRACKS_VERSION}
     )
-    return hashlib.sha256(blob.encode()).hexdigest()[:12]
+
+
+@functools.lru_cache(maxsize=4)
+def _file_tracks(path: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`dense_tracks` of a file, parsed once per process for its consecutive scenes."""
+    return dense_tracks(read_tracks(path), path)
+
+
+def replay_file_scene(
+    path: str, t0s: np.ndarray, cfg: dict[str, Any], dt: float, seed: list[int], scene_id: int
+) -> list[RawFrame]:
+    """:func:`replay_scene` of the tracks in file ``path`` with a flat config dict (a picklable
+    worker job)."""
+    pos, valid, pids = _file_tracks(path)
+    return replay_scene(
+        pos, valid, pids, t0s, SimConfig(**cfg), dt, seed=seed, scene_id=scene_id,
+        source=Path(path).name,
+    )  # fmt: skip
 
 
 def write_track_split(
@@ -319,51 +321,30 @@ def write_track_split(
     dt: float = 0.4,
     max_scenes: int | None = None,
     progress: bool = True,
+    workers: int = 1,
 ) -> Path:
     """Replay ``files`` into ``root/split/scene_XXXXXX.npz`` (scenes numbered across the files in
-    order, at most ``max_scenes``) with a manifest; existing scene files are kept (resume)."""
-    from tqdm import tqdm
-
-    folder = Path(root) / split
-    folder.mkdir(parents=True, exist_ok=True)
+    order, at most ``max_scenes``) with a manifest (:func:`pedpnp.data.cache.write_split`: existing
+    scene files are kept). Every file is parsed first, so a malformed row stops the run before
+    anything is written."""
+    cfg_dict = asdict(cfg)
     jobs = []
     for fi, path in enumerate(files):
-        pos, valid, pids = dense_tracks(read_tracks(path), str(path))
+        pos, _, _ = dense_tracks(read_tracks(path), str(path))
         for si, t0s in enumerate(scene_t0s(pos.shape[0], cfg, dt, history)):
-            jobs.append((fi, si, path, t0s))
+            num = len(jobs)
+            args = (str(path), t0s, cfg_dict, dt, [fi, si, TRACKS_VERSION], num)
+            jobs.append(SceneJob(f"scene_{num:06d}.npz", replay_file_scene, args))
     if max_scenes is not None:
         jobs = jobs[: max(int(max_scenes), 0)]
-    cache: dict[int, tuple] = {}
-    names, frames_n, peds = {}, 0, 0
-    for num, (fi, si, path, t0s) in enumerate(
-        tqdm(jobs, desc=f"ucy {split}", disable=not progress)
-    ):
-        out = folder / f"scene_{num:06d}.npz"
-        if not out.exists():
-            if fi not in cache:
-                cache = {fi: dense_tracks(read_tracks(path), str(path))}
-            pos, valid, pids = cache[fi]
-            frames = replay_scene(
-                pos, valid, pids, t0s, cfg, dt, seed=[fi, si, TRACKS_VERSION], scene_id=num,
-                source=Path(path).name,
-            )  # fmt: skip
-            save_scene(frames, out)
-        names[out.name] = _sha256(out)
-    for name in names:
-        fr = load_scene(folder / name)
-        frames_n += len(fr)
-        peds += sum(len(f.gt_boxes) for f in fr)
-    manifest = {
+    header = {
         "dataset": "ucy",
         "version": TRACKS_VERSION,
-        "config": asdict(cfg),
+        "config": cfg_dict,
         "sources": [str(Path(p).name) for p in files],
         "split": split,
-        "scene_count": len(names),
-        "frame_count": frames_n,
-        "pedestrian_count": peds,
         "map_channels": list(MAP_CHANNELS),
-        "files": names,
     }
-    write_json_atomic(folder / "manifest.json", manifest)
-    return folder
+    return write_split(
+        Path(root) / split, jobs, header, workers=workers, progress=progress, desc=f"ucy {split}"
+    )

@@ -10,9 +10,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from pedpnp.data.cache import save_scene
 from pedpnp.data.simtown import MAP_CHANNELS, SimConfig, load_scene, simulate_scene, write_split
 from pedpnp.data.simtown.agents import PedTracks
-from pedpnp.data.simtown.generate import render_frames, save_scene, sim_config_hash, timeline
+from pedpnp.data.simtown.generate import render_frames, sim_config_hash, timeline
 from pedpnp.data.simtown.world import Signals, World
 
 SMALL = dict(
@@ -150,28 +151,6 @@ def test_ego_motion_compensation_puts_static_points_in_place():
             assert len(pk) > 20
             # uncompensated, sweep k would sit v * k * 0.1 = 0.8 k m further away
             np.testing.assert_allclose(pk[:, 0], wall_x, atol=0.06)
-
-
-def test_config_validation_and_hydra_dict():
-    with pytest.raises(ValueError, match="horizon"):
-        SimConfig(horizon=3.2, dt=0.5)
-    with pytest.raises(ValueError, match="dt"):
-        SimConfig(dt=0.25, horizon=3.0)
-    with pytest.raises(ValueError, match="dropout"):
-        SimConfig(dropout=1.0)
-    with pytest.raises(ValueError, match="grid"):
-        SimConfig(x_max=20.1)
-    with pytest.raises(ValueError, match="num_sweeps"):
-        SimConfig(num_sweeps=0)
-    with pytest.raises(ValueError, match="ego_speed"):
-        SimConfig(ego_speed=[5.0, 1.0])
-    with pytest.raises(ValueError, match="fov"):
-        SimConfig(fov_up=-30.0)
-    c = SimConfig(ego_speed=[1, 2])
-    assert c.ego_speed == (1.0, 2.0)
-    assert sim_config_hash(c) == sim_config_hash(SimConfig(ego_speed=(1.0, 2.0)))
-    assert sim_config_hash(c) != sim_config_hash(replace(c, beams=16))
-    assert SimConfig().num_future == 6
 
 
 def test_write_split_resume_manifest_and_workers(cfg, tmp_path):

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from tests.helpers.paths import SHARED
 
+from pedpnp.core.geometry import world_to_ego
 from pedpnp.data.simtown import SimConfig
-from pedpnp.data.simtown.world import world_to_ego
 from pedpnp.data.ucy.tracks import dense_tracks, read_tracks, replay_scene, scene_t0s
 
 UCY = SHARED / "data" / "eth_ucy"

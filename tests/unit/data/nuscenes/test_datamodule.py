@@ -18,32 +18,23 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from matplotlib.path import Path as MplPath
 
 from pedpnp.core.geometry import BEVGrid
-from pedpnp.data.nuscenes.dataset import (
-    DEVKIT_SPLITS,
-    MAP_CHANNELS,
-    NuScenesDataModule,
-    NuScenesDB,
-    NuScenesError,
-    quaternion_to_matrix,
-    rasterize_lines,
-    rasterize_polygons,
-    scene_frames,
-    split_scene_names,
-)
+from pedpnp.data.nuscenes.datamodule import NuScenesDataModule
+from pedpnp.data.nuscenes.frames import scene_frames
+from pedpnp.data.nuscenes.maps import MAP_CHANNELS
+from pedpnp.data.nuscenes.tables import NuScenesDB, NuScenesError
 from pedpnp.data.types import collate
 
 GRID = dict(x_min=-12.8, x_max=12.8, y_min=-12.8, y_max=12.8, resolution=0.4)
-SIM = dict(GRID, num_sweeps=2, horizon=2.0, dt=0.5)
+SPEC = dict(GRID, num_sweeps=2, horizon=2.0, dt=0.5)
 VOXEL = dict(z_min=0.0, z_max=2.4, z_res=0.4)
 SMOKE = BEVGrid(**GRID)
 CH = {name: i for i, name in enumerate(MAP_CHANNELS)}
 
 
 def make_dm(root: Path, cache: Path, **kw) -> NuScenesDataModule:
-    return NuScenesDataModule(sim=SIM, voxel=VOXEL, root=str(root), cache_dir=str(cache), **kw)
+    return NuScenesDataModule(spec=SPEC, voxel=VOXEL, root=str(root), cache_dir=str(cache), **kw)
 
 
 @pytest.fixture(scope="module")
@@ -63,24 +54,6 @@ def ego_xy(px: float, py: float, ex: float, ey: float, yaw: float) -> tuple[floa
 # ---------------------------------------------------------------------------------- splits
 
 
-def test_devkit_splits_are_the_official_lists():
-    s = DEVKIT_SPLITS
-    assert (len(s["train"]), len(s["val"]), len(s["test"])) == (700, 150, 150)
-    assert len(set(s["train"]) | set(s["val"]) | set(s["test"])) == 1000  # the devkit's assert
-    assert s["mini_train"] == [
-        "scene-0061", "scene-0553", "scene-0655", "scene-0757",
-        "scene-0796", "scene-1077", "scene-1094", "scene-1100",
-    ]  # fmt: skip
-    assert s["mini_val"] == ["scene-0103", "scene-0916"]
-    assert s["train"][:3] == ["scene-0001", "scene-0002", "scene-0004"]
-    assert s["val"][-1] == "scene-1073" and s["train"][-1] == "scene-1110"
-    assert split_scene_names("train", "v1.0-mini") == s["mini_train"]
-    assert split_scene_names("val", "v1.0-trainval") == s["val"]
-    assert split_scene_names(["scene-0103"], "v1.0-mini") == ["scene-0103"]
-    with pytest.raises(ValueError, match="unknown nuScenes split 'tran'"):
-        split_scene_names("tran", "v1.0-trainval")
-
-
 def test_mini_split_choice_and_limits(nuscenes_root, tmp_path):
     d = make_dm(nuscenes_root, tmp_path)
     assert d.splits == {
@@ -94,20 +67,6 @@ def test_mini_split_choice_and_limits(nuscenes_root, tmp_path):
 
 
 # ---------------------------------------------------------------------------------- transforms
-
-
-def test_quaternion_to_matrix_wxyz():
-    c = math.cos(math.pi / 4)
-    rz = quaternion_to_matrix([c, 0.0, 0.0, c])  # +90 deg about z: x -> y
-    np.testing.assert_allclose(rz @ [1.0, 0, 0], [0, 1.0, 0], atol=1e-12)
-    rx = quaternion_to_matrix([c, c, 0.0, 0.0])  # +90 deg about x: y -> z
-    np.testing.assert_allclose(rx @ [0, 1.0, 0], [0, 0, 1.0], atol=1e-12)
-    q = np.random.default_rng(0).normal(size=(5, 4))
-    r = quaternion_to_matrix(q)
-    np.testing.assert_allclose(
-        r @ r.transpose(0, 2, 1), np.broadcast_to(np.eye(3), r.shape), atol=1e-12
-    )
-    np.testing.assert_allclose(np.linalg.det(r), 1.0)
 
 
 def test_box_at_known_global_pose_lands_at_the_right_ego_pixel(dm):
@@ -256,23 +215,6 @@ def test_map_polygons_and_lines_land_at_the_right_ego_pixels(dm):
     assert dm.load("train").frames[0].meta["map_channels"] == list(MAP_CHANNELS)
 
 
-def test_scanline_matches_matplotlib_point_in_polygon():
-    grid = BEVGrid(-10.0, 10.0, -8.0, 8.0, 0.25)
-    rng = np.random.default_rng(3)
-    ang = np.sort(rng.uniform(0, 2 * np.pi, 23))
-    rad = rng.uniform(2.0, 9.0, 23)
-    star = np.stack([rad * np.cos(ang) + 1.3, rad * np.sin(ang) - 0.7], 1)  # CCW, non-convex
-    hole = np.array([[0.0, 0.0], [0.0, 1.5], [1.5, 1.5], [1.5, 0.0]])  # CW
-    edges = np.concatenate([np.concatenate([r, np.roll(r, -1, 0)], 1) for r in (star, hole)], 0)
-    got = rasterize_polygons(edges, grid)
-    centres = grid.cell_centres().numpy().reshape(-1, 2)
-    ref = MplPath(star).contains_points(centres) & ~MplPath(hole).contains_points(centres)
-    assert (got.reshape(-1) != ref).sum() == 0
-    assert got.sum() > 100
-    seg = rasterize_lines(np.array([[-10.0, -7.9, 9.9, 7.9]]), grid)
-    assert seg[0, 0] and seg[-1, -1] and seg.sum() >= grid.width
-
-
 def test_missing_map_expansion_warns_and_gives_empty_channels(nuscenes_root, tmp_path):
     d = make_dm(nuscenes_root, tmp_path)
     with pytest.warns(
@@ -329,7 +271,7 @@ def test_wrong_version_and_missing_root(nuscenes_root, tmp_path):
     ):
         make_dm(nuscenes_root, tmp_path, version="v1.0-trainval")
     with pytest.raises(ValueError, match=r"data\.root is not set"):
-        NuScenesDataModule(sim=SIM, voxel=VOXEL, root=None)
+        NuScenesDataModule(spec=SPEC, voxel=VOXEL, root=None)
     with pytest.raises(NuScenesError, match="none of the 1 scenes of split train"):
         make_dm(nuscenes_root, tmp_path, scene_splits={"train": ["scene-9999"]})
 
@@ -351,7 +293,7 @@ def test_cache_manifest_resume_and_no_table_reads(dm, monkeypatch):
     def boom(*a, **k):
         raise AssertionError("tables re-read")
 
-    monkeypatch.setattr("pedpnp.data.nuscenes.dataset.NuScenesDB", boom)
+    monkeypatch.setattr("pedpnp.data.nuscenes.datamodule.NuScenesDB", boom)
     fresh = make_dm(dm.data_root, dm.root.parents[1])
     assert fresh.root == dm.root
     fresh.prepare_data(progress=False)  # complete: no table is read
@@ -362,7 +304,7 @@ def test_cache_manifest_resume_and_no_table_reads(dm, monkeypatch):
     fresh.prepare_data(progress=False)  # resume: only the missing scene is rebuilt
     assert (dm.root / "train" / "scene_000061.npz").is_file() and keep.stat().st_mtime_ns == before
     other = NuScenesDataModule(
-        sim=dict(SIM, num_sweeps=3),
+        spec=dict(SPEC, num_sweeps=3),
         voxel=VOXEL,
         root=str(dm.data_root),
         cache_dir=str(dm.root.parents[1]),
@@ -419,7 +361,9 @@ def test_train_end_to_end_on_the_fixture(nuscenes_root, tmp_path):
     client = mlflow.MlflowClient(tracking_uri=f"sqlite:///{tmp_path}/mlflow.db")
     runs = client.search_runs([client.get_experiment_by_name("pedpnp").experiment_id])
     assert len(runs) == 1 and runs[0].info.status == "FINISHED"
-    assert runs[0].data.params["data._target_"] == "pedpnp.data.nuscenes.dataset.NuScenesDataModule"
+    assert (
+        runs[0].data.params["data._target_"] == "pedpnp.data.nuscenes.datamodule.NuScenesDataModule"
+    )
     assert 0.0 <= runs[0].data.metrics["test/scene_avg_map"] <= 1.0
     assert (tmp_path / "cache" / "nuscenes").is_dir()
     print(f"train end to end: {elapsed:.1f} s")

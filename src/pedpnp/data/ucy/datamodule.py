@@ -1,0 +1,95 @@
+"""The ETH/UCY LightningDataModule: real tracks replayed through the sensor model, cached."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from pedpnp.core.io import file_sha256
+from pedpnp.data.datamodule import CachedDataModule, check_split_names, resolve_data_root
+from pedpnp.data.simtown.config import SimConfig
+from pedpnp.data.simtown.world import MAP_CHANNELS
+from pedpnp.data.spec import FrameSpec
+
+from .tracks import tracks_config_hash, write_track_split
+
+
+class UCYDataModule(CachedDataModule):
+    """Real ETH/UCY tracks replayed through the sensor model (:mod:`pedpnp.data.ucy.tracks`).
+
+    ``files = {split: [file names under root]}`` picks the recordings of each split. ``splits``
+    (``{split: [first, count]}``, the same key the ``scale`` presets set for SimTown) limits a split
+    to ``count`` scenes (``first`` is ignored: recorded data has no seeds; count < 0 = all).
+    ``spec`` is the :class:`~pedpnp.data.spec.FrameSpec` (``dt`` must be the annotation step,
+    0.4 s); ``sim`` holds :class:`~pedpnp.data.simtown.SimKnobs` fields, of which the sensor, ego
+    and timing ones are used (``num_parked_cars`` = static occluders per scene);
+    ``history_steps`` annotated steps must precede each t0.
+    """
+
+    map_channel_names = MAP_CHANNELS
+
+    def __init__(
+        self,
+        spec: FrameSpec | dict[str, Any],
+        voxel: dict[str, float],
+        files: dict[str, Sequence[str]],
+        sim: dict[str, Any] | None = None,
+        root: str = "../shared/data/eth_ucy",
+        splits: dict[str, Sequence[int]] | None = None,
+        history_steps: int = 8,
+        cache_dir: str = ".cache",
+        scene_stride: int = 4,
+        occupancy_radius: float = 0.3,
+        batch_size: int = 2,
+        num_workers: int = 0,
+        generate_workers: int = 1,
+    ) -> None:
+        self.sim_cfg = SimConfig.from_parts(spec, sim)
+        super().__init__(
+            self.sim_cfg.spec,
+            voxel,
+            scene_stride,
+            occupancy_radius,
+            batch_size,
+            num_workers,
+            generate_workers,
+        )
+        check_split_names(list(files), "files")
+        self.data_root = resolve_data_root(root)
+        self.files = {k: [str(f) for f in v] for k, v in files.items()}
+        self.history_steps = int(history_steps)
+        limits = dict(splits or {})
+        check_split_names(list(limits), "splits")
+        self.limits = {k: int(limits[k][1]) if k in limits else -1 for k in self.files}
+        self.splits = {k: self.files[k] for k in self.files}
+        digests = {}
+        for names in self.files.values():
+            for name in names:
+                path = self.data_root / name
+                if not path.is_file():
+                    raise ValueError(
+                        f"data.files: {path} not found (set data.root or PEDPNP_UCY_ROOT to the "
+                        "folder holding the ETH/UCY files)"
+                    )
+                digests[name] = file_sha256(path)
+        key = tracks_config_hash(self.sim_cfg, self.files, digests)
+        self.root = Path(cache_dir) / "ucy" / f"{key}-h{self.history_steps}"
+
+    def prepare_data(self) -> None:
+        """Replay missing scenes of every split (resumes an interrupted run)."""
+        for split, names in self.files.items():
+            lim = self.limits[split]
+            write_track_split(
+                self.sim_cfg,
+                self.root,
+                split,
+                [self.data_root / n for n in names],
+                history=self.history_steps,
+                dt=self.sim_cfg.dt,
+                max_scenes=None if lim < 0 else lim,
+                workers=self.generate_workers,
+            )
+
+    def scene_files(self, split: str) -> list[Path]:
+        return sorted((self.root / split).glob("scene_*.npz"))
