@@ -64,10 +64,10 @@ def label_components(module: nn.Module) -> None:
     are their own processes)."""
     import pedpnp.training.module as lm
 
-    _label_module(module.backbone, "backbone")
-    _label_module(module.detector, "detector")
-    _label_module(module.head, "head")
-    head = module.head
+    _label_module(module.net.backbone, "backbone")
+    _label_module(module.net.detector, "detector")
+    _label_module(module.net.head, "head")
+    head = module.net.head
     for meth in ("_actor_to_actor", "_actor_to_scene", "_scene_to_actor"):
         if hasattr(head, meth):
             setattr(head, meth, _wrap(getattr(head, meth), "graph"))

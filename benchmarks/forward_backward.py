@@ -50,8 +50,8 @@ def run_case(
     module = module.to(device).train()
     grid = module.input_grid
     g = torch.Generator().manual_seed(0)
-    c_lidar = module.backbone.lidar.blocks[0].body[0][0].in_channels
-    c_map = module.backbone.map.blocks[0].body[0][0].in_channels
+    c_lidar = module.net.backbone.lidar.blocks[0].body[0][0].in_channels
+    c_map = module.net.backbone.map.blocks[0].body[0][0].in_channels
     lidar = (torch.rand(1, c_lidar, *grid.shape, generator=g) < 0.05).float().to(device)
     raster = (torch.rand(1, c_map, *grid.shape, generator=g) < 0.3).float().to(device)
     boxes = torch.zeros(actors, 5)
@@ -65,10 +65,10 @@ def run_case(
     def step() -> dict[str, float]:
         times = {}
         t0 = time.perf_counter()
-        context = module.backbone(lidar, raster)
-        scores, offsets = module.detector(context)
+        context = module.net.backbone(lidar, raster)
+        scores, offsets = module.net.detector(context)
         t1 = time.perf_counter()
-        out = module.head(context, boxes, batch_idx)
+        out = module.net.head(context, boxes, batch_idx)
         with ins.region("losses"):
             nll, _ = out.motion.nll_world(target, boxes[:, :3])
             loss = nll.mean() + out.scene.mean() + scores.mean() + offsets.mean()

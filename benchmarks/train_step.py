@@ -96,7 +96,7 @@ class Stepper:
         if channels_last:
             module.to(memory_format=torch.channels_last)
         if compile_:
-            module.backbone.forward = torch.compile(module.backbone.forward)
+            module.net.backbone.forward = torch.compile(module.net.backbone.forward)
         self.opt = module.configure_optimizers()
 
     def _prep(self, batch: Any) -> Any:
@@ -198,7 +198,7 @@ def backbone_roofline(module: Any, batch: Any, convs: list[tuple], rounds: int) 
 
     def backbone() -> float:
         t0 = time.perf_counter()
-        out = module.backbone(batch.lidar, batch.map)
+        out = module.net.backbone(batch.lidar, batch.map)
         out.backward(torch.ones_like(out))
         module.zero_grad(set_to_none=True)
         return time.perf_counter() - t0
@@ -252,11 +252,13 @@ def run_eval(
 ) -> dict:
     """Evaluation over ``test_batches``: forward-only time, metric-update time, summary time;
     ``keep_all``: score threshold 0 (an untrained model's worst case)."""
+    import dataclasses
+
     import torch
 
     module.eval()
     if keep_all:
-        module.det_cfg["score_threshold"] = 0.0
+        module.net.detection = dataclasses.replace(module.net.detection, score_threshold=0.0)
     for m in module.metrics["test"].values():
         m.reset()
     fwd, full, dets = [], [], 0

@@ -1,6 +1,7 @@
 # `python -m pedpnp.evaluate ckpt=<checkpoint path or MLflow run id>`: the training config plus
-# what evaluation needs. Architecture keys (grid, actor_grid, backbone, model, detection.header_width)
-# are taken from the run's saved config.yaml when one is found, so the weights always fit.
+# what evaluation needs. The network (architecture, seed, operating point) comes from the checkpoint
+# (PnPModule.load_from_checkpoint); a checkpoint written before that existed is upgraded from the
+# config.yaml beside it. Data, detection post-processing and metric keys are this command's.
 defaults:
   - config
   - _self_

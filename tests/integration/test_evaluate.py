@@ -60,7 +60,7 @@ def test_evaluate_repeats_the_training_runs_own_test_for_a_sampling_head(tmp_pat
     env = dict(os.environ, PEDPNP_CACHE=str(tmp_path / "cache"), PEDPNP_MLFLOW_DIR=str(tmp_path))
     # a low score threshold keeps many detections, so the samples shape every forecast metric;
     # evaluate is not given the seed: it must take it from the training config
-    common = ["scale=smoke", "+variant=stgat", "seed=3", "detection.score_threshold=0.01",
+    common = ["scale=smoke", "+experiment=stgat", "seed=3", "detection.score_threshold=0.01",
               "trainer.enable_progress_bar=false"]  # fmt: skip
     train = subprocess.run(
         [sys.executable, "-m", "pedpnp.train", *common, f"hydra.run.dir={tmp_path}/train"],

@@ -12,13 +12,19 @@ Runs the test split through :class:`~pedpnp.training.module.PnPModule`'s evaluat
 
 With a run id, the run's checkpoint (``ckpt_select=best|last``) and its ``config.yaml`` are
 fetched from MLflow, metrics are logged to that run as ``eval/<key>`` and the files as artifacts
-under ``evaluation/``. With a path, the training config is looked for beside the checkpoint and one folder up (the
-Hydra output dir of ``pedpnp.train`` holds ``model.ckpt`` and ``checkpoints/``), and a new MLflow run named
-``evaluate`` receives the metrics and files (``log_mlflow=false`` turns MLflow off). Architecture
-keys (``grid``, ``actor_grid``, ``backbone``, ``model``, ``detection.header_width``) and ``seed``
-come from the training config when found, so the weights always fit and every test batch is
-reseeded as in the training run's own test (a sampling head, STGAT, scores the same in both); data
-and metric keys are this command's.
+under ``evaluation/``. With a path, a new MLflow run named ``evaluate`` receives the metrics and files
+(``log_mlflow=false`` turns MLflow off).
+
+The network comes from the checkpoint alone (``PnPModule.load_from_checkpoint``: its saved
+hyper-parameters give backbone, head, grids, ``detection.header_width`` and the training ``seed``,
+with which every test batch is reseeded as in the training run's own test, so a sampling head,
+STGAT, scores the same in both). The data, the detection decoding and operating point
+(``detection.*`` but ``header_width``), ``match_radius`` and ``metrics.*`` are this command's
+config; a checkpoint whose input grid, steps or channels differ from the data's is refused, naming
+both values. A checkpoint written before hyper-parameters were saved is upgraded on the fly
+(:func:`pedpnp.training.checkpoint.upgrade_checkpoint`) from the run's ``config.yaml``, looked for
+beside it and one folder up (the Hydra output dir of ``pedpnp.train`` holds ``model.ckpt`` and
+``checkpoints/``).
 
 ``metrics.json`` schema (``schema = "pedpnp.metrics/1"``; numbers are floats, NaN is written as
 ``null``; ``{t}`` is the 1-based future step, ``t * dt`` seconds ahead; ``{d}`` a detection-AP
@@ -62,7 +68,7 @@ pedestrian's true future position, and the share at or above ``metrics.coverage_
 ``missed_pairs``, ``missed_pedestrians`` how many (pedestrian, step) pairs and pedestrians
 ==================================== =====================================================
 
-Operating point: the threshold is the checkpoint's buffer ``op_threshold``, found on the
+Operating point: the threshold is the checkpoint's buffer ``net.op_threshold``, found on the
 validation split by training. A checkpoint without it (written before the buffer existed) gets one
 validation pass here first, which finds it the same way.
 """
@@ -79,21 +85,20 @@ import hydra
 import lightning as L
 import torch
 from hydra.core.hydra_config import HydraConfig
-from omegaconf import DictConfig, OmegaConf, open_dict
+from hydra.utils import instantiate
+from omegaconf import DictConfig, OmegaConf
 
 from pedpnp.core.paths import CONF_DIR
 from pedpnp.core.results import write_curves, write_metrics
-from pedpnp.training.callbacks import StepSeeds
-from pedpnp.training.factory import build
-from pedpnp.training.module import metrics_meta
+from pedpnp.training.callbacks import FigureLogger, StepSeeds
+from pedpnp.training.checkpoint import HPARAMS_KEY, is_legacy, upgrade_state
+from pedpnp.training.module import PnPModule, metrics_meta
 from pedpnp.viz.plots import evaluation_figures, save_figures
 
 log = logging.getLogger(__name__)
 
-ARCH_KEYS = ("grid", "actor_grid", "backbone", "model", "detection.header_width")
-# taken from the training config with the architecture: the seed reseeds every test batch as the
-# training run's own test did, so a head that draws samples (STGAT) scores the same in both
-ADOPTED_KEYS = (*ARCH_KEYS, "seed")
+#: ``detection`` keys that are architecture: always the checkpoint's
+ARCHITECTURE_DETECTION_KEYS = ("header_width",)
 
 
 def _client(cfg: DictConfig) -> Any:
@@ -152,23 +157,64 @@ def resolve_checkpoint(cfg: DictConfig, work: Path) -> tuple[Path, str | None, P
     return Path(local), ckpt, train_cfg
 
 
-def adopt_architecture(cfg: DictConfig, train_cfg_path: Path | None) -> None:
-    """Overwrite ``cfg``'s :data:`ADOPTED_KEYS` with the training run's (warning on a difference)."""
-    if train_cfg_path is None:
-        log.warning("evaluate: no training config found; the command-line config must match")
-        return
-    train = OmegaConf.load(train_cfg_path)
-    with open_dict(cfg):
-        for key in ADOPTED_KEYS:
-            value = OmegaConf.select(train, key)
-            if value is None:
-                continue
-            mine = OmegaConf.select(cfg, key)
-            if OmegaConf.to_container(OmegaConf.create({"v": mine}), resolve=True) != (
-                OmegaConf.to_container(OmegaConf.create({"v": value}), resolve=True)
-            ):
-                log.warning("evaluate: %s taken from the training config", key)
-            OmegaConf.update(cfg, key, value, merge=False)
+def current_checkpoint(
+    ckpt_path: Path, train_cfg: Path | None, work: Path
+) -> tuple[Path, dict[str, Any]]:
+    """``(path, hyper-parameters)`` of ``ckpt_path``, or for a legacy checkpoint of its upgrade
+    (written into ``work``) made with the training run's ``train_cfg`` (see
+    :mod:`pedpnp.training.checkpoint`)."""
+    checkpoint = torch.load(ckpt_path, map_location="cpu", weights_only=False)  # our own file
+    if not is_legacy(checkpoint):
+        return ckpt_path, checkpoint[HPARAMS_KEY]
+    if train_cfg is None:
+        raise FileNotFoundError(
+            f"evaluate: {ckpt_path} is a legacy checkpoint (no hyper-parameters) and no training "
+            "config.yaml was found beside it or one folder up to upgrade it"
+        )
+    out = work / f"upgraded-{ckpt_path.name}"
+    upgraded = upgrade_state(checkpoint, OmegaConf.load(train_cfg))
+    torch.save(upgraded, out)
+    log.info("evaluate: upgraded legacy checkpoint %s with %s", ckpt_path, train_cfg)
+    return out, upgraded[HPARAMS_KEY]
+
+
+def evaluation_overrides(cfg: DictConfig, hparams: dict[str, Any]) -> dict[str, Any]:
+    """The module arguments this command's config sets over the checkpoint's: the detection
+    decoding and operating point, ``match_radius`` and ``metrics`` (differences are logged)."""
+    mine = OmegaConf.to_container(cfg.detection, resolve=True)
+    detection = dict(hparams["detection"])
+    detection.update({k: v for k, v in mine.items() if k not in ARCHITECTURE_DETECTION_KEYS})
+    out = {
+        "detection": detection,
+        "match_radius": float(cfg.match_radius),
+        "metrics": OmegaConf.to_container(cfg.metrics, resolve=True),
+    }
+    for key in ("match_radius", "metrics"):
+        if hparams.get(key) != out[key]:
+            log.info("evaluate: %s from this config, not the checkpoint's", key)
+    changed = sorted(k for k in detection if hparams["detection"].get(k) != detection[k])
+    if changed:
+        log.info("evaluate: detection.%s from this config", ", detection.".join(changed))
+    return out
+
+
+def check_fits(module: PnPModule, datamodule: Any) -> None:
+    """Raise ``ValueError`` naming every input property where checkpoint and data disagree."""
+    net = module.net
+    pairs = {
+        "input grid": (net.input_grid, datamodule.input_grid),
+        "scene grid": (net.scene_grid, datamodule.scene_grid),
+        "number of future steps": (net.num_steps, datamodule.num_steps),
+        "LiDAR channels": (net.lidar_channels, datamodule.voxelizer.channels),
+        "map channels": (net.map_channels, datamodule.map_channels),
+    }
+    bad = [f"{name}: checkpoint {a}, data {b}" for name, (a, b) in pairs.items() if a != b]
+    if bad:
+        raise ValueError(
+            "evaluate: the checkpoint does not fit the configured data ("
+            + "; ".join(bad)
+            + "); pass the training run's data overrides (e.g. scale=smoke)"
+        )
 
 
 def log_to_mlflow(cfg: DictConfig, run_id: str | None, out_dir: Path, scalars: dict) -> str:
@@ -208,27 +254,21 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
     out_dir.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as tmp:
         ckpt_path, run_id, train_cfg = resolve_checkpoint(cfg, Path(tmp))
-        adopt_architecture(cfg, train_cfg)
-        datamodule, module = build(cfg)
-        state = torch.load(ckpt_path, map_location="cpu", weights_only=False)  # our own file
-    weights = state["state_dict"]
-    needs_op = "op_threshold" not in weights and module.operating_point == "recall"
-    if needs_op:
-        weights = {**weights, "op_threshold": module.op_threshold}
-    try:
-        module.load_state_dict(weights)
-    except RuntimeError as err:
-        raise RuntimeError(
-            f"evaluate: {ckpt_path} does not fit the configured model; pass the training "
-            "run's overrides (e.g. scale=smoke model=...)"
-        ) from err
-    module.collect_panels["test"] = True
-    module.metric_cfg["num_panels"] = int(cfg.num_panels)
+        local, hparams = current_checkpoint(ckpt_path, train_cfg, Path(tmp))
+        module = PnPModule.load_from_checkpoint(
+            local, map_location="cpu", **evaluation_overrides(cfg, hparams)
+        )
+    datamodule = instantiate(cfg.data)
+    if hasattr(datamodule, "seed"):  # as pedpnp.train built it
+        datamodule.seed = module.seed
+    check_fits(module, datamodule)
+    needs_op = module.op_missing and module.operating_point == "recall"
+    panels = FigureLogger(every_n_epochs=-1, num_panels=int(cfg.num_panels), test=True)
     trainer = L.Trainer(
         accelerator=cfg.trainer.get("accelerator", "auto"),
         devices=1,
         logger=False,
-        callbacks=[StepSeeds(cfg.seed)],
+        callbacks=[StepSeeds(module.seed), panels],  # the training seed
         deterministic=cfg.trainer.get("deterministic", "warn"),
         precision=cfg.trainer.get("precision", "32-true"),  # not adopted: fp32 unless asked
         enable_checkpointing=False,
@@ -242,7 +282,7 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
     log.info("evaluate: operating point %.4f (op_found %d)", module.operating_threshold(),
              int(not module.op_threshold.isnan()))  # fmt: skip
     trainer.test(module, datamodule=datamodule, verbose=False)
-    result = module.results["test"]
+    result = panels.result(module, "test")
     meta = metrics_meta(module, str(cfg.ckpt), run_id, num_frames=len(datamodule.load("test")))
     written = write_metrics(out_dir / "metrics.json", meta, result["scalars"])
     write_curves(out_dir / "curves.npz", result["curves"])

@@ -19,6 +19,36 @@ from pedpnp.core.amp import upcast
 from pedpnp.core.geometry import BEVGrid
 from pedpnp.models.backbone import conv_gn_relu
 
+OPERATING_POINTS = ("recall", "fixed")
+
+
+@dataclass(frozen=True)
+class DetectionConfig:
+    """The config's ``detection`` block (its defaults are ``conf/config.yaml``'s, and a test keeps
+    them equal). ``pos_radius`` (m) and ``min_points`` define the training targets and who counts
+    as detectable; ``score_threshold``, ``pre_nms_top_k``, ``nms_radius``, ``max_detections`` and
+    ``box_size`` the decoding (:func:`decode`); ``operating_point`` (``recall`` | ``fixed``) the cut
+    before the head (see :class:`~pedpnp.models.pnp.PnPNet`); ``header_width`` the header's width.
+    """
+
+    pos_radius: float = 0.75
+    min_points: int = 1
+    score_threshold: float = 0.1
+    operating_point: str = "recall"
+    nms_radius: float = 0.3
+    pre_nms_top_k: int = 256
+    max_detections: int = 64
+    box_size: tuple[float, float] = (0.6, 0.6)
+    header_width: int = 64
+
+    def __post_init__(self) -> None:
+        if self.operating_point not in OPERATING_POINTS:
+            raise ValueError(
+                f"detection.operating_point = {self.operating_point!r}: allowed: "
+                f"{', '.join(OPERATING_POINTS)}"
+            )
+        object.__setattr__(self, "box_size", tuple(float(v) for v in self.box_size))
+
 
 class DetectionHeader(nn.Module):
     """Two separate 2-layer conv branches: ``scores (B, H, W)`` logits, ``offsets (B, 4, H, W)``."""
@@ -110,16 +140,17 @@ def decode(
     scores: Tensor,
     offsets: Tensor,
     grid: BEVGrid,
-    box_size: tuple[float, float] = (0.6, 0.6),
-    score_threshold: float = 0.05,
-    pre_nms_top_k: int = 256,
-    nms_radius: float = 0.3,
-    max_detections: int = 64,
+    box_size: tuple[float, float] = DetectionConfig.box_size,
+    score_threshold: float = DetectionConfig.score_threshold,
+    pre_nms_top_k: int = DetectionConfig.pre_nms_top_k,
+    nms_radius: float = DetectionConfig.nms_radius,
+    max_detections: int = DetectionConfig.max_detections,
 ) -> Detections:
     """Logits ``(B, H, W)`` and offsets ``(B, 4, H, W)`` -> NMS-ed :class:`Detections`.
 
     Per frame the ``pre_nms_top_k`` best anchors above ``score_threshold`` are decoded, reduced by
-    :func:`distance_nms`, and the ``max_detections`` best kept. Batched over frames.
+    :func:`distance_nms`, and the ``max_detections`` best kept. Batched over frames. The
+    defaults are :class:`DetectionConfig`'s.
     """
     b, h, w = scores.shape
     prob = torch.sigmoid(scores).reshape(b, -1)

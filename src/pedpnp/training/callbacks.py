@@ -17,6 +17,9 @@ Why each exists:
   ``nonfinite-step<k>.ckpt``, the last good weights and optimiser state.
 * :class:`AtomicCheckpointIO` makes every checkpoint write go to a temporary file that is renamed
   into place, so a kill never leaves a half-written ``last.ckpt``.
+
+And one that is no reliability check: :class:`FigureLogger` keeps the qualitative panels of
+evaluation passes and logs the validation figures to MLflow.
 """
 
 from __future__ import annotations
@@ -205,3 +208,139 @@ class AtomicCheckpointIO(TorchCheckpointIO):
             os.replace(tmp, path)
         finally:
             tmp.unlink(missing_ok=True)
+
+
+def _panel_title(meta: dict[str, Any], frame: int) -> str:
+    """``"simtown scene 200000, t0 = 3.0 s"`` from a frame's ``meta`` (whatever keys it has)."""
+    parts = [
+        str(meta.get("dataset", "")),
+        f"scene {meta['scene_id']}" if "scene_id" in meta else "",
+    ]
+    if "t0" in meta:
+        parts.append(f"t0 = {meta['t0']:g} s")
+    return ", ".join(p for p in parts if p) or f"frame {frame}"
+
+
+class FigureLogger(L.Callback):
+    """Keeps the qualitative BEV panels of evaluation passes and renders validation figures into
+    MLflow (:func:`pedpnp.viz.plots.evaluation_figures`).
+
+    Panels are CPU copies of the first ``num_panels`` frames of a pass (inputs, truths, kept
+    detections, forecasts, from what ``validation_step`` / ``test_step`` return), kept on rank 0
+    for every test pass when ``test`` is set and for the validation epochs that render figures
+    (``every_n_epochs``: N > 0 every N epochs, 0 the last epoch only, < 0 never). After such an
+    epoch the figures of ``pl_module.results["val"]`` and the panels go to the trainer's first
+    :class:`~lightning.pytorch.loggers.MLFlowLogger` as ``figures/val/epoch<k>/<name>.png``.
+    ``None`` settings are the module's ``metrics`` config (``figures_every_n_epochs``,
+    ``num_panels``). The last pass's panels of each stage are in :attr:`panels`.
+    """
+
+    def __init__(
+        self, every_n_epochs: int | None = None, num_panels: int | None = None, test: bool = False
+    ) -> None:
+        self.every_n_epochs, self.num_panels, self.test = every_n_epochs, num_panels, test
+        self.panels: dict[str, list[dict[str, Any]]] = {"val": [], "test": []}
+        self._collect = {"val": False, "test": False}
+
+    def _wants(self, trainer: L.Trainer, pl_module: Any, stage: str) -> bool:
+        if not trainer.is_global_zero:  # only rank 0 draws figures
+            return False
+        if stage == "test":
+            return self.test
+        n = self.every_n_epochs
+        n = int(pl_module.metric_cfg["figures_every_n_epochs"]) if n is None else n
+        if n < 0 or trainer.sanity_checking:
+            return False
+        epoch = trainer.current_epoch
+        if n == 0:
+            return trainer.max_epochs is not None and epoch == trainer.max_epochs - 1
+        return (epoch + 1) % n == 0
+
+    def _start(self, trainer: L.Trainer, pl_module: Any, stage: str) -> None:
+        self._collect[stage] = self._wants(trainer, pl_module, stage)
+        self.panels[stage] = []
+
+    def on_validation_epoch_start(self, trainer: L.Trainer, pl_module: Any) -> None:
+        self._start(trainer, pl_module, "val")
+
+    def on_test_epoch_start(self, trainer: L.Trainer, pl_module: Any) -> None:
+        self._start(trainer, pl_module, "test")
+
+    def on_validation_batch_end(
+        self,
+        trainer: L.Trainer,
+        pl_module: Any,
+        outputs: Any,
+        batch: Any,
+        batch_idx: int,
+        dataloader_idx: int = 0,
+    ) -> None:
+        if self._collect["val"]:
+            self.keep("val", pl_module, batch, outputs)
+
+    def on_test_batch_end(
+        self,
+        trainer: L.Trainer,
+        pl_module: Any,
+        outputs: Any,
+        batch: Any,
+        batch_idx: int,
+        dataloader_idx: int = 0,
+    ) -> None:
+        if self._collect["test"]:
+            self.keep("test", pl_module, batch, outputs)
+
+    def keep(self, stage: str, pl_module: Any, batch: Any, out: dict[str, Any]) -> None:
+        """Keep CPU copies of ``batch``'s frames while fewer than ``num_panels`` are kept; ``out``
+        is what the module's evaluation step returned for it."""
+        panels = self.panels[stage]
+        limit = self.num_panels
+        limit = int(pl_module.metric_cfg["num_panels"]) if limit is None else limit
+        det = out["detections"]
+        for f in range(batch.num_frames):
+            if len(panels) >= limit:
+                return
+            gt, dsel = batch.batch_idx == f, det.batch_idx == f
+            panels.append(
+                {
+                    "lidar": batch.lidar[f].amax(0).float().cpu().numpy(),
+                    "map": batch.map[f].float().cpu().numpy(),
+                    "gt_boxes": batch.gt_boxes[gt].cpu().numpy(),
+                    "gt_future": batch.gt_future[gt].cpu().numpy(),
+                    "gt_future_valid": batch.gt_future_valid[gt].cpu().numpy(),
+                    "missed": out["missed"][gt].cpu().numpy(),
+                    "det_boxes": det.boxes[dsel].detach().cpu().numpy(),
+                    "det_scores": det.scores[dsel].detach().cpu().numpy(),
+                    "pmf": out["pmf"][dsel].detach().float().cpu().numpy(),
+                    "scene": out["scene"][f].detach().float().cpu().numpy(),
+                    "agg": out["agg"][f].detach().float().cpu().numpy(),
+                    "occupancy": batch.occupancy[f].float().cpu().numpy(),
+                    "input_grid": pl_module.input_grid,
+                    "scene_grid": pl_module.scene_grid,
+                    "actor_grid": pl_module.actor_grid,
+                    "title": _panel_title(batch.meta[f] if batch.meta else {}, f),
+                }
+            )
+
+    def result(self, pl_module: Any, stage: str) -> dict[str, Any]:
+        """``pl_module.results[stage]`` with this pass's panels: what the figures draw."""
+        return {**pl_module.results[stage], "panels": self.panels[stage]}
+
+    def on_validation_end(self, trainer: L.Trainer, pl_module: Any) -> None:
+        """After the module's epoch end (its results are there): the figures into MLflow."""
+        if not (self._collect["val"] and self.panels["val"]):
+            return
+        from lightning.pytorch.loggers import MLFlowLogger
+
+        loggers = [lg for lg in trainer.loggers if isinstance(lg, MLFlowLogger)]
+        if not loggers:
+            return
+        import matplotlib.pyplot as plt
+
+        from pedpnp.viz.plots import evaluation_figures
+
+        dt = pl_module.metric_cfg.get("dt")
+        for name, fig in evaluation_figures(self.result(pl_module, "val"), dt=dt).items():
+            path = f"figures/val/epoch{trainer.current_epoch:03d}/{name}.png"
+            loggers[0].experiment.log_figure(loggers[0].run_id, fig, path)
+            plt.close(fig)

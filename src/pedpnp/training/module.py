@@ -1,4 +1,5 @@
-"""The LightningModule: backbone + detector + a prediction head, the four losses, the metrics.
+"""The LightningModule: :class:`~pedpnp.models.pnp.PnPNet` (backbone + detector + a prediction
+head, as ``self.net``), the four losses, the curriculum, the metrics.
 
 Training: the detector learns from anchor targets; the prediction head runs on ground-truth boxes or
 on the model's own detections (per frame, by the curriculum). Detections are matched to ground truth
@@ -9,7 +10,7 @@ model never reads a ``gt_*`` field to make its predictions there.
 Operating point (``detection.operating_point``; the paper's "detection threshold given by the
 desired common recall"): with ``recall`` (the default), each validation pass finds the score at
 which the detector reaches ``metrics.recall_point`` of the detectable pedestrians and stores it in
-the buffer ``op_threshold`` (saved with every checkpoint). Every later pass, training's detection
+the network's buffer ``op_threshold`` (``net.op_threshold``, saved with every checkpoint). Every later pass, training's detection
 frames included, and the test of that checkpoint keep only the detections at or above it: the
 head's boxes, the graph, P_agg, the baselines' scene occupancy and every motion and
 undetected-occupancy metric see the cut set; detection AP is scored on all detections (its PR curve
@@ -25,7 +26,6 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Callable
 from typing import Any
 
 import lightning as L
@@ -47,8 +47,9 @@ from pedpnp.metrics import (
     UndetectedOccupancy,
     greedy_match,
 )
-from pedpnp.models.detection import DetectionHeader, Detections, decode, encode_targets
+from pedpnp.models.detection import DetectionConfig, Detections, encode_targets
 from pedpnp.models.motion.categorical import HeadOutput
+from pedpnp.models.pnp import PnPNet
 from pedpnp.training.callbacks import NonFiniteLossError
 from pedpnp.training.curriculum import Curriculum
 from pedpnp.training.losses import (
@@ -62,10 +63,9 @@ from pedpnp.training.losses import (
 
 log = logging.getLogger(__name__)
 NAN_POLICIES = ("stop", "skip")
-OPERATING_POINTS = ("recall", "fixed")
 
 METRIC_DEFAULTS: dict[str, Any] = {
-    "ap_thresholds": (0.5,),  # detection AP centre distances (m)
+    "ap_thresholds": (0.3, 0.5),  # detection AP centre distances (m)
     "recall_point": 0.7,  # detection recall at which motion metrics are taken
     "calibration_bins": 10,  # equal-width reliability bins
     "ap_bins": 10000,  # score histogram bins of the scene AP (within 1e-3 of exact)
@@ -77,121 +77,120 @@ METRIC_DEFAULTS: dict[str, Any] = {
 }
 
 
-def _panel_title(meta: dict[str, Any], frame: int) -> str:
-    """``"simtown scene 200000, t0 = 3.0 s"`` from a frame's ``meta`` (whatever keys it has)."""
-    parts = [
-        str(meta.get("dataset", "")),
-        f"scene {meta['scene_id']}" if "scene_id" in meta else "",
-    ]
-    if "t0" in meta:
-        parts.append(f"t0 = {meta['t0']:g} s")
-    return ", ".join(p for p in parts if p) or f"frame {frame}"
+def _fields(node: dict[str, Any]) -> dict[str, Any]:
+    """A config node's keyword arguments: without Hydra's ``_target_``-style keys."""
+    return {k: v for k, v in dict(node).items() if not k.startswith("_")}
 
 
 class PnPModule(L.LightningModule):
-    """Joint perception and prediction.
+    """Joint perception and prediction: :class:`~pedpnp.models.pnp.PnPNet` (``self.net``) plus
+    training (losses, curriculum, NaN policy) and evaluation (metrics).
+
+    Every argument is a plain config value (dicts, numbers, strings), saved as hyper-parameters,
+    so ``PnPModule.load_from_checkpoint(path)`` rebuilds the module from the checkpoint alone.
 
     Args:
-        backbone: called as ``backbone(lidar_channels=, map_channels=)`` -> a module with
-            ``out_channels`` and ``stride`` (see :class:`~pedpnp.models.backbone.TwoStreamBackbone`).
-        head: called as ``head(in_channels=, scene_grid=, actor_grid=, num_steps=)``.
-        input_grid: the LiDAR/map grid; the scene grid is it down-sampled by the backbone stride.
-        actor_grid: the RoI grid in the actor frame.
-        detection: ``pos_radius``, ``min_points`` (pedestrians with fewer LiDAR points are not
-            detection targets and not counted by detection AP), ``score_threshold``,
-            ``nms_radius``, ``max_detections``, ``pre_nms_top_k``, ``box_size``, ``header_width``,
-            ``operating_point`` (``recall`` | ``fixed``, see the module docstring).
+        backbone: the config's ``backbone`` node (``_target_`` and keyword args), called as
+            ``(lidar_channels=, map_channels=)``; see :class:`~pedpnp.models.pnp.PnPNet`.
+        model: the config's ``model`` node (the head), called as ``(in_channels=, scene_grid=,
+            actor_grid=, num_steps=)``.
+        input_grid: the LiDAR/map grid as :class:`~pedpnp.core.geometry.BEVGrid` fields
+            (``x_min``, ``x_max``, ``y_min``, ``y_max``, ``resolution``).
+        actor_grid: the RoI grid in the actor frame, as ``BEVGrid`` fields.
+        lidar_channels, map_channels, num_steps: the data's channels and future steps T.
+        detection: the config's ``detection`` block (:class:`~pedpnp.models.detection.DetectionConfig`;
+            ``operating_point`` ``recall`` | ``fixed``, see the module docstring).
+        loss: the config's ``loss`` block: ``weights`` (:class:`~pedpnp.training.losses.LossWeights`
+            fields), ``hard_negative_ratio``, ``reduction`` (``sum`` | ``mean``, see
+            :mod:`pedpnp.training.losses`).
+        curriculum: :class:`~pedpnp.training.curriculum.Curriculum` fields (``_``-keys ignored).
+        lr: Adam's learning rate.
         match_radius: centre distance for detection-to-truth matching (motion targets, metrics).
-        ap_thresholds: detection-AP distance thresholds (kept for callers that pass no ``metrics``).
-        metrics: the config's ``metrics`` block (see :data:`METRIC_DEFAULTS`); wins over
-            ``ap_thresholds``.
+        metrics: the config's ``metrics`` block (see :data:`METRIC_DEFAULTS`).
         nan_policy: what a NaN or infinite loss term does: ``stop`` raises
-            :class:`~pedpnp.training.callbacks.NonFiniteLossError` naming the term and the global step
-            (before any update, so the weights are the last good ones); ``skip`` drops that
+            :class:`~pedpnp.training.callbacks.NonFiniteLossError` naming the term and the global
+            step (before any update, so the weights are the last good ones); ``skip`` drops that
             step's update with a warning and counts it in ``train/skipped_steps``.
-        loss_reduction: ``sum`` (the paper's sums, per frame) or ``mean`` (see :mod:`pedpnp.training.losses`).
+        seed: the training seed (kept so that evaluation reseeds test batches as training did).
 
     Evaluation (val and test) logs the flat keys of :meth:`summary` under ``{stage}/`` and keeps
-    the last results in ``self.results[stage]`` (scalars, curves, qualitative panels) for
-    :mod:`pedpnp.evaluate`; figures go to MLflow every ``figures_every_n_epochs`` validation epochs.
+    the last results in ``self.results[stage]`` (scalars, curves) for :mod:`pedpnp.evaluate`; each
+    evaluation step returns what the qualitative panels draw, which
+    :class:`~pedpnp.training.callbacks.FigureLogger` keeps and renders into MLflow.
     """
 
     def __init__(
         self,
-        backbone: Callable[..., nn.Module],
-        head: Callable[..., nn.Module],
-        input_grid: BEVGrid,
-        actor_grid: BEVGrid,
+        backbone: dict[str, Any],
+        model: dict[str, Any],
+        input_grid: dict[str, float],
+        actor_grid: dict[str, float],
         lidar_channels: int,
         map_channels: int,
         num_steps: int,
         detection: dict[str, Any],
-        loss: LossWeights,
-        curriculum: Curriculum,
+        loss: dict[str, Any],
+        curriculum: dict[str, Any],
         lr: float = 1e-3,
         match_radius: float = 0.5,
-        hard_negative_ratio: float = 3.0,
-        ap_thresholds: tuple[float, ...] = (0.5,),
         metrics: dict[str, Any] | None = None,
         nan_policy: str = "stop",
-        loss_reduction: str = "mean",
+        seed: int = 0,
     ) -> None:
         super().__init__()
+        self.save_hyperparameters(logger=False)  # the run's config is logged by pedpnp.train
         if nan_policy not in NAN_POLICIES:
             raise ValueError(f"nan_policy = {nan_policy!r}: allowed: {', '.join(NAN_POLICIES)}")
-        if loss_reduction not in REDUCTIONS:
+        loss = dict(loss)
+        self.loss_reduction = str(loss.get("reduction", "mean"))
+        if self.loss_reduction not in REDUCTIONS:
             raise ValueError(
-                f"loss.reduction = {loss_reduction!r}: allowed: {', '.join(REDUCTIONS)}"
+                f"loss.reduction = {self.loss_reduction!r}: allowed: {', '.join(REDUCTIONS)}"
             )
-        self.loss_reduction = loss_reduction
         self.nan_policy = nan_policy
         self.skipped_steps = 0
-        self.backbone = backbone(lidar_channels=lidar_channels, map_channels=map_channels)
-        self.scene_grid = input_grid.scaled(self.backbone.stride)
-        self.input_grid, self.actor_grid = input_grid, actor_grid
-        self.det_cfg = dict(detection)
-        self.operating_point = self.det_cfg.pop("operating_point", "recall")
-        if self.operating_point not in OPERATING_POINTS:
-            raise ValueError(
-                f"detection.operating_point = {self.operating_point!r}: allowed: "
-                f"{', '.join(OPERATING_POINTS)}"
-            )
-        # the recall-point score found on the last validation pass; NaN: none found yet
-        self.register_buffer("op_threshold", torch.tensor(math.nan))
-        self._op_warned = False
-        self.detector = DetectionHeader(
-            self.backbone.out_channels, self.det_cfg.pop("header_width", 128)
-        )
-        self.head = head(
-            in_channels=self.backbone.out_channels,
-            scene_grid=self.scene_grid,
-            actor_grid=actor_grid,
+        self.seed = int(seed)
+        self.net = PnPNet(
+            backbone=backbone,
+            head=model,
+            input_grid=BEVGrid(**input_grid),
+            actor_grid=BEVGrid(**actor_grid),
+            lidar_channels=lidar_channels,
+            map_channels=map_channels,
             num_steps=num_steps,
+            detection=DetectionConfig(**detection),
         )
-        self.weights, self.curriculum = loss, curriculum
-        self.lr, self.match_radius, self.hn_ratio = lr, match_radius, hard_negative_ratio
-        self.num_steps = num_steps
-        cfg = {**METRIC_DEFAULTS, "ap_thresholds": tuple(ap_thresholds), **(metrics or {})}
+        #: whether the loaded checkpoint lacked ``op_threshold`` (see :meth:`on_load_checkpoint`)
+        self.op_missing = False
+        self._op_warned = False
+        self.weights = LossWeights(**_fields(loss.get("weights", {})))
+        self.curriculum = Curriculum(**_fields(curriculum))
+        self.lr, self.match_radius = lr, match_radius
+        self.hn_ratio = float(loss.get("hard_negative_ratio", 3.0))
+        self.num_steps = int(num_steps)
+        cfg = {**METRIC_DEFAULTS, **(metrics or {})}
+        cfg["ap_thresholds"] = tuple(cfg["ap_thresholds"])
         self.metric_cfg = cfg
         cover = float(cfg["coverage_threshold"])
+        actor, scene = self.net.actor_grid, self.net.scene_grid
         self.metrics = nn.ModuleDict(
             {
                 stage: nn.ModuleDict(
                     {
-                        "det": DetectionAP(thresholds=tuple(cfg["ap_thresholds"])),
+                        "det": DetectionAP(thresholds=cfg["ap_thresholds"]),
                         "scene": OccupancyAP(num_steps=num_steps, num_bins=cfg["ap_bins"]),
                         # P_agg of the actor forecasts: the recall-vs-threshold comparison
                         "agg": OccupancyAP(num_steps=num_steps, num_bins=cfg["ap_bins"]),
                         "calib": OccupancyCalibration(num_steps, cfg["calibration_bins"]),
                         "motion": MotionNLL(num_steps=num_steps),
                         "motion_at_recall": MotionAtRecall(
-                            num_steps, actor_grid, cfg["recall_point"], cfg["min_rmse_top_m"]
+                            num_steps, actor, cfg["recall_point"], cfg["min_rmse_top_m"]
                         ),
-                        "undetected": UndetectedOccupancy(num_steps, actor_grid),
+                        "undetected": UndetectedOccupancy(num_steps, actor),
                         "op": OperatingPoint(cfg["recall_point"]),
                         # scene output and P_agg on the pedestrians no kept detection matched
-                        "missed_scene": MissedCoverage(num_steps, self.scene_grid, cover),
-                        "missed_agg": MissedCoverage(num_steps, self.scene_grid, cover),
+                        "missed_scene": MissedCoverage(num_steps, scene, cover),
+                        "missed_agg": MissedCoverage(num_steps, scene, cover),
                         # share of occupied pixels: the AP of an uninformed predictor
                         "occupied": MeanMetric(),
                         "frames": SumMetric(),
@@ -201,53 +200,45 @@ class PnPModule(L.LightningModule):
             }
         )
         self.results: dict[str, dict[str, Any]] = {}
-        self.collect_panels: dict[str, bool] = {"val": False, "test": False}
-        self._panels: dict[str, list[dict[str, Any]]] = {"val": [], "test": []}
 
-    # -- inference ---------------------------------------------------------------------------
-    def detect(self, scores: Tensor, offsets: Tensor) -> Detections:
-        """Decode the detector's maps into NMS-ed boxes (see :func:`decode`)."""
-        cfg = self.det_cfg
-        return decode(
-            scores,
-            offsets,
-            self.scene_grid,
-            box_size=tuple(cfg.get("box_size", (0.6, 0.6))),
-            score_threshold=cfg.get("score_threshold", 0.05),
-            pre_nms_top_k=cfg.get("pre_nms_top_k", 256),
-            nms_radius=cfg.get("nms_radius", 0.3),
-            max_detections=cfg.get("max_detections", 64),
-        )
+    # -- the network -------------------------------------------------------------------------
+    @property
+    def input_grid(self) -> BEVGrid:
+        return self.net.input_grid
+
+    @property
+    def scene_grid(self) -> BEVGrid:
+        return self.net.scene_grid
+
+    @property
+    def actor_grid(self) -> BEVGrid:
+        return self.net.actor_grid
+
+    @property
+    def operating_point(self) -> str:
+        return self.net.operating_point
+
+    @property
+    def op_threshold(self) -> Tensor:
+        """The network's operating-point buffer (a 0-dim tensor, NaN: none found)."""
+        return self.net.op_threshold
 
     def operating_threshold(self) -> float:
-        """The score below which detections are dropped before the head: the recall-point
-        threshold of the last validation pass, else ``detection.score_threshold`` (keep all)."""
-        lowest = float(self.det_cfg.get("score_threshold", 0.05))
-        tau = float(self.op_threshold)
-        if self.operating_point == "fixed" or math.isnan(tau):
-            return lowest
-        return max(tau, lowest)
-
-    @staticmethod
-    def cut(det: Detections, threshold: float) -> Detections:
-        """The detections scoring at least ``threshold``."""
-        keep = det.scores >= threshold
-        if bool(keep.all()):
-            return det
-        return Detections(det.boxes[keep], det.scores[keep], det.batch_idx[keep])
-
-    def infer(self, lidar: Tensor, map_raster: Tensor) -> tuple[Detections, Detections, HeadOutput]:
-        """``(all detections, detections at the operating point, forecasts from the latter)``."""
-        context = self.backbone(lidar, map_raster)
-        scores, offsets = self.detector(context)
-        det_all = self.detect(scores, offsets)
-        det = self.cut(det_all, self.operating_threshold())
-        return det_all, det, self.head(context, det.boxes, det.batch_idx)
+        """See :meth:`PnPNet.operating_threshold <pedpnp.models.pnp.PnPNet.operating_threshold>`."""
+        return self.net.operating_threshold()
 
     def forward(self, lidar: Tensor, map_raster: Tensor) -> tuple[Detections, HeadOutput]:
         """Detections at the operating point and their forecasts, from sensor data alone."""
-        _, det, out = self.infer(lidar, map_raster)
-        return det, out
+        pred = self.net(lidar, map_raster)
+        return pred.detections, pred.output
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        """A checkpoint without ``net.op_threshold`` (written before the buffer existed) loads with
+        NaN there and sets :attr:`op_missing`; :mod:`pedpnp.evaluate` then finds it on validation."""
+        state = checkpoint["state_dict"]
+        self.op_missing = "net.op_threshold" not in state
+        if self.op_missing:
+            state["net.op_threshold"] = torch.tensor(math.nan)
 
     # -- training ----------------------------------------------------------------------------
     def on_fit_start(self) -> None:
@@ -267,7 +258,7 @@ class PnPModule(L.LightningModule):
         self.curriculum = fitted
 
     def _detectable(self, batch: Batch) -> Tensor:
-        return batch.gt_num_points >= self.det_cfg.get("min_points", 1)
+        return batch.gt_num_points >= self.net.detection.min_points
 
     def _match(self, det: Detections, batch: Batch, truths: Tensor | None = None) -> Tensor:
         """``(D,)`` index (into ``truths``, default all truths) of the matched truth of each
@@ -286,15 +277,16 @@ class PnPModule(L.LightningModule):
         """The weighted loss of one batch; ``None`` (no update) for a non-finite loss under
         ``nan_policy=skip``."""
         b = batch.num_frames
-        context = self.backbone(batch.lidar, batch.map)
-        scores, offsets = self.detector(context)
+        net = self.net
+        context = net.backbone(batch.lidar, batch.map)
+        scores, offsets = net.detector(context)
         targets = encode_targets(
             batch.gt_boxes,
             batch.batch_idx,
             self._detectable(batch),
             self.scene_grid,
             b,
-            pos_radius=self.det_cfg.get("pos_radius", 0.75),
+            pos_radius=net.detection.pos_radius,
         )
         red = self.loss_reduction
         terms = {
@@ -302,7 +294,7 @@ class PnPModule(L.LightningModule):
             "reg": detection_reg_loss(offsets, targets.offsets, targets.labels, reduction=red),
         }
         boxes, frame_of, future, valid = self._training_boxes(batch, scores, offsets)
-        out = self.head(context, boxes, frame_of)
+        out = net.head(context, boxes, frame_of)
         per_step, applies = out.motion.loss_world(future, boxes[:, :3])
         terms["pred"] = motion_nll_loss(per_step, valid & applies, b, reduction=red)
         terms["scene"] = scene_occupancy_loss(
@@ -355,7 +347,7 @@ class PnPModule(L.LightningModule):
         futures, valids = [batch.gt_future[gt_keep]], [batch.gt_future_valid[gt_keep]]
         if not use_gt.all():
             with torch.no_grad():
-                det = self.detect(scores.detach(), offsets.detach())
+                det = self.net.detect(scores.detach(), offsets.detach())
             keep = ~use_gt[det.batch_idx] & (det.scores >= self.operating_threshold())
             det = Detections(det.boxes[keep], det.scores[keep], det.batch_idx[keep])
             match = self._match(det, batch)
@@ -372,10 +364,10 @@ class PnPModule(L.LightningModule):
         return torch.cat(boxes), torch.cat(frames), torch.cat(futures), torch.cat(valids)
 
     # -- evaluation --------------------------------------------------------------------------
-    def _eval_step(self, batch: Batch, stage: str) -> None:
-        det_all, det, out = self.infer(batch.lidar, batch.map)
+    def _eval_step(self, batch: Batch, stage: str) -> dict[str, Any]:
+        pred = self.net.predict(batch)
         with full_precision(batch.lidar.device):  # the network may run in bf16, scoring does not
-            self._score(batch, det, out, stage, det_all)
+            return self._score(batch, pred.detections, pred.output, stage, pred.detections_all)
 
     def _score(
         self,
@@ -384,10 +376,13 @@ class PnPModule(L.LightningModule):
         out: HeadOutput,
         stage: str,
         det_all: Detections | None = None,
-    ) -> None:
-        """Update ``stage``'s metrics (and figure panels) with one batch's outputs: ``det`` the
-        detections at the operating point (the head's input), ``det_all`` every decoded detection
-        (detection AP and the operating point; default ``det``)."""
+    ) -> dict[str, Any]:
+        """Update ``stage``'s metrics with one batch's outputs: ``det`` the detections at the
+        operating point (the head's input), ``det_all`` every decoded detection (detection AP and
+        the operating point; default ``det``). Returns what the qualitative panels draw
+        (:class:`~pedpnp.training.callbacks.FigureLogger`): ``detections``, ``pmf (D, T, h, w)``,
+        ``scene`` and ``agg (B, T, Hs, Ws)``, ``missed (N,)`` the truths no kept detection matched.
+        """
         metrics = self.metrics[stage]
         det_all = det if det_all is None else det_all
         detectable = self._detectable(batch)
@@ -450,64 +445,13 @@ class PnPModule(L.LightningModule):
             batch.gt_future_valid[missed],
             batch.batch_idx[missed],
         )
-        wants_panels = self.collect_panels.get(stage) or self._figure_epoch(stage)
-        if wants_panels and self.global_rank == 0:  # only rank 0 draws figures
-            self._keep_panels(stage, batch, det, pmf, out.scene, agg, missed)
+        return {"detections": det, "pmf": pmf, "scene": out.scene, "agg": agg, "missed": missed}
 
-    def _figure_epoch(self, stage: str) -> bool:
-        """Whether this validation epoch renders figures (``figures_every_n_epochs``: N > 0 every
-        N epochs, 0 only at the last epoch, < 0 never)."""
-        n = int(self.metric_cfg["figures_every_n_epochs"])
-        trainer = self._trainer
-        if stage != "val" or n < 0 or trainer is None or trainer.sanity_checking:
-            return False
-        epoch = self.current_epoch
-        if n == 0:
-            return trainer.max_epochs is not None and epoch == trainer.max_epochs - 1
-        return (epoch + 1) % n == 0
+    def validation_step(self, batch: Batch, batch_idx: int) -> dict[str, Any]:
+        return self._eval_step(batch, "val")
 
-    def _keep_panels(
-        self,
-        stage: str,
-        batch: Batch,
-        det: Detections,
-        pmf: Tensor,
-        scene: Tensor,
-        agg: Tensor,
-        missed: Tensor,
-    ) -> None:
-        """Keep CPU copies of the first ``num_panels`` frames for the qualitative BEV panels."""
-        panels = self._panels[stage]
-        for f in range(batch.num_frames):
-            if len(panels) >= int(self.metric_cfg["num_panels"]):
-                return
-            gt, dsel = batch.batch_idx == f, det.batch_idx == f
-            panels.append(
-                {
-                    "lidar": batch.lidar[f].amax(0).float().cpu().numpy(),
-                    "map": batch.map[f].float().cpu().numpy(),
-                    "gt_boxes": batch.gt_boxes[gt].cpu().numpy(),
-                    "gt_future": batch.gt_future[gt].cpu().numpy(),
-                    "gt_future_valid": batch.gt_future_valid[gt].cpu().numpy(),
-                    "missed": missed[gt].cpu().numpy(),
-                    "det_boxes": det.boxes[dsel].detach().cpu().numpy(),
-                    "det_scores": det.scores[dsel].detach().cpu().numpy(),
-                    "pmf": pmf[dsel].detach().float().cpu().numpy(),
-                    "scene": scene[f].detach().float().cpu().numpy(),
-                    "agg": agg[f].detach().float().cpu().numpy(),
-                    "occupancy": batch.occupancy[f].float().cpu().numpy(),
-                    "input_grid": self.input_grid,
-                    "scene_grid": self.scene_grid,
-                    "actor_grid": self.actor_grid,
-                    "title": _panel_title(batch.meta[f] if batch.meta else {}, f),
-                }
-            )
-
-    def validation_step(self, batch: Batch, batch_idx: int) -> None:
-        self._eval_step(batch, "val")
-
-    def test_step(self, batch: Batch, batch_idx: int) -> None:
-        self._eval_step(batch, "test")
+    def test_step(self, batch: Batch, batch_idx: int) -> dict[str, Any]:
+        return self._eval_step(batch, "test")
 
     def summary(self, stage: str) -> tuple[dict[str, float], dict[str, Any]]:
         """Compute every metric of ``stage``: flat scalars (the logged keys, without the stage
@@ -591,29 +535,9 @@ class PnPModule(L.LightningModule):
             {f"{stage}/{k}": torch.tensor(x, dtype=torch.float32) for k, x in values.items()},
             sync_dist=True,
         )
-        panels, self._panels[stage] = self._panels[stage], []
-        self.results[stage] = {"scalars": values, "curves": curves, "panels": panels}
-        if panels and stage == "val":
-            self._log_figures(stage)
+        self.results[stage] = {"scalars": values, "curves": curves}
         for m in self.metrics[stage].values():
             m.reset()
-
-    def _log_figures(self, stage: str) -> None:
-        """Render the figures of ``self.results[stage]`` into the MLflow run, if there is one."""
-        from lightning.pytorch.loggers import MLFlowLogger
-
-        loggers = [lg for lg in (self.loggers or []) if isinstance(lg, MLFlowLogger)]
-        if not loggers or self.global_rank != 0:
-            return
-        import matplotlib.pyplot as plt
-
-        from pedpnp.viz.plots import evaluation_figures
-
-        dt = self.metric_cfg.get("dt")
-        for name, fig in evaluation_figures(self.results[stage], dt=dt).items():
-            path = f"figures/{stage}/epoch{self.current_epoch:03d}/{name}.png"
-            loggers[0].experiment.log_figure(loggers[0].run_id, fig, path)
-            plt.close(fig)
 
     def on_validation_epoch_end(self) -> None:
         self._log_epoch("val")
@@ -626,7 +550,7 @@ class PnPModule(L.LightningModule):
         if self.operating_point != "recall":
             return
         tau = val_scalars["det_recall_point_threshold"]
-        self.op_threshold.fill_(tau)
+        self.net.op_threshold.fill_(tau)
         if math.isnan(tau) and not self._op_warned:
             self._op_warned = True
             log.warning(
@@ -635,7 +559,7 @@ class PnPModule(L.LightningModule):
                 "(%g) and reports op_found = 0",
                 self.metric_cfg["recall_point"],
                 val_scalars["det_max_recall"],
-                self.det_cfg.get("score_threshold", 0.05),
+                self.net.detection.score_threshold,
             )
 
     def on_test_epoch_end(self) -> None:

@@ -1,5 +1,6 @@
 """The mixed-precision boundary: bf16 autocast inside the network, float32 outputs and scoring."""
 
+import dataclasses
 import math
 import warnings
 from pathlib import Path
@@ -76,7 +77,8 @@ def run(model: str, cache: Path, train_batch, test_batch, autocast: bool) -> dic
 
     torch.manual_seed(0)
     _, module = build(smoke_config(model, cache))
-    module.det_cfg["score_threshold"] = 0.0  # an untrained model: keep every candidate
+    # an untrained model: keep every candidate
+    module.net.detection = dataclasses.replace(module.net.detection, score_threshold=0.0)
     ctx = bf16() if autocast else torch.autocast("cpu", enabled=False)
     with warnings.catch_warnings():
         warnings.filterwarnings(

@@ -8,14 +8,12 @@ import math
 
 import pytest
 import torch
+from tests.helpers import factories
 from torch import nn
 
 from pedpnp.core.geometry import BEVGrid, rasterize_discs
 from pedpnp.data.types import Batch
-from pedpnp.models.backbone import TwoStreamBackbone
-from pedpnp.models.heads.sagnn import SAGNNHead
 from pedpnp.training.curriculum import Curriculum
-from pedpnp.training.losses import LossWeights
 from pedpnp.training.module import PnPModule
 
 INPUT = BEVGrid(-6.4, 6.4, -6.4, 6.4, 0.4)  # 32 x 32 -> scene 8 x 8 at 1.6 m
@@ -24,31 +22,13 @@ T = 2
 
 
 def make_module(gt_share: float) -> PnPModule:
-    def backbone(**kw):
-        return TwoStreamBackbone(
-            lidar_widths=(4, 4, 8, 8),
-            lidar_layers=(1, 1, 1, 1),
-            map_widths=(2, 2, 4, 4),
-            map_layers=(1, 1, 1, 1),
-            header_width=8,
-            header_layers=1,
-            **kw,
-        )
-
-    def head(**kw):  # the full SA-GNN: actor-actor, actor-scene and scene-actor messages
-        return SAGNNHead(state_channels=4, emb_channels=4, message_channels=8, **kw)
-
-    return PnPModule(
-        backbone=backbone,
-        head=head,
-        input_grid=INPUT,
-        actor_grid=BEVGrid.centred(8, 8, 0.5),
-        lidar_channels=3,
-        map_channels=2,
-        num_steps=T,
-        detection={"pos_radius": 1.0, "header_width": 8, "score_threshold": 0.05},
-        loss=LossWeights(),
-        curriculum=Curriculum(warmup_steps=0, drop=0.0, start=gt_share, floor=gt_share),
+    """The full SA-GNN (actor-actor, actor-scene and scene-actor messages) at width 4."""
+    return factories.make_module(
+        Curriculum(warmup_steps=0, drop=0.0, start=gt_share, floor=gt_share),
+        width=4,
+        header_layers=1,
+        messages=True,
+        head={"emb_channels": 4, "message_channels": 8, "actor_layers": 2, "coordconv": True},
     )
 
 
@@ -139,7 +119,7 @@ def test_edge_frame_trains_and_evaluates(case, gt_share):
     data, cells = CASES[case]
     module = make_module(gt_share)
     if cells is not None:
-        module.detector = PlantedDetector(cells)
+        module.net.detector = PlantedDetector(cells)
     loss = module.training_step(data, 0)
     assert loss is not None and torch.isfinite(loss), case
     loss.backward()

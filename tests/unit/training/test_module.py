@@ -28,13 +28,13 @@ def test_overfits_one_fixed_batch():
 def test_gradients_reach_the_backbone_through_roi_align():
     module = make_module()
     batch = make_batch()
-    context = module.backbone(batch.lidar, batch.map)
+    context = module.net.backbone(batch.lidar, batch.map)
     context.retain_grad()
-    out = module.head(context, batch.gt_boxes, batch.batch_idx)
+    out = module.net.head(context, batch.gt_boxes, batch.batch_idx)
     nll, inside = out.motion.nll_world(batch.gt_future, batch.gt_boxes[:, :3])
     nll[inside].sum().backward()
     assert context.grad.abs().sum() > 0
-    assert module.backbone.lidar.blocks[0].body[0][0].weight.grad.abs().sum() > 0
+    assert module.net.backbone.lidar.blocks[0].body[0][0].weight.grad.abs().sum() > 0
 
 
 def test_frames_without_pedestrians_train_and_evaluate():
@@ -55,8 +55,8 @@ def test_training_on_detections_uses_matched_targets():
     module = make_module(Curriculum(warmup_steps=0, drop=0.0, start=0.0, floor=0.0))
     batch = make_batch()
     with torch.no_grad():
-        context = module.backbone(batch.lidar, batch.map)
-        scores, offsets = module.detector(context)
+        context = module.net.backbone(batch.lidar, batch.map)
+        scores, offsets = module.net.detector(context)
     # plant confident detections exactly at the truths of frame 0 only
     grid = module.scene_grid
     scores = torch.full_like(scores, -10.0)
@@ -76,12 +76,12 @@ def test_training_on_detections_uses_matched_targets():
 
 
 def planted(module: PnPModule, batch: Batch, scores: list[float]) -> None:
-    """Make ``module.detect`` return one box on each truth, with ``scores`` (in truth order)."""
+    """Make ``module.net.detect`` return one box on each truth, with ``scores`` (in truth order)."""
 
     def detect(_scores, _offsets):
         return Detections(batch.gt_boxes.clone(), torch.tensor(scores), batch.batch_idx.clone())
 
-    module.detect = detect
+    module.net.detect = detect
 
 
 class Recorder(torch.nn.Module):
@@ -100,10 +100,10 @@ def test_evaluation_cuts_detections_at_the_validation_operating_point():
     module = make_module().eval()
     batch = make_batch()  # 5 detectable truths
     planted(module, batch, [0.9, 0.8, 0.7, 0.6, 0.3])
-    module.head = Recorder(module.head)
+    module.net.head = Recorder(module.net.head)
     with torch.no_grad():
         module._eval_step(batch, "val")  # first pass: no threshold yet, everything feeds the head
-    assert len(module.head.seen[-1]) == 5
+    assert len(module.net.head.seen[-1]) == 5
     values, _ = module.summary("val")
     assert values["op_found"] == 0.0 and values["op_threshold"] == pytest.approx(0.05)
     assert values["det_recall_point_threshold"] == pytest.approx(0.6)  # 4 of 5 >= 70 %
@@ -113,7 +113,7 @@ def test_evaluation_cuts_detections_at_the_validation_operating_point():
         m.reset()
     with torch.no_grad():
         module._eval_step(batch, "test")
-    assert len(module.head.seen[-1]) == 4  # the 0.3 detection no longer reaches the head
+    assert len(module.net.head.seen[-1]) == 4  # the 0.3 detection no longer reaches the head
     values, _ = module.summary("test")
     assert values["op_found"] == 1.0 and values["op_threshold"] == pytest.approx(0.6)
     assert values["op_recall"] == pytest.approx(0.8) and values["op_precision"] == 1.0
@@ -122,19 +122,18 @@ def test_evaluation_cuts_detections_at_the_validation_operating_point():
     assert values["det_ap_0.5"] == pytest.approx(1.0)  # detection AP sees every detection
     assert values["missed_pedestrians"] == 1  # the cut one is missed at the operating point
     # a checkpoint carries the threshold
-    assert float(module.state_dict()["op_threshold"]) == pytest.approx(0.6)
+    assert float(module.state_dict()["net.op_threshold"]) == pytest.approx(0.6)
 
 
 def test_fixed_operating_point_keeps_every_detection():
-    module = make_module().eval()
-    module.operating_point = "fixed"
+    module = make_module(detection={"operating_point": "fixed"}).eval()
     batch = make_batch()
     planted(module, batch, [0.9, 0.8, 0.7, 0.6, 0.3])
     module.op_threshold.fill_(0.65)  # ignored under `fixed`
-    module.head = Recorder(module.head)
+    module.net.head = Recorder(module.net.head)
     with torch.no_grad():
         module._eval_step(batch, "test")
-    assert len(module.head.seen[-1]) == 5
+    assert len(module.net.head.seen[-1]) == 5
     values, _ = module.summary("test")
     assert values["op_found"] == 0.0
     assert values["motion_threshold"] == pytest.approx(0.6)  # its own recall point, as before
@@ -144,7 +143,7 @@ def test_unreached_recall_point_keeps_everything_and_says_so(caplog):
     module = make_module().eval()
     batch = make_batch()
     planted(module, batch, [0.9, 0.8, 0.7, 0.6, 0.3])
-    module.detect = lambda s, o: Detections(batch.gt_boxes[:2], torch.tensor([0.9, 0.8]),
+    module.net.detect = lambda s, o: Detections(batch.gt_boxes[:2], torch.tensor([0.9, 0.8]),
                                             batch.batch_idx[:2])  # fmt: skip
     with torch.no_grad():
         module._eval_step(batch, "val")
@@ -187,3 +186,25 @@ def test_fit_start_fits_scheduled_sampling_to_the_run():
     c = module.curriculum
     assert (c.warmup_steps, c.step_every, c.floor_step) == (100, 50, 550)
     assert c.gt_share(799) == 0.0  # the run ends on detections only
+
+
+def test_module_defaults_are_the_configs():
+    """Defaults live in conf/; the module may repeat them, but only equal."""
+    import inspect
+
+    from omegaconf import OmegaConf
+
+    from pedpnp.core.paths import CONF_DIR
+    from pedpnp.training.module import METRIC_DEFAULTS
+
+    conf = OmegaConf.load(CONF_DIR / "config.yaml")
+    metrics = OmegaConf.to_container(conf.metrics)
+    metrics.pop("dt")  # ${grid.dt}: the data's
+    defaults = dict(METRIC_DEFAULTS, ap_thresholds=list(METRIC_DEFAULTS["ap_thresholds"]))
+    assert defaults.pop("dt") is None  # no step length known: figure labels in steps
+    assert defaults == metrics
+    params = inspect.signature(PnPModule).parameters
+    assert params["lr"].default == conf.optim.lr
+    assert params["match_radius"].default == conf.match_radius
+    assert params["nan_policy"].default == conf.nan_policy
+    assert params["seed"].default == conf.seed

@@ -15,14 +15,12 @@ import numpy as np
 import pytest
 import torch
 from lightning.pytorch.utilities.exceptions import SIGTERMException
+from tests.helpers.factories import make_module
 
 import pedpnp.training.module as module_mod
-from pedpnp.core.geometry import BEVGrid
-from pedpnp.data.datamodule import EpochSampler, FrameDataset, _CachedDataModule
+from pedpnp.data.datamodule import CachedDataModule, EpochSampler, FrameDataset
 from pedpnp.data.simtown import MAP_CHANNELS
 from pedpnp.data.types import RawFrame
-from pedpnp.models.backbone import TwoStreamBackbone
-from pedpnp.models.heads.sagnn import SAGNNHead
 from pedpnp.runs.logger import ResilientMLFlowLogger, ensure_experiment, import_offline
 from pedpnp.training.callbacks import (
     AtomicCheckpointIO,
@@ -31,7 +29,6 @@ from pedpnp.training.callbacks import (
     StepSeeds,
 )
 from pedpnp.training.curriculum import Curriculum
-from pedpnp.training.losses import LossWeights
 from pedpnp.training.module import PnPModule
 
 SIM = dict(x_min=-6.4, x_max=6.4, y_min=-6.4, y_max=6.4, resolution=0.4, num_sweeps=1)
@@ -69,7 +66,7 @@ def raw_frame(rng: np.random.Generator, n: int) -> RawFrame:
     )
 
 
-class TinyData(_CachedDataModule):
+class TinyData(CachedDataModule):
     """The real training loader and order machinery over frames held in memory."""
 
     def __init__(self, num_frames: int = 8, batch_size: int = 2) -> None:
@@ -84,37 +81,16 @@ class TinyData(_CachedDataModule):
 
 
 def tiny_module(nan_policy: str = "stop") -> PnPModule:
-    def backbone(**kw):
-        return TwoStreamBackbone(
-            lidar_widths=(4, 4, 8, 8),
-            lidar_layers=(1, 1, 1, 1),
-            map_widths=(2, 2, 4, 4),
-            map_layers=(1, 1, 1, 1),
-            header_width=8,
-            header_layers=1,
-            **kw,
-        )
-
-    def head(**kw):
-        return SAGNNHead(
-            state_channels=4, actor_layers=1, actor_actor=False, actor_scene=False,
-            scene_actor=False, coordconv=False, **kw,
-        )  # fmt: skip
-
     data = TinyData()
-    return PnPModule(
-        backbone=backbone,
-        head=head,
+    return make_module(
+        # the share of ground-truth boxes falls every step: random per-frame draws in every step
+        Curriculum(warmup_steps=0, step_every=1, drop=0.1, start=0.9, floor=0.1),
+        width=4,
+        header_layers=1,
+        nan_policy=nan_policy,
         input_grid=data.input_grid,
-        actor_grid=BEVGrid.centred(8, 8, 0.5),
         lidar_channels=data.voxelizer.channels,
         map_channels=len(MAP_CHANNELS),
-        num_steps=T,
-        detection={"pos_radius": 1.0, "header_width": 8, "score_threshold": 0.05},
-        loss=LossWeights(),
-        # the share of ground-truth boxes falls every step: random per-frame draws in every step
-        curriculum=Curriculum(warmup_steps=0, step_every=1, drop=0.1, start=0.9, floor=0.1),
-        nan_policy=nan_policy,
     )
 
 
@@ -202,7 +178,7 @@ def test_nan_stop_names_term_and_step_and_saves_last_good_state(tmp_path, monkey
     assert saved["global_step"] == 2
     for key, value in snap.state.items():  # the weights before the bad step
         assert same(saved["state_dict"][key], value), key
-        assert key == "op_threshold" or torch.isfinite(value.float()).all()  # NaN: none found
+        assert key == "net.op_threshold" or torch.isfinite(value.float()).all()  # NaN: none found
 
 
 def test_nan_skip_drops_the_update_and_warns(tmp_path, monkeypatch, caplog):
@@ -315,7 +291,7 @@ def test_mlflow_unreachable_training_goes_on_and_metrics_can_be_imported(tmp_pat
         module, logger = _fit_logging_to(tmp_path, f"sqlite:///{blocker}/mlflow.db")
     assert module.global_step == 4 and logger.offline
     warned = [r.message for r in caplog.records if "MLflow unreachable" in r.message]
-    assert len(warned) == 1 and "python -m pedpnp.runs.logger import" in warned[0]
+    assert len(warned) == 1 and "pedpnp-mlflow-import" in warned[0]
     entries = [json.loads(x) for x in logger.offline_log.read_text().splitlines()]
     losses = {e["step"] for e in entries if e.get("key") == "train/loss"}
     assert losses == {0, 1, 2, 3}  # every step's loss kept

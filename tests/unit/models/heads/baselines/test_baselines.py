@@ -228,8 +228,8 @@ def test_module_trains_and_evaluates_each_baseline(name):
     """One training step and one validation step of the full module on the hand-made batch."""
     module = make_module()
     cls, extra = HEADS[name]
-    module.head = cls(
-        module.backbone.out_channels,
+    module.net.head = cls(
+        module.net.backbone.out_channels,
         module.scene_grid,
         factories.ACTOR,
         factories.T,

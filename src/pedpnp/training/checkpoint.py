@@ -1,0 +1,112 @@
+"""Checkpoints of :class:`~pedpnp.training.module.PnPModule`: the legacy format and its upgrade.
+
+A checkpoint of today carries ``hyper_parameters`` (the module's plain constructor arguments) and
+the network's weights under ``net.`` (:class:`~pedpnp.models.pnp.PnPNet`), so
+``PnPModule.load_from_checkpoint(path)`` rebuilds the module on its own. Checkpoints written
+before (legacy) hold no hyper-parameters and name the weights ``backbone.…``, ``detector.…``,
+``head.…`` and ``op_threshold``; their run's ``config.yaml`` (beside ``model.ckpt``) describes the
+network (with the input channels the weights show). :func:`upgrade_checkpoint` turns such a pair into a current checkpoint, with the same
+weights, so that it evaluates exactly as before.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from pedpnp.core.geometry import BEVGrid
+from pedpnp.core.io import atomic_write
+from pedpnp.training.factory import module_hparams
+
+log = logging.getLogger(__name__)
+
+HPARAMS_KEY = "hyper_parameters"
+#: the top-level modules of the legacy layout, now under ``net.``
+LEGACY_ROOTS = ("backbone", "detector", "head", "op_threshold")
+#: ``_target_`` module prefixes of configs written before the package layout moved them
+MOVED_TARGETS = {
+    "pedpnp.models.sagnn.": "pedpnp.models.heads.sagnn.",
+    "pedpnp.models.baselines.": "pedpnp.models.heads.baselines.",
+    "pedpnp.losses.": "pedpnp.training.losses.",
+    "pedpnp.lit.": "pedpnp.training.",
+}
+
+
+def is_legacy(checkpoint: dict[str, Any]) -> bool:
+    """Whether ``checkpoint`` (a loaded dict) predates :class:`~pedpnp.models.pnp.PnPNet`."""
+    if not checkpoint.get(HPARAMS_KEY):
+        return True
+    return any(k.split(".", 1)[0] in LEGACY_ROOTS for k in checkpoint["state_dict"])
+
+
+def modern_targets(node: Any) -> Any:
+    """``node`` (plain containers) with every moved ``_target_`` rewritten to today's path."""
+    if isinstance(node, dict):
+        out = {k: modern_targets(v) for k, v in node.items()}
+        target = out.get("_target_")
+        if isinstance(target, str):
+            for old, new in MOVED_TARGETS.items():
+                if target.startswith(old):
+                    out["_target_"] = new + target[len(old) :]
+        return out
+    if isinstance(node, list):
+        return [modern_targets(v) for v in node]
+    return node
+
+
+def _in_channels(state: dict[str, Any], prefix: str) -> int:
+    """Input channels of the first convolution under ``prefix`` in a state dict."""
+    for key, value in state.items():
+        if key.startswith(prefix) and key.endswith("weight") and value.ndim == 4:
+            return int(value.shape[1])
+    raise ValueError(f"legacy checkpoint: no convolution under {prefix!r}")
+
+
+def legacy_hparams(checkpoint: dict[str, Any], train_cfg: DictConfig) -> dict[str, Any]:
+    """The :class:`PnPModule` arguments of a legacy run: its ``config.yaml`` (with moved targets
+    rewritten; ``grid`` gives the input grid and ``horizon / dt`` the steps) and, for the input
+    channels, the first convolution of each backbone stream in the weights."""
+    plain = OmegaConf.to_container(train_cfg, resolve=True)
+    cfg = OmegaConf.create(modern_targets(plain))
+    g = cfg.grid
+    state = checkpoint["state_dict"]
+    return module_hparams(
+        cfg,
+        BEVGrid(g.x_min, g.x_max, g.y_min, g.y_max, g.resolution),
+        lidar_channels=_in_channels(state, "backbone.lidar."),
+        map_channels=_in_channels(state, "backbone.map."),
+        num_steps=round(g.horizon / g.dt),
+    )
+
+
+def upgrade_state(checkpoint: dict[str, Any], train_cfg: DictConfig) -> dict[str, Any]:
+    """A current checkpoint dict from a legacy one and its run's config (weights unchanged)."""
+    state = {
+        (f"net.{k}" if k.split(".", 1)[0] in LEGACY_ROOTS else k): v
+        for k, v in checkpoint["state_dict"].items()
+    }
+    return {
+        **checkpoint,
+        "state_dict": state,
+        HPARAMS_KEY: legacy_hparams(checkpoint, train_cfg),
+        "hparams_name": "kwargs",
+    }
+
+
+def upgrade_checkpoint(
+    old_ckpt: str | os.PathLike[str],
+    train_config_yaml: str | os.PathLike[str],
+    out_path: str | os.PathLike[str],
+) -> Path:
+    """Write the current-format version of the legacy ``old_ckpt`` (whose run config is
+    ``train_config_yaml``) to ``out_path``; returns ``out_path``."""
+    checkpoint = torch.load(old_ckpt, map_location="cpu", weights_only=False)  # our own file
+    if not is_legacy(checkpoint):
+        raise ValueError(f"upgrade_checkpoint: {old_ckpt} is already in the current format")
+    new = upgrade_state(checkpoint, OmegaConf.load(train_config_yaml))
+    return atomic_write(out_path, lambda tmp: torch.save(new, tmp))
