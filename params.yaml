@@ -2,7 +2,7 @@
 # that depend on it rerun. See README "Reproducing the paper's tables".
 #
 # scale: a conf/scale option. `cpu` trains each run for `epochs` on a 2-core CPU; `smoke` is the
-# same pipeline in minutes (the test suite runs it with two variants and two seeds).
+# same pipeline in minutes (the test suite runs it with two experiments and two seeds).
 # The default (48 runs of 1 epoch, 80 optimiser steps each) is sized for 2 CPU cores: it ran end to
 # end in 1 h 32 min there (README "Reproducing the paper's tables"); raise `epochs` for
 # better-trained rows.
@@ -18,11 +18,13 @@ data: simtown
 # The paper's numbers, for the reference columns of every table.
 paper_tables: ../shared/paper/paper_tables.csv
 paper_detection: ../shared/paper/paper_detection_nuscenes.csv
-# conf/variant options; each is one row of one of the paper's tables (tables may share a row).
-# `variants` train with every seed in `seeds`, `more_variants` with `more_seeds` (the λ and
-# scheduled-sampling rows: fewer seeds buy the main and ablation tables their third).
+# conf/experiment options (`+experiment=<name>`); each is one row of one of the paper's tables
+# (src/pedpnp/report/spec.py; tables may share a row), and together they are exactly the tables'
+# rows (tests/unit/runs/test_experiments.py). `experiments` train with every seed in `seeds`,
+# `more_experiments` with `more_seeds` (the λ and scheduled-sampling rows: fewer seeds buy the main
+# and ablation tables their third).
 seeds: [0, 1, 2]
-variants:
+experiments:
   # ablation ladder (sagnn also closes the main table and is every other table's "Ours")
   - fcn
   - fcn_coordconv
@@ -36,7 +38,7 @@ variants:
   - stgat
   - social_stgcnn
 more_seeds: [0, 1]
-more_variants:
+more_experiments:
   # multi-task weights (λ1..λ4); the default (1, 1, 1, 0.5) is `sagnn`
   - sagnn_w1-1-1-1
   - sagnn_w1-1-0.5-1

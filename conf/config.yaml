@@ -1,14 +1,19 @@
-# pedpnp: the composed config of `python -m pedpnp.train`. Groups: data model backbone loss
-# curriculum trainer logger scale. `scale` comes last so it sets sizes for every group; command-line
-# overrides win over all of them.
+# pedpnp: the composed config of `python -m pedpnp.train`. Groups: paths data model backbone loss
+# curriculum trainer callbacks logger scale (and `+experiment=<row>`, a paper-table row, and
+# `+sweep=<name>`). `scale` comes last so it sets sizes for every group; command-line overrides win
+# over all of them. The keys, types and allowed ranges of the top-level scalars and of the blocks
+# optim, detection, grid, actor_grid and metrics are pedpnp.runs.schema's dataclasses; their
+# values are set here (and by `scale`), once.
 defaults:
   - _self_
+  - paths: default
   - data: simtown
   - model: sagnn
   - backbone: pixor
   - loss: default
   - curriculum: paper
   - trainer: default
+  - callbacks: default
   - logger: mlflow
   - scale: cpu
 
@@ -64,4 +69,4 @@ hydra:
     chdir: false
   callbacks:
     mlflow_sweep:  # one parent MLflow run per multirun; creates the store before jobs start
-      _target_: pedpnp.runs.logger.MlflowSweepCallback
+      _target_: pedpnp.runs.sweep.MlflowSweepCallback

@@ -1,6 +1,7 @@
 # @package _global_
-# The paper's ablation ladder: python -m pedpnp.train -m +sweep=ablation [any override]
+# The paper's ablation ladder (its table's rows, conf/experiment/*):
+#   python -m pedpnp.train -m +sweep=ablation [any override]
 hydra:
   sweeper:
     params:
-      model: fcn,fcn_coordconv,sagnn_no_scene,sagnn_no_s2a,sagnn
+      +experiment: fcn,fcn_coordconv,sagnn_no_scene,sagnn_no_s2a,sagnn

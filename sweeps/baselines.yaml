@@ -4,4 +4,4 @@
 hydra:
   sweeper:
     params:
-      model: spagnn,multipath,drfnet,stgat,social_stgcnn,sagnn
+      +experiment: spagnn,multipath,drfnet,stgat,social_stgcnn,sagnn

@@ -3,4 +3,4 @@
 hydra:
   sweeper:
     params:
-      curriculum: paper,none
+      +experiment: sagnn,sagnn_no_ss

@@ -1,5 +1,5 @@
 # @package _global_
-# The paper's sizes (ATG4D setting; DESIGN.md "Paper hyperparameters"), for GPUs. Future step dt is
+# The paper's sizes (ATG4D setting; docs/design.md "Paper hyperparameters"), for GPUs. Future step dt is
 # not given by the paper: 0.5 s here (14 steps over 7 s).
 grid:
   x_min: -10.0       # 10 m behind, 70 m ahead, 80 m wide

@@ -1,5 +1,6 @@
-"""The DVC pipeline (dvc.yaml, params.yaml): its variants compose, and `dvc repro` at smoke params
-runs end to end, a second `dvc repro` is a no-op, and `dvc metrics show` / `dvc plots show` work."""
+"""The DVC pipeline (dvc.yaml, params.yaml): `dvc repro` at smoke params runs end to end, a second
+`dvc repro` is a no-op, and `dvc metrics show` / `dvc plots show` work. (That params.yaml's
+experiments exist and are the tables' rows: tests/unit/runs/test_experiments.py.)"""
 
 from __future__ import annotations
 
@@ -12,7 +13,6 @@ from pathlib import Path
 
 import pytest
 import yaml
-from hydra import compose, initialize_config_dir
 from tests.helpers.paths import ROOT, SHARED
 
 PAPER = SHARED / "paper" / "paper_tables.csv"
@@ -21,23 +21,6 @@ PAPER_DETECTION = PAPER.with_name("paper_detection_nuscenes.csv")
 
 def _params() -> dict:
     return yaml.safe_load((ROOT / "params.yaml").read_text())
-
-
-def test_every_variant_composes_and_is_in_the_pipeline() -> None:
-    params = _params()
-    shipped = sorted(p.stem for p in (ROOT / "conf" / "variant").glob("*.yaml"))
-    listed = params["variants"] + params["more_variants"]
-    assert sorted(listed) == shipped  # no variant config left out of the pipeline, none twice
-    with initialize_config_dir(version_base="1.3", config_dir=str(ROOT / "conf")):
-        seen = set()
-        for name in listed:
-            cfg = compose("config", overrides=[f"+variant={name}"])
-            key = (cfg.model._target_, str(cfg.model), str(cfg.loss), str(cfg.curriculum))
-            assert key not in seen, f"variant {name} duplicates another variant's config"
-            seen.add(key)
-        lam = compose("config", overrides=["+variant=sagnn_w1-1-0.5-1"]).loss.weights
-        assert (lam.class_, lam.reg, lam.pred, lam.scene) == (1.0, 1.0, 0.5, 1.0)
-        assert compose("config", overrides=["+variant=sagnn_no_ss"]).curriculum.start == 0.0
 
 
 def _dvc(args: list[str], cwd: Path, **env_extra: str) -> subprocess.CompletedProcess:
@@ -69,15 +52,15 @@ def _pipeline_copy(work: Path, **overrides: object) -> Path:
 @pytest.mark.skipif(not PAPER.is_file(), reason="needs ../shared/paper/paper_tables.csv")
 @pytest.mark.timeout(900)  # 8 trainings + evaluations: ~3 min on 2 cores, more when shared
 def test_dvc_repro_at_smoke_params(tmp_path: Path) -> None:
-    """The shipped dvc.yaml over a copy of conf/ and src/ with smoke params: 2 variants x 2 seeds."""
+    """The shipped dvc.yaml over a copy of conf/ and src/ with smoke params: 2 experiments x 2 seeds."""
     work = _pipeline_copy(
         tmp_path / "pipe",
         scale="smoke",
         epochs=1,
         seeds=[0, 1],
-        variants=["fcn", "sagnn"],
+        experiments=["fcn", "sagnn"],
         more_seeds=[0],
-        more_variants=["sagnn_no_ss"],
+        more_experiments=["sagnn_no_ss"],
     )
 
     first = _dvc(["repro"], work)
@@ -98,7 +81,7 @@ def test_dvc_repro_at_smoke_params(tmp_path: Path) -> None:
     client = mlflow.MlflowClient(tracking_uri=f"sqlite:///{work / 'mlflow.db'}")
     exp = client.get_experiment_by_name("pipeline-simtown-smoke")
     tags = sorted(
-        (r.data.tags["variant"], r.data.tags["seed"])
+        (r.data.tags["experiment"], r.data.tags["seed"])
         for r in client.search_runs([exp.experiment_id])
     )
     assert tags == [
@@ -135,8 +118,8 @@ def test_dvc_repro_on_nuscenes_gives_the_nuscenes_tables(tmp_path: Path) -> None
         scale="smoke",
         epochs=1,
         seeds=[0],
-        variants=["fcn", "sagnn"],
-        more_variants=[],
+        experiments=["fcn", "sagnn"],
+        more_experiments=[],
     )
     run = _dvc(["repro"], work, PEDPNP_NUSCENES_ROOT=str(root))
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]

@@ -17,7 +17,7 @@ import mlflow
 import pytest
 import torch
 
-from pedpnp.runs.logger import (
+from pedpnp.runs.resume import (
     CONFIG_HASH_TAG,
     OUT_DIR_TAG,
     RUN_RECORD,

@@ -13,9 +13,10 @@ from tests.helpers.paths import CONF
 
 def test_sweep_configs_compose():
     expected = {
-        "ablation": ("model", 5),
-        "lambdas": ("loss", 5),
-        "scheduled_sampling": ("curriculum", 2),
+        "ablation": ("+experiment", 5),
+        "baselines": ("+experiment", 6),
+        "lambdas": ("+experiment", 5),
+        "scheduled_sampling": ("+experiment", 2),
         "seeds": ("seed", 3),
     }
     for name, (key, count) in expected.items():
@@ -56,8 +57,10 @@ def _parent_and_children(runs: list, sweep: str) -> tuple:
 
 def test_multirun_nests_jobs_under_one_parent_run(tmp_path):
     runs = _multirun(tmp_path, "+sweep=scheduled_sampling", "trainer.max_epochs=1")
-    _, children = _parent_and_children(runs, "scheduled_sampling")
+    parent, children = _parent_and_children(runs, "scheduled_sampling")
+    assert parent.data.params["experiment"] == "sagnn,sagnn_no_ss"  # the swept rows
     assert sorted(r.data.tags["curriculum"] for r in children) == ["none", "paper"]
+    assert sorted(r.data.tags["experiment"] for r in children) == ["sagnn", "sagnn_no_ss"]
     for child in children:
         tags = child.data.tags
         assert tags["model"] == "sagnn" and tags["scale"] == "smoke" and tags["seed"] == "0"

@@ -63,3 +63,26 @@ def test_smoke_training_logs_one_complete_mlflow_run(smoke_run):
 
     ckpts = [p for p in walk() if p.endswith(".ckpt")]
     assert ckpts, artifacts  # Lightning's MLflow logger uploads the checkpoints at the end
+
+
+@pytest.mark.parametrize("logger", ["logger=csv", "~logger"])
+def test_training_without_mlflow(tmp_path: Path, logger: str) -> None:
+    """``logger=csv`` (metrics as CSV in the run's folder) and ``~logger`` (none) train, test and
+    write the run's outputs; no MLflow store is created."""
+    env = dict(os.environ, PEDPNP_CACHE=str(tmp_path / "cache"), PEDPNP_MLFLOW_DIR=str(tmp_path))
+    args = ["scale=smoke", "trainer.max_epochs=1", logger, f"hydra.run.dir={tmp_path}/run"]
+    proc = subprocess.run(
+        [sys.executable, "-m", "pedpnp.train", *args],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    run = tmp_path / "run"
+    assert (run / "model.ckpt").is_file() and (run / "checkpoints" / "last.ckpt").is_file()
+    assert "scene_avg_map" in (run / "metrics.json").read_text()
+    assert not (tmp_path / "mlflow.db").exists()
+    if logger == "logger=csv":
+        assert "val/scene_avg_map" in (run / "csv" / "version_0" / "metrics.csv").read_text()

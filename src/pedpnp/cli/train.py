@@ -1,11 +1,14 @@
 """``python -m pedpnp.train``: compose the config, fit, validate, test, return the optimised metric.
 
-Hydra composes ``conf/config.yaml`` with the groups ``data model backbone loss curriculum trainer
-logger scale``; any key can be overridden on the command line, and ``-m`` runs a multirun sweep.
+Hydra composes ``conf/config.yaml`` with the groups ``paths data model backbone loss curriculum
+trainer callbacks logger scale`` (and ``+experiment=<row>``, a row of the paper's tables); any key
+can be overridden on the command line, and ``-m`` runs a multirun sweep (``+sweep=<name>``). The
+Lightning callbacks are ``conf/callbacks/default.yaml``'s entries and the logger is
+``conf/logger/<name>.yaml``'s ``_target_`` (``logger=csv``; ``~logger`` for none).
 The return value is the best validation value of ``optimized_metric`` (for sweepers).
 
 Reliability (README, "Failure and recovery"): ``resume=true`` continues the newest run of the
-same config (:func:`pedpnp.runs.logger.config_hash`) from its ``checkpoints/last.ckpt`` in the same
+same config (:func:`pedpnp.runs.resume.config_hash`) from its ``checkpoints/last.ckpt`` in the same
 MLflow run, with the same data order and per-step random draws (:mod:`pedpnp.training.callbacks`), so
 on CPU it ends with the metrics of an uninterrupted run. ``last.ckpt`` is written atomically every
 ``ckpt_every_n_steps`` optimiser steps and after every validation. Exit status: 0 done, 2 config
@@ -22,7 +25,7 @@ import shutil
 import sys
 import warnings
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 import hydra
 import lightning as L
@@ -34,31 +37,30 @@ from hydra.errors import (
     MissingConfigException,
     OverrideParseException,
 )
-from hydra.utils import instantiate
+from hydra.utils import get_object, instantiate
+from lightning.pytorch.loggers import MLFlowLogger
 from lightning.pytorch.utilities import rank_zero_only
 from lightning.pytorch.utilities.exceptions import SIGTERMException
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, OmegaConf, open_dict
 
 from pedpnp.core.paths import CONF_DIR
 from pedpnp.core.results import write_metrics
-from pedpnp.data.simtown.generate import DataFileError
-from pedpnp.runs.config_check import ConfigError, check_config
-from pedpnp.runs.logger import (
+from pedpnp.data.cache import DataFileError
+from pedpnp.runs.config_check import ConfigError, check_config, parameters
+from pedpnp.runs.resume import (
     CONFIG_HASH_TAG,
     OUT_DIR_TAG,
     RUN_RECORD,
     ResumeError,
     config_hash,
     find_resume,
-    run_name,
-    run_tags,
 )
+from pedpnp.runs.tags import run_name, run_tags
 from pedpnp.training.callbacks import (
     SIGTERM_EXIT,
     AtomicCheckpointIO,
     NonFiniteLossError,
     ResumeCheckpoint,
-    StepSeeds,
 )
 from pedpnp.training.factory import build
 from pedpnp.training.module import PnPModule, metrics_meta
@@ -79,13 +81,16 @@ def flatten(cfg: dict[str, Any], prefix: str = "") -> dict[str, Any]:
 
 
 def write_outputs(
-    out_dir: Path, checkpoint: L.pytorch.callbacks.ModelCheckpoint, module: PnPModule, run_id: str
+    out_dir: Path,
+    checkpoint: L.pytorch.callbacks.ModelCheckpoint | None,
+    module: PnPModule,
+    run_id: str | None,
 ) -> None:
     """The run's fixed-name outputs (what the DVC ``train`` stage declares): ``model.ckpt``, a
     copy of the checkpoint that was tested (best, else last), and ``metrics.json``, the test
     metrics in :mod:`pedpnp.evaluate`'s schema."""
 
-    source = checkpoint.best_model_path or checkpoint.last_model_path
+    source = (checkpoint.best_model_path or checkpoint.last_model_path) if checkpoint else ""
     if source:
         tmp = out_dir / "model.ckpt.tmp"
         shutil.copyfile(source, tmp)
@@ -98,115 +103,152 @@ def write_outputs(
 
 
 def make_logger(cfg: DictConfig, out_dir: Path, run_id: str | None, cfg_hash: str) -> Any:
-    """The configured logger; Lightning's MLflow logger becomes
-    :class:`~pedpnp.runs.logger.ResilientMLFlowLogger` (training goes on when MLflow is down, with
-    the metrics in ``out_dir``), reopening ``run_id`` when resuming."""
+    """The configured logger (``None`` without one: ``~logger``). Those that take them get the run's
+    tags and name; an MLflow logger (``conf/logger/mlflow.yaml``: ResilientMLFlowLogger, training
+    goes on when MLflow is down) also its output folder and, when resuming, ``run_id``."""
+    if cfg.get("logger") is None:
+        return None
     tags = {**run_tags(cfg), CONFIG_HASH_TAG: cfg_hash, OUT_DIR_TAG: str(out_dir.resolve())}
-    extra: dict[str, Any] = {"tags": tags, "run_name": run_name(cfg)}
-    if str(cfg.logger.get("_target_", "")).endswith("MLFlowLogger"):
-        extra.update(
-            _target_="pedpnp.runs.logger.ResilientMLFlowLogger",
-            fallback_dir=str(out_dir),
-            run_id=run_id,
-        )
-    return instantiate(cfg.logger, **extra)
+    extra = {
+        "tags": tags,
+        "run_name": run_name(cfg),
+        "run_id": run_id,
+        "fallback_dir": str(out_dir),
+    }
+    takes = set(parameters(get_object(cfg.logger._target_))[0])
+    return instantiate(cfg.logger, **{k: v for k, v in extra.items() if k in takes})
 
 
-def run(cfg: DictConfig) -> float:
-    """Fit, validate and test as ``cfg`` says; returns the best ``cfg.optimized_metric``."""
-    L.seed_everything(cfg.seed, workers=True)
-    out_dir = Path(HydraConfig.get().runtime.output_dir)
+def make_callbacks(cfg: DictConfig) -> list[L.Callback]:
+    """``cfg.callbacks``'s entries, instantiated in order (null entries left out)."""
+    node = cfg.get("callbacks") or {}
+    return [instantiate(c) for c in node.values() if c is not None]
+
+
+def _exit(status: int, msg: str, *args: Any) -> NoReturn:
+    log.error(msg, *args)
+    sys.exit(status)
+
+
+def _build(cfg: DictConfig) -> tuple[L.LightningDataModule, PnPModule]:
+    """:func:`pedpnp.training.factory.build`; a value a constructor refuses exits with status 2."""
     try:
-        datamodule, module = build(cfg)
+        return build(cfg)
     except (ValueError, InstantiationException) as err:  # constructors validate their ranges
         cause = err.__cause__ if isinstance(err, InstantiationException) and err.__cause__ else err
         where = getattr(err, "full_key", None)
-        log.error("config error: %s%s", f"{where}: " if where else "", cause)
-        sys.exit(2)
-    cfg_hash = config_hash(cfg)
-    run_id = None
-    if cfg.get("resume", False):
-        try:
-            run_id, out_dir = find_resume(
-                cfg_hash, out_dir, cfg.logger.get("tracking_uri", ""), cfg.experiment_name
-            )
-        except ResumeError as err:
-            log.error("%s", err)
-            sys.exit(2)
-        log.info("resuming MLflow run %s in %s", run_id, out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    logger = make_logger(cfg, out_dir, run_id, cfg_hash)
-    if run_id is not None:
-        logger.experiment.update_run(run_id, status="RUNNING")
+        _exit(2, "config error: %s%s", f"{where}: " if where else "", cause)
+
+
+def _resume(cfg: DictConfig, cfg_hash: str, out_dir: Path) -> tuple[str | None, Path]:
+    """``(run_id, out_dir)`` of the run to continue under ``resume=true``, else ``(None, out_dir)``;
+    ``paths.output_dir`` is pointed at the resumed run's folder."""
+    if not cfg.get("resume", False):
+        return None, out_dir
+    uri = (cfg.get("logger") or {}).get("tracking_uri", "")
+    try:
+        run_id, out_dir = find_resume(cfg_hash, out_dir, uri, cfg.experiment_name)
+    except ResumeError as err:
+        _exit(2, "%s", err)
+    with open_dict(cfg):
+        cfg.paths.output_dir = str(out_dir)
+    log.info("resuming MLflow run %s in %s", run_id, out_dir)
+    return run_id, out_dir
+
+
+def _record(cfg: DictConfig, logger: Any, out_dir: Path, cfg_hash: str, resumed: bool) -> None:
+    """Params to the logger; on rank 0 the run record and the resolved ``config.yaml``."""
+    mlflow = isinstance(logger, MLFlowLogger)
+    if resumed and mlflow:
+        logger.experiment.update_run(logger.run_id, status="RUNNING")
     params = OmegaConf.to_container(cfg, resolve=True)
     params.pop("resume", None)  # MLflow refuses a param that changes within a run
-    logger.log_hyperparams(flatten(params))
-    if rank_zero_only.rank == 0:  # DDP ranks > 0 (re-launched, or SLURM tasks) write nothing
-        record = {
-            "run_id": logger.run_id,
-            "config_hash": cfg_hash,
-            "out_dir": str(out_dir.resolve()),
-        }
-        (out_dir / RUN_RECORD).write_text(json.dumps(record, indent=1) + "\n")
-        config_path = out_dir / "config.yaml"
-        config_path.write_text(OmegaConf.to_yaml(cfg, resolve=True))
+    if logger is not None:
+        logger.log_hyperparams(flatten(params))
+    if rank_zero_only.rank != 0:  # DDP ranks > 0 (re-launched, or SLURM tasks) write nothing
+        return
+    record = {"run_id": _run_id(logger), "config_hash": cfg_hash, "out_dir": str(out_dir.resolve())}
+    (out_dir / RUN_RECORD).write_text(json.dumps(record, indent=1) + "\n")
+    config_path = out_dir / "config.yaml"
+    config_path.write_text(OmegaConf.to_yaml(cfg, resolve=True))
+    if mlflow:
         logger.experiment.log_artifact(logger.run_id, str(config_path))
 
-    ckpt_dir = out_dir / "checkpoints"
-    checkpoint = L.pytorch.callbacks.ModelCheckpoint(
-        dirpath=ckpt_dir,
-        monitor=cfg.optimized_metric,
-        mode=cfg.optimized_mode,
-        save_last=True,
-        enable_version_counter=False,  # last.ckpt is shared with ResumeCheckpoint: overwrite it
-    )
-    periodic = ResumeCheckpoint(ckpt_dir, int(cfg.get("ckpt_every_n_steps", 0)))
-    callbacks = [StepSeeds(cfg.seed), periodic, checkpoint]
-    trainer = instantiate(
-        cfg.trainer, logger=logger, callbacks=callbacks, plugins=[AtomicCheckpointIO()]
-    )
-    ckpt_path = None
-    if run_id is not None:
-        if periodic.last_path.is_file():
-            ckpt_path = str(periodic.last_path)
-        else:
-            log.warning("resume: %s does not exist; training from the start", periodic.last_path)
-    if getattr(datamodule, "resumable_order", False):  # EpochSampler restores mid-epoch order
-        warnings.filterwarnings("ignore", message=".*resuming from a checkpoint that ended before")
+
+def _run_id(logger: Any) -> str | None:
+    """The MLflow run id (else the logger's version, else ``None``)."""
+    value = getattr(logger, "run_id", None) or getattr(logger, "version", None)
+    return None if value is None else str(value)
+
+
+def _fit(trainer: L.Trainer, module: PnPModule, datamodule: Any, ckpt_path: str | None) -> None:
+    """``trainer.fit``; the known failures exit with their status (module docstring)."""
+    last = _last_checkpoint(trainer)
     try:
         trainer.fit(module, datamodule=datamodule, ckpt_path=ckpt_path)
     except NonFiniteLossError as err:
-        log.error(
-            "%s; last good state: %s; fix the cause or set nan_policy=skip",
-            err,
-            ckpt_dir / f"nonfinite-step{err.global_step}.ckpt",
-        )
-        sys.exit(3)
+        where = last.parent / f"nonfinite-step{err.global_step}.ckpt"
+        _exit(3, "%s; last good state: %s; fix the cause or set nan_policy=skip", err, where)
     except DataFileError as err:  # a truncated / corrupt cache file, a malformed source row
-        log.error("data error: %s", err)
-        sys.exit(4)
+        _exit(4, "data error: %s", err)
     except SIGTERMException:
         log.warning(
             "SIGTERM: stopped at global step %d; %s holds the last checkpoint; continue with the "
             "same command plus resume=true (exit status %d)",
             trainer.global_step,
-            periodic.last_path,
+            last,
             SIGTERM_EXIT,
         )
         sys.exit(SIGTERM_EXIT)
-    best = checkpoint.best_model_score
-    ckpt = "best" if checkpoint.best_model_path else None
+
+
+def _last_checkpoint(trainer: L.Trainer) -> Path:
+    """Where ``last.ckpt`` is written: ResumeCheckpoint's, else ModelCheckpoint's folder."""
+    for cb in trainer.callbacks:
+        if isinstance(cb, ResumeCheckpoint):
+            return cb.last_path
+    folder = getattr(trainer.checkpoint_callback, "dirpath", None) or "checkpoints"
+    return Path(folder) / "last.ckpt"
+
+
+def run(cfg: DictConfig) -> float:
+    """Fit, validate and test as ``cfg`` says; returns the best ``cfg.optimized_metric``."""
+    L.seed_everything(cfg.seed, workers=True)
+    datamodule, module = _build(cfg)
+    cfg_hash = config_hash(cfg)
+    run_id, out_dir = _resume(cfg, cfg_hash, Path(HydraConfig.get().runtime.output_dir))
+    out_dir.mkdir(parents=True, exist_ok=True)
+    logger = make_logger(cfg, out_dir, run_id, cfg_hash)
+    _record(cfg, logger, out_dir, cfg_hash, resumed=run_id is not None)
+    trainer = instantiate(
+        cfg.trainer,
+        logger=logger if logger is not None else False,
+        callbacks=make_callbacks(cfg),
+        plugins=[AtomicCheckpointIO()],
+    )
+    ckpt_path, last = None, _last_checkpoint(trainer)
+    if run_id is not None:
+        if last.is_file():
+            ckpt_path = str(last)
+        else:
+            log.warning("resume: %s does not exist; training from the start", last)
+    if getattr(datamodule, "resumable_order", False):  # EpochSampler restores mid-epoch order
+        warnings.filterwarnings("ignore", message=".*resuming from a checkpoint that ended before")
+    _fit(trainer, module, datamodule, ckpt_path)
+    checkpoint = trainer.checkpoint_callback
+    best = getattr(checkpoint, "best_model_score", None)
+    ckpt = "best" if getattr(checkpoint, "best_model_path", "") else None
     try:
         trainer.test(module, datamodule=datamodule, ckpt_path=ckpt)
     except SIGTERMException:
         log.warning("SIGTERM during test; rerun with resume=true to test again")
         sys.exit(SIGTERM_EXIT)
     if trainer.is_global_zero:
-        write_outputs(out_dir, checkpoint, module, logger.run_id)
+        write_outputs(out_dir, checkpoint, module, _run_id(logger))
     value = float(best) if best is not None else float("nan")
     if math.isnan(value):
         value = float(trainer.callback_metrics.get(cfg.optimized_metric, float("nan")))
-    log.info("%s = %.4f (run %s)", cfg.optimized_metric, value, logger.run_id)
+    log.info("%s = %.4f (run %s)", cfg.optimized_metric, value, _run_id(logger))
     return value
 
 

@@ -1,6 +1,6 @@
-"""``python -m pedpnp.report.curves --experiment curves --out docs/results/curves``: learning curves.
+"""``python -m pedpnp.cli.curves --experiment curves --out docs/results/curves``: learning curves.
 
-Reads every FINISHED run of an MLflow experiment (one per ``variant`` tag and ``loss.reduction``;
+Reads every FINISHED run of an MLflow experiment (one per ``experiment`` tag and ``loss.reduction``;
 the newest wins) and plots validation metrics against optimiser steps, one line per variant:
 
 * scene Avg. mAP (solid) and P_agg Avg. mAP (dashed) of the same run: whether the scene node
@@ -13,12 +13,11 @@ Writes ``<out>/curves.png`` and ``<out>/curves.csv`` (``variant,run_id,step,key,
 
     python -m pedpnp.train -m model=fcn,sagnn,spagnn scale=cpu experiment_name=curves \\
         +trainer.val_check_interval=0.5
-    python -m pedpnp.report.curves --experiment curves --out docs/results/curves
+    python -m pedpnp.cli.curves --experiment curves --out docs/results/curves
 """
 
 from __future__ import annotations
 
-import argparse
 import csv
 import io
 import math
@@ -33,7 +32,7 @@ import matplotlib.pyplot as plt
 from matplotlib.figure import Figure
 
 from pedpnp.core.io import atomic_write, atomic_write_text
-from pedpnp.report.evaldir import ReportError, progress
+from pedpnp.report.evaldir import ReportError
 
 #: ``(panel title, [(metric key, line style)], scale)``
 PANELS: tuple[tuple[str, tuple[tuple[str, str], ...], float], ...] = (
@@ -66,7 +65,8 @@ def histories(tracking_uri: str, experiment: str) -> dict[str, dict[str, Any]]:
     runs = client.search_runs([exp.experiment_id], "attributes.status = 'FINISHED'")
     out: dict[str, dict[str, Any]] = {}
     for run in sorted(runs, key=lambda r: r.info.start_time or 0, reverse=True):
-        variant = run.data.tags.get("variant")
+        tags = run.data.tags
+        variant = tags.get("experiment", tags.get("variant"))  # "variant": runs before the rename
         reduction = run.data.params.get("loss.reduction", "mean")
         if variant is not None and reduction != "mean":
             variant = f"{variant} (loss {reduction})"
@@ -124,21 +124,3 @@ def write(curves: dict[str, dict[str, Any]], out: Path, title: str = "") -> list
     atomic_write(out / "curves.png", lambda tmp: fig.savefig(tmp, dpi=110))
     plt.close(fig)
     return [out / "curves.csv", out / "curves.png"]
-
-
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m pedpnp.report.curves", description=__doc__)
-    parser.add_argument("--tracking-uri", default="sqlite:///mlflow.db")
-    parser.add_argument("--experiment", required=True)
-    parser.add_argument("--out", type=Path, required=True)
-    parser.add_argument("--title", default="")
-    args = parser.parse_args(argv)
-    try:
-        paths = write(histories(args.tracking_uri, args.experiment), args.out, args.title)
-    except ReportError as err:
-        parser.exit(2, f"curves: error: {err}\n")
-    progress(f"curves: wrote {', '.join(str(p) for p in paths)}")
-
-
-if __name__ == "__main__":
-    main()

@@ -1,4 +1,4 @@
-"""``python -m pedpnp.report.figures --eval eval --out figures [--step T] [--scenarios 2]``.
+"""``python -m pedpnp.cli.figures --eval eval --out figures [--step T] [--scenarios 2]``.
 
 For the variants of the paper's main comparison and of its ablation (the rows of
 :data:`pedpnp.report.spec.TABLES` ``main`` and ``ablation``), writes into ``<out>/``:
@@ -23,10 +23,8 @@ out, and the figure says so at its foot.
 
 from __future__ import annotations
 
-import argparse
 import csv
 import io
-import sys
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -68,9 +66,9 @@ def group_entries(group: str, found: dict[str, dict[int, Path]]) -> tuple[list[E
     """The evaluated variants of table ``group`` in its row order, and the rows not evaluated."""
     entries, missing = [], []
     for row in table(group).rows:
-        variant = next((v for v in row.variants if v in found), None)
+        variant = next((v for v in row.experiments if v in found), None)
         if variant is None:
-            missing.append(f"{row.label} ({'/'.join(row.variants)})")
+            missing.append(f"{row.label} ({'/'.join(row.experiments)})")
             continue
         seed, folder = next(iter(found[variant].items()))
         entries.append(Entry(row.label, variant, seed, folder))
@@ -285,29 +283,3 @@ def make_figures(
             written.append(out_dir / f"{name}.png")
         progress(f"figures: {group}: {', '.join(figs)} -> {out_dir}")
     return written
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """The command line; returns the exit status (2 on a missing or malformed input)."""
-    parser = argparse.ArgumentParser(
-        prog="python -m pedpnp.report.figures",
-        description="PR curves, reliability diagrams and BEV panel grids of the main and "
-        "ablation variants from eval/<variant>/seed<k>/.",
-    )
-    parser.add_argument("--eval", type=Path, default=Path("eval"), help="evaluation tree (eval)")
-    parser.add_argument("--out", type=Path, default=Path("figures"), help="output (figures)")
-    parser.add_argument("--step", type=int, default=None, help="PR step, 1-based (final)")
-    parser.add_argument("--scenarios", type=int, default=2, help="BEV panels per variant (2)")
-    args = parser.parse_args(argv)
-    if args.scenarios < 1 or (args.step is not None and args.step < 1):
-        parser.error("--scenarios and --step must be at least 1")
-    try:
-        make_figures(args.eval, args.out, args.step, args.scenarios)
-    except ReportError as err:
-        print(f"figures: error: {err}", file=sys.stderr)
-        return 2
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

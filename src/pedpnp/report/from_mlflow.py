@@ -1,21 +1,21 @@
-"""``python -m pedpnp.report.from_mlflow``: an MLflow experiment's test metrics as an ``eval/`` tree.
+"""``python -m pedpnp.cli.from_mlflow``: an MLflow experiment's test metrics as an ``eval/`` tree.
 
 Sweeps (``python -m pedpnp.train -m ...``) log every job's test metrics to MLflow as ``test/<key>``
-with the tags ``variant`` and ``seed``. This writes them as ``<out>/<variant>/seed<k>/metrics.json``
+with the tags ``experiment`` and ``seed``. This writes them as
+``<out>/<experiment>/seed<k>/metrics.json``
 (schema ``pedpnp.metrics/1``, the file :mod:`pedpnp.evaluate` writes), so
 :mod:`pedpnp.report.tables` turns a sweep into the paper's tables without re-evaluating::
 
     python -m pedpnp.train -m +sweep=baselines trainer.max_epochs=3 experiment_name=baselines
-    python -m pedpnp.report.from_mlflow --experiment baselines --out eval-baselines
-    python -m pedpnp.report.tables --eval eval-baselines --out tables-baselines
+    python -m pedpnp.cli.from_mlflow --experiment baselines --out eval-baselines
+    python -m pedpnp.cli.tables --eval eval-baselines --out tables-baselines
 
 Only FINISHED runs count (a parent sweep run has no test metrics and is skipped); two runs with
-the same variant and seed are an error unless ``--latest`` keeps the newer one.
+the same experiment and seed are an error unless ``--latest`` keeps the newer one.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 from pathlib import Path
@@ -29,7 +29,7 @@ PREFIX = "test/"
 
 
 def collect(runs: list[Any], latest: bool = False) -> dict[tuple[str, int], dict[str, Any]]:
-    """``{(variant, seed): metrics.json content}`` from MLflow ``Run`` objects (newest first when
+    """``{(experiment, seed): metrics.json content}`` from MLflow ``Run`` objects (newest first when
     ``latest``). Metrics without the ``test/`` prefix are ignored; NaN becomes ``None``."""
     out: dict[tuple[str, int], dict[str, Any]] = {}
     for run in sorted(runs, key=lambda r: r.info.start_time or 0, reverse=True):
@@ -37,14 +37,15 @@ def collect(runs: list[Any], latest: bool = False) -> dict[tuple[str, int], dict
         scalars = {k[len(PREFIX) :]: v for k, v in metrics.items() if k.startswith(PREFIX)}
         if run.info.status != "FINISHED" or not scalars:
             continue
-        if "variant" not in tags or "seed" not in tags:
-            raise ReportError(f"run {run.info.run_id} has no 'variant'/'seed' tags")
-        key = (tags["variant"], int(tags["seed"]))
+        name = tags.get("experiment", tags.get("variant"))  # "variant": runs before the rename
+        if name is None or "seed" not in tags:
+            raise ReportError(f"run {run.info.run_id} has no 'experiment'/'seed' tags")
+        key = (name, int(tags["seed"]))
         if key in out:
             if latest:
                 continue
             raise ReportError(
-                f"two finished runs for variant {key[0]} seed {key[1]} "
+                f"two finished runs for experiment {key[0]} seed {key[1]} "
                 f"({out[key]['run_id']}, {run.info.run_id}); pass --latest to keep the newer"
             )
         values = {k: (None if not math.isfinite(v) else v) for k, v in sorted(scalars.items())}
@@ -66,29 +67,10 @@ def export(tracking_uri: str, experiment: str, out: Path, latest: bool = False) 
     if not found:
         raise ReportError(f"experiment {experiment!r} has no finished run with test metrics")
     paths = []
-    for (variant, seed), content in sorted(found.items()):
-        path = out / variant / f"seed{seed}" / "metrics.json"
+    for (name, seed), content in sorted(found.items()):
+        path = out / name / f"seed{seed}" / "metrics.json"
         path.parent.mkdir(parents=True, exist_ok=True)
         atomic_write_text(path, json.dumps(content, indent=1) + "\n")
         paths.append(path)
     progress(f"from_mlflow: {len(paths)} runs of {experiment!r} -> {out}")
     return paths
-
-
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(
-        prog="python -m pedpnp.report.from_mlflow", description=__doc__
-    )
-    parser.add_argument("--tracking-uri", default="sqlite:///mlflow.db")
-    parser.add_argument("--experiment", required=True)
-    parser.add_argument("--out", type=Path, required=True)
-    parser.add_argument("--latest", action="store_true", help="keep the newest of duplicate runs")
-    args = parser.parse_args(argv)
-    try:
-        export(args.tracking_uri, args.experiment, args.out, latest=args.latest)
-    except ReportError as err:
-        parser.exit(2, f"from_mlflow: error: {err}\n")
-
-
-if __name__ == "__main__":
-    main()

@@ -1,4 +1,4 @@
-"""The paper's tables as data: which evaluation variant fills each row, which ``metrics.json``
+"""The paper's tables as data: which experiment fills each row, which ``metrics.json``
 key fills each column, and which row every other row is tested against. :data:`TABLES` are the
 four ATG4D tables (filled from SimTown), :data:`NUSCENES_TABLES` the supplement's two nuScenes
 tables (filled from ``data=nuscenes``); :data:`TABLE_SETS` picks one by the pipeline's ``data``.
@@ -6,15 +6,17 @@ Both sets end with :data:`MECHANISM`, which the paper does not have: the scene o
 P_agg per row (overall AP and on the pedestrians missed at the operating point), compared within
 each row over its seeds (``TableSpec.pairs``).
 
-Variant names are the folders of ``eval/`` (``eval/<variant>/seed<k>/``): the model names for the
-main and ablation tables (default loss and curriculum), ``sagnn_w<λ1>-<λ2>-<λ3>-<λ4>`` for the
-loss rows (``conf/loss/w*.yaml``; the paper's (1, 1, 1, 0.5) row is plain ``sagnn``, whose
-``conf/loss/default.yaml`` is that row), and for scheduled sampling plain ``sagnn`` (the default
-``curriculum=paper``, as every other row) against ``sagnn_no_ss`` (``curriculum=none``: detections
-from the first step, which ``conf/curriculum/none.yaml`` and ``sweeps/scheduled_sampling.yaml``
-take as the paper's "w/o SS"), the one row that trains without scheduled sampling. A row may name
-fallback variants after its own; a row filled by one says so in its table's footnote
-(:data:`FALLBACK_NOTES`).
+Rows name experiments (``conf/experiment/<name>.yaml``, trained with ``+experiment=<name>``),
+which are also the folders of ``eval/`` (``eval/<experiment>/seed<k>/``) and the runs' MLflow
+``experiment`` tag: the model names for the main and ablation tables (default loss and
+curriculum), ``sagnn_w<λ1>-<λ2>-<λ3>-<λ4>`` for the loss rows (the paper's (1, 1, 1, 0.5) row is
+plain ``sagnn``, whose ``conf/loss/default.yaml`` is that row), and for scheduled sampling plain
+``sagnn`` (the default ``curriculum=paper``, as every other row) against ``sagnn_no_ss``
+(``curriculum=none``: detections from the first step, the paper's "w/o SS"), the one row that
+trains without scheduled sampling. params.yaml's experiment lists are exactly these rows'
+experiments (:func:`experiments`; checked by ``tests/unit/runs/test_experiments.py``, with each
+loss row's λ against its experiment's config). A row may name fallback experiments after its own;
+a row filled by one says so in its table's footnote (:data:`FALLBACK_NOTES`).
 
 Motion columns are the final-step values (``motion_*_final``): the paper reports "the final time
 step predictions (7 s)". ACE and MCE are the steps-pooled ``scene_ace`` / ``scene_mce``.
@@ -40,11 +42,11 @@ class Column:
 
 @dataclass(frozen=True)
 class Row:
-    """One paper row: filled by the first of ``variants`` found in ``eval/``."""
+    """One paper row: filled by the first of ``experiments`` found in ``eval/``."""
 
     label: str
     latex: str
-    variants: tuple[str, ...]
+    experiments: tuple[str, ...]
     paper_model: str | None  # None: the paper has no such row (its cells show "—")
     lambdas: tuple[float, float, float, float] | None = None
 
@@ -136,9 +138,9 @@ OP_PRECISION = _c("op_precision", "det precision", r"det precision", "", 100.0, 
 OURS = Row("SA-GNN (Ours)", r"\textsc{SA-GNN} (Ours)", ("sagnn",), "sagnn")
 
 
-def _lam(l1: float, l2: float, l3: float, l4: float, variant: str) -> Row:
+def _lam(l1: float, l2: float, l3: float, l4: float, experiment: str) -> Row:
     lam = f"λ=({l1:g}, {l2:g}, {l3:g}, {l4:g})"
-    return Row(lam, lam.replace("λ", r"$\lambda$"), (variant,), "sagnn", (l1, l2, l3, l4))
+    return Row(lam, lam.replace("λ", r"$\lambda$"), (experiment,), "sagnn", (l1, l2, l3, l4))
 
 
 TABLES: tuple[TableSpec, ...] = (
@@ -249,7 +251,7 @@ NUSCENES_TABLES: tuple[TableSpec, ...] = (
         "detection",
         "[nuScenes] Detection AP at centre distances (paper supplement)",
         tuple(
-            Row(r.label, r.latex, r.variants, "paper_backbone_no_map" if r is OURS else None)
+            Row(r.label, r.latex, r.experiments, "paper_backbone_no_map" if r is OURS else None)
             for r in _NUS_MAIN.rows
         ),
         DET_NUSCENES,
@@ -263,10 +265,10 @@ NUSCENES_TABLES: tuple[TableSpec, ...] = (
     MECHANISM,
 )
 
-#: The tables each ``data`` of the pipeline fills (``python -m pedpnp.report.tables --data``).
+#: The tables each ``data`` of the pipeline fills (``python -m pedpnp.cli.tables --data``).
 TABLE_SETS: dict[str, tuple[TableSpec, ...]] = {"simtown": TABLES, "nuscenes": NUSCENES_TABLES}
 
-#: Why a row was filled by a fallback variant (the footnote's wording); no row of the current
+#: Why a row was filled by a fallback experiment (the footnote's wording); no row of the current
 #: tables names one.
 FALLBACK_NOTES: dict[str, str] = {}
 
@@ -277,3 +279,14 @@ def table(name: str) -> TableSpec:
         if spec.name == name:
             return spec
     raise KeyError(f"no table {name!r}; known: {[s.name for s in TABLES]}")
+
+
+def experiments(specs: tuple[TableSpec, ...] | None = None) -> list[str]:
+    """Every experiment a row of ``specs`` (default: every table set) names, first-seen order."""
+    if specs is None:
+        specs = tuple(s for tables in TABLE_SETS.values() for s in tables)
+    seen: dict[str, None] = {}
+    for spec in specs:
+        for row in spec.rows:
+            seen.update(dict.fromkeys(row.experiments))
+    return list(seen)

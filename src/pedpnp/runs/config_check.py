@@ -2,13 +2,15 @@
 
 The schema of every group that is instantiated (``_target_``) is the signature of its target, so a
 config can never drift from the code it builds: unknown keys and wrong types are found before
-anything runs. Range checks live with the classes (``__post_init__`` / constructors raise
-``ValueError``) and are reported the same way by ``pedpnp.train``; the few
-cross-group rules (grid divisible by the backbone stride, recall point in (0, 1), ...) are here.
+anything runs. The top-level blocks (optim, detection, grid, actor_grid, metrics) and scalars are
+the dataclasses of :mod:`pedpnp.runs.schema`, whose ``__post_init__`` checks their ranges. Range
+checks of the groups live with the classes (constructors raise ``ValueError``) and are reported
+the same way by ``pedpnp.train``; the few remaining rules (loss, trainer settings) are here.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import inspect
 import typing
@@ -18,65 +20,13 @@ from typing import Any
 from hydra.utils import get_object
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
+from pedpnp.runs.schema import BLOCKS, TOP_LEVEL, ConfigError, RunConfig, fail
 
-class ConfigError(ValueError):
-    """A config value that cannot work; the message names key, value and what is allowed."""
-
-
-TOP_LEVEL = {
-    "data",
-    "model",
-    "backbone",
-    "loss",
-    "curriculum",
-    "trainer",
-    "logger",
-    "seed",
-    "experiment_name",
-    "optimized_metric",
-    "optimized_mode",
-    "match_radius",
-    "optim",
-    "detection",
-    "metrics",
-    "grid",
-    "actor_grid",
-    "resume",
-    "ckpt_every_n_steps",
-    "nan_policy",
-}
-SECTIONS: dict[str, dict[str, type | tuple[type, ...]]] = {
-    "optim": {"lr": float},
-    "detection": {
-        "pos_radius": float,
-        "min_points": int,
-        "score_threshold": float,
-        "nms_radius": float,
-        "pre_nms_top_k": int,
-        "max_detections": int,
-        "box_size": Sequence,
-        "header_width": int,
-        "operating_point": str,
-    },
-    "grid": {
-        "x_min": float,
-        "x_max": float,
-        "y_min": float,
-        "y_max": float,
-        "resolution": float,
-        "z_min": float,
-        "z_max": float,
-        "z_res": float,
-        "num_sweeps": int,
-        "horizon": float,
-        "dt": float,
-    },
-    "actor_grid": {"height": int, "width": int, "resolution": float, "offset_x": float},
-}
+__all__ = ["ConfigError", "check_config", "check_dataclass", "check_target", "parameters"]
 
 
 def _fail(key: str, value: Any, allowed: str) -> None:
-    raise ConfigError(f"{key} = {value!r}: {allowed}")
+    fail(key, value, allowed)
 
 
 def _type_ok(value: Any, want: Any) -> bool:
@@ -109,6 +59,28 @@ def _describe(want: Any) -> str:
     return getattr(want, "__name__", str(want)).replace("typing.", "")
 
 
+def parameters(obj: Callable[..., Any]) -> tuple[dict[str, inspect.Parameter], dict[str, Any]]:
+    """``(parameters, type hints)`` of a callable or a class's ``__init__``; a class whose
+    ``__init__`` passes ``**kwargs`` on adds its base classes' (a wrapper of a Lightning logger
+    takes the logger's keys). ``**kwargs`` is in the result only where the chain ends with it."""
+    params: dict[str, inspect.Parameter] = {}
+    hints: dict[str, Any] = {}
+    for fn in [c.__init__ for c in obj.__mro__] if inspect.isclass(obj) else [obj]:
+        try:
+            sig = inspect.signature(fn)
+        except (TypeError, ValueError):
+            break
+        with contextlib.suppress(Exception):
+            hints = {**typing.get_type_hints(fn), **hints}
+        for name, p in sig.parameters.items():
+            if p.kind is not p.VAR_POSITIONAL:
+                params.setdefault(name, p)
+        if not any(p.kind is p.VAR_KEYWORD for p in sig.parameters.values()):
+            params = {n: p for n, p in params.items() if p.kind is not p.VAR_KEYWORD}
+            break
+    return params, hints
+
+
 def check_target(key: str, node: DictConfig, extra_ok: Sequence[str] = ()) -> None:
     """Keys and simple types of an instantiated node against its ``_target_``'s signature."""
     target = node.get("_target_")
@@ -116,13 +88,8 @@ def check_target(key: str, node: DictConfig, extra_ok: Sequence[str] = ()) -> No
         obj: Callable[..., Any] = get_object(target)
     except Exception:
         _fail(f"{key}._target_", target, "not an importable class or function")
-    sig = inspect.signature(obj)
-    try:
-        hints = typing.get_type_hints(obj.__init__ if inspect.isclass(obj) else obj)
-    except Exception:
-        hints = {}
-    params = {n: p for n, p in sig.parameters.items() if p.kind is not p.VAR_POSITIONAL}
-    takes_kwargs = any(p.kind is p.VAR_KEYWORD for p in sig.parameters.values())
+    params, hints = parameters(obj)
+    takes_kwargs = any(p.kind is p.VAR_KEYWORD for p in params.values())
     for name in node:
         if str(name).startswith("_") and str(name).endswith("_"):
             continue
@@ -136,46 +103,37 @@ def check_target(key: str, node: DictConfig, extra_ok: Sequence[str] = ()) -> No
                 _fail(f"{key}.{name}", value, f"expected {_describe(want)}")
 
 
-def check_dataclass(key: str, node: DictConfig, cls: type) -> None:
-    """Keys and simple types of ``node`` against a dataclass's fields."""
+def check_dataclass(key: str, node: DictConfig, cls: type, prefix: str | None = None) -> None:
+    """Keys and simple types of ``node`` against a dataclass's fields (messages name
+    ``<prefix><field>``; default prefix ``<key>.``)."""
+    prefix = f"{key}." if prefix is None else prefix
     fields = {f.name: f for f in dataclasses.fields(cls)}
     hints = typing.get_type_hints(cls)
     for name in node:
         if name not in fields:
-            _fail(f"{key}.{name}", node[name], f"unknown key; allowed: {', '.join(sorted(fields))}")
+            _fail(
+                f"{prefix}{name}", node[name], f"unknown key; allowed: {', '.join(sorted(fields))}"
+            )
         value = node[name]
         if value is not None and not _type_ok(value, hints.get(name, Any)):
-            _fail(f"{key}.{name}", value, f"expected {_describe(hints[name])}")
+            _fail(f"{prefix}{name}", value, f"expected {_describe(hints[name])}")
 
 
 def check_config(cfg: DictConfig) -> None:
     """Raise :class:`ConfigError` for the first problem found in a composed config."""
-    for key in cfg:
-        if key not in TOP_LEVEL and key != "hydra":
-            _fail(
-                str(key),
-                cfg[key],
-                f"unknown top-level key; allowed: {', '.join(sorted(TOP_LEVEL))}",
-            )
-    for section, schema in SECTIONS.items():
-        node = cfg.get(section)
-        if node is None:
-            continue
-        for name in node:
-            if name not in schema:
-                _fail(f"{section}.{name}", node[name], f"unknown key; allowed: {', '.join(schema)}")
-            value = node[name]
-            if not _type_ok(value, schema[name]):
-                _fail(f"{section}.{name}", value, f"expected {_describe(schema[name])}")
-    for group in ("data", "model", "backbone", "curriculum", "trainer", "logger"):
-        node = cfg.get(group)
-        if node is None or "_target_" not in node:
-            _fail(group, node, "missing its _target_ (pick an option of the config group)")
-        check_target(group, node)
-    if "sim" in cfg.data:
-        from pedpnp.data.simtown import SimConfig
+    _check_top_level(cfg)
+    check_block("", cfg, RunConfig, only_fields=True)
+    for key, cls in BLOCKS.items():
+        check_block(key, cfg.get(key), cls)
+    _check_groups(cfg)
+    if "spec" in cfg.data:
+        from pedpnp.data.spec import FrameSpec
 
-        check_dataclass("data.sim", cfg.data.sim, SimConfig)
+        check_dataclass("data.spec", cfg.data.spec, FrameSpec)
+    if "sim" in cfg.data:
+        from pedpnp.data.simtown import SimKnobs
+
+        check_dataclass("data.sim", cfg.data.sim, SimKnobs)
     for name in cfg.data.get("voxel", {}):
         if name not in ("z_min", "z_max", "z_res"):
             _fail(
@@ -183,24 +141,7 @@ def check_config(cfg: DictConfig) -> None:
                 cfg.data.voxel[name],
                 "unknown key; allowed: z_min, z_max, z_res",
             )
-    check_target("loss.weights", cfg.loss.weights)
-    for name in cfg.loss:
-        if name not in ("weights", "hard_negative_ratio", "reduction"):
-            _fail(
-                f"loss.{name}",
-                cfg.loss[name],
-                "unknown key; allowed: weights, hard_negative_ratio, reduction",
-            )
-    if cfg.loss.get("reduction", "mean") not in ("sum", "mean"):
-        _fail("loss.reduction", cfg.loss.reduction, "allowed: sum (the paper's), mean")
-    if cfg.detection.get("operating_point", "recall") not in ("recall", "fixed"):
-        _fail(
-            "detection.operating_point",
-            cfg.detection.operating_point,
-            "allowed: recall (cut at the validation recall point), fixed (keep every detection "
-            ">= detection.score_threshold)",
-        )
-    _check_ranges(cfg)
+    _check_loss(cfg.loss)
     _check_trainer(cfg.trainer)
 
 
@@ -258,56 +199,62 @@ def _check_trainer(t: DictConfig) -> None:
         )
 
 
-def _check_ranges(cfg: DictConfig) -> None:
-    g = cfg.grid
-    for name in ("resolution", "z_res", "dt", "horizon"):
-        if g[name] <= 0:
-            _fail(f"grid.{name}", g[name], "must be > 0")
-    for axis in ("x", "y"):
-        cells = (g[f"{axis}_max"] - g[f"{axis}_min"]) / g.resolution
-        if abs(cells - round(cells)) > 1e-6 or round(cells) % 8:
+def _check_top_level(cfg: DictConfig) -> None:
+    for key in cfg:
+        if key not in TOP_LEVEL and key != "hydra":
             _fail(
-                f"grid.{axis}_max - grid.{axis}_min",
-                g[f"{axis}_max"] - g[f"{axis}_min"],
-                f"must be a multiple of 8 cells of {g.resolution} m (the backbone down-samples "
-                "by 8 inside and 4 at its output)",
+                str(key),
+                cfg[key],
+                f"unknown top-level key; allowed: {', '.join(sorted(TOP_LEVEL))}",
             )
-    steps = g.horizon / g.dt
-    if abs(steps - round(steps)) > 1e-6:
-        _fail("grid.horizon", g.horizon, f"must be a whole multiple of grid.dt = {g.dt}")
-    if g.num_sweeps < 1:
-        _fail("grid.num_sweeps", g.num_sweeps, "must be >= 1")
-    a = cfg.actor_grid
-    if a.height < 1 or a.width < 1 or a.resolution <= 0:
-        _fail("actor_grid", dict(a), "height, width >= 1 and resolution > 0 are required")
-    if cfg.optim.lr <= 0:
-        _fail("optim.lr", cfg.optim.lr, "must be > 0")
-    if cfg.match_radius <= 0:
-        _fail("match_radius", cfg.match_radius, "must be > 0 metres")
-    if not isinstance(cfg.get("resume", False), bool):
-        _fail("resume", cfg.resume, "expected bool (true: continue the newest run of this config)")
-    every = cfg.get("ckpt_every_n_steps", 0)
-    if not isinstance(every, int) or isinstance(every, bool) or every < 0:
-        _fail("ckpt_every_n_steps", every, "expected an int >= 0 (0: after validation only)")
-    if cfg.get("nan_policy", "stop") not in ("stop", "skip"):
-        _fail("nan_policy", cfg.nan_policy, "allowed: stop, skip")
-    if cfg.optimized_mode not in ("min", "max"):
-        _fail("optimized_mode", cfg.optimized_mode, "allowed: min, max")
-    d = cfg.detection
-    if not 0.0 <= d.score_threshold < 1.0:
-        _fail("detection.score_threshold", d.score_threshold, "must lie in [0, 1)")
-    for name in ("pos_radius", "nms_radius"):
-        if d[name] <= 0:
-            _fail(f"detection.{name}", d[name], "must be > 0 metres")
-    for name in ("max_detections", "pre_nms_top_k"):
-        if d[name] < 1:
-            _fail(f"detection.{name}", d[name], "must be >= 1")
-    if cfg.loss.hard_negative_ratio <= 0:
-        _fail("loss.hard_negative_ratio", cfg.loss.hard_negative_ratio, "must be > 0")
-    m = cfg.get("metrics") or {}
-    rp = m.get("recall_point")
-    if rp is not None and not 0.0 < rp < 1.0:
-        _fail("metrics.recall_point", rp, "must lie in (0, 1)")
-    for t in m.get("ap_thresholds", []):
-        if t <= 0:
-            _fail("metrics.ap_thresholds", list(m.ap_thresholds), "every threshold must be > 0 m")
+
+
+def check_block(key: str, node: DictConfig | None, cls: type, only_fields: bool = False) -> None:
+    """Keys, types and ranges of ``node`` against the dataclass ``cls``
+    (:mod:`pedpnp.runs.schema`); ``only_fields``: ignore ``node``'s other keys (the top level)."""
+    if node is None:
+        _fail(
+            key,
+            node,
+            f"missing; expected the keys {', '.join(f.name for f in dataclasses.fields(cls))}",
+        )
+    prefix = f"{key}." if key else ""
+    fields = {f.name for f in dataclasses.fields(cls)}
+    if only_fields:
+        node = OmegaConf.masked_copy(node, [k for k in node if k in fields])
+    check_dataclass(key, node, cls, prefix=prefix)
+    missing = sorted(fields - set(node))
+    if missing:
+        _fail(f"{prefix}{missing[0]}", None, f"missing; {key or 'the top level'} needs it")
+    cls(**OmegaConf.to_container(node, resolve=True))  # __post_init__: the ranges
+
+
+def _check_groups(cfg: DictConfig) -> None:
+    """Every group's node against its ``_target_``'s signature (``logger`` may be null)."""
+    for group in ("data", "model", "backbone", "curriculum", "trainer", "logger"):
+        node = cfg.get(group)
+        if node is None and group == "logger":
+            continue
+        if node is None or "_target_" not in node:
+            _fail(group, node, "missing its _target_ (pick an option of the config group)")
+        check_target(group, node)
+    for name, node in (cfg.get("callbacks") or {}).items():
+        if node is not None:
+            if "_target_" not in node:
+                _fail(f"callbacks.{name}", node, "missing its _target_")
+            check_target(f"callbacks.{name}", node)
+
+
+def _check_loss(loss: DictConfig) -> None:
+    check_target("loss.weights", loss.weights)
+    for name in loss:
+        if name not in ("weights", "hard_negative_ratio", "reduction"):
+            _fail(
+                f"loss.{name}",
+                loss[name],
+                "unknown key; allowed: weights, hard_negative_ratio, reduction",
+            )
+    if loss.get("reduction", "mean") not in ("sum", "mean"):
+        _fail("loss.reduction", loss.reduction, "allowed: sum (the paper's), mean")
+    if loss.hard_negative_ratio <= 0:
+        _fail("loss.hard_negative_ratio", loss.hard_negative_ratio, "must be > 0")

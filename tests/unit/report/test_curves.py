@@ -12,7 +12,7 @@ from pedpnp.report import curves
 
 
 def log_run(client, exp_id: str, variant: str, reduction: str, values: list[float]) -> str:
-    run = client.create_run(exp_id, tags={"variant": variant})
+    run = client.create_run(exp_id, tags={"experiment": variant})
     rid = run.info.run_id
     client.log_param(rid, "loss.reduction", reduction)
     for i, v in enumerate(values):

@@ -8,6 +8,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pytest
 
+from pedpnp.cli import figures as figures_cli
 from pedpnp.report import figures
 from pedpnp.report.evaldir import discover
 
@@ -97,7 +98,7 @@ def test_make_figures_writes_pngs_and_dvc_csvs(empty_eval, tmp_path, capsys) -> 
         fe.add(variant, 0, panels=1 if variant == "fcn" else 2)
     out = tmp_path / "figures"
     argv = ["--eval", str(fe.root), "--out", str(out)]
-    assert figures.main(argv) == 0
+    assert figures_cli.main(argv) == 0
     names = {p.name for p in out.iterdir()}
     for group in figures.GROUPS:
         for kind in ("pr", "reliability", "bev"):
@@ -121,7 +122,7 @@ def test_make_figures_writes_pngs_and_dvc_csvs(empty_eval, tmp_path, capsys) -> 
 def test_missing_curves_is_an_error_naming_it(fake_eval, tmp_path, capsys) -> None:
     (fake_eval.root / "stgat" / "seed0" / "curves.npz").unlink()
     argv = ["--eval", str(fake_eval.root), "--out", str(tmp_path / "f")]
-    assert figures.main(argv) == 2
+    assert figures_cli.main(argv) == 2
     assert "stgat/seed0/curves.npz is missing" in capsys.readouterr().err
 
 

@@ -12,7 +12,7 @@ from pedpnp.report.from_mlflow import export
 
 
 def _log(client: mlflow.MlflowClient, exp: str, variant: str, seed: int, ap: float, status: str):
-    run = client.create_run(exp, tags={"variant": variant, "seed": str(seed)})
+    run = client.create_run(exp, tags={"experiment": variant, "seed": str(seed)})
     client.log_metric(run.info.run_id, "test/scene_avg_map", ap)
     client.log_metric(run.info.run_id, "test/motion_nll", float("nan"))
     client.log_metric(run.info.run_id, "val/scene_avg_map", 0.99)
@@ -39,7 +39,7 @@ def test_export_writes_one_metrics_file_per_finished_variant_seed(tmp_path: Path
     assert "val/scene_avg_map" not in m and "scene_avg_map" in m
 
     _log(client, exp, "fcn", 0, 0.3, "FINISHED")
-    with pytest.raises(ReportError, match="two finished runs for variant fcn seed 0"):
+    with pytest.raises(ReportError, match="two finished runs for experiment fcn seed 0"):
         export(uri, "sweep", tmp_path / "eval2")
     export(uri, "sweep", tmp_path / "eval3", latest=True)
     assert load_metrics(tmp_path / "eval3/fcn/seed0/metrics.json")["scene_avg_map"] == 0.3

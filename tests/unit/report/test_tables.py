@@ -13,6 +13,7 @@ import pytest
 from scipy import stats
 from tests.helpers.paths import SHARED
 
+from pedpnp.cli import tables as tables_cli
 from pedpnp.report import tables
 from pedpnp.report.spec import TABLES
 
@@ -177,7 +178,7 @@ def test_csv_parses_back(built) -> None:
 
 def test_fallback_variant_fills_a_row_and_says_so(fake_eval, tmp_path, monkeypatch) -> None:
     spec = tables.TABLES[3]  # scheduled sampling: give its w/o SS row a fallback variant
-    row = dataclasses.replace(spec.rows[0], variants=("sagnn_gt", "sagnn_no_ss"))
+    row = dataclasses.replace(spec.rows[0], experiments=("sagnn_gt", "sagnn_no_ss"))
     patched = dataclasses.replace(spec, rows=(row, *spec.rows[1:]))
     monkeypatch.setitem(
         tables.TABLE_SETS, "simtown", (*tables.TABLES[:3], patched, *tables.TABLES[4:])
@@ -198,14 +199,14 @@ def test_fallback_variant_fills_a_row_and_says_so(fake_eval, tmp_path, monkeypat
 def test_cli_errors_name_the_file(fake_eval, tmp_path, capsys) -> None:
     missing = tmp_path / "nowhere.csv"
     args = ["--eval", str(fake_eval.root), "--out", str(tmp_path / "t")]
-    assert tables.main([*args, "--paper", str(missing)]) == 2
+    assert tables_cli.main([*args, "--paper", str(missing)]) == 2
     assert str(missing) in capsys.readouterr().err
     bad = fake_eval.root / "fcn" / "seed1" / "metrics.json"
     bad.write_text(json.dumps({"schema": "other/9"}))
-    assert tables.main([*args, "--paper", str(fake_eval.paper)]) == 2
+    assert tables_cli.main([*args, "--paper", str(fake_eval.paper)]) == 2
     assert f"{bad}: schema is 'other/9'" in capsys.readouterr().err
     bad.unlink()
-    assert tables.main([*args, "--paper", str(fake_eval.paper)]) == 2
+    assert tables_cli.main([*args, "--paper", str(fake_eval.paper)]) == 2
     assert f"{bad} is missing" in capsys.readouterr().err
     assert not (tmp_path / "t").exists()
 
@@ -214,7 +215,7 @@ def test_cli_writes_tables(shared_eval, tmp_path, capsys) -> None:
     out = tmp_path / "t"
     argv = ["--eval", str(shared_eval.root), "--out", str(out), "--paper", str(shared_eval.paper)]
     metrics = tmp_path / "metrics" / "tables.json"
-    assert tables.main([*argv, "--metrics", str(metrics)]) == 0
+    assert tables_cli.main([*argv, "--metrics", str(metrics)]) == 0
     err = capsys.readouterr().err
     assert "main: 4 of 6 rows evaluated" in err and "extra is in no table" in err
     assert (out / "main.tex").is_file() and not (out / "metrics.json").exists()
@@ -258,7 +259,7 @@ def test_nuscenes_tables_carry_the_papers_nuscenes_numbers(fake_eval, tmp_path) 
 def test_unknown_data_is_refused(fake_eval, tmp_path, capsys) -> None:
     args = ["--eval", str(fake_eval.root), "--out", str(tmp_path / "o"), "--data", "atg4d"]
     with pytest.raises(SystemExit) as exc:
-        tables.main([*args, "--paper", str(fake_eval.paper)])
+        tables_cli.main([*args, "--paper", str(fake_eval.paper)])
     assert exc.value.code == 2 and "invalid choice: 'atg4d'" in capsys.readouterr().err
     with pytest.raises(tables.ReportError, match="unknown data 'ucy'; allowed: simtown, nuscenes"):
         tables.make_tables(fake_eval.root, tmp_path / "o", fake_eval.paper, data="ucy")

@@ -51,7 +51,7 @@ BAD = [
 BAD_AT_BUILD = [
     (["loss.weights.scene=-1"], "scene must be >= 0"),
     (["curriculum.floor=0.5", "curriculum.start=0.2"], "floor"),
-    (["data.sim.horizon=2.2"], "horizon"),
+    (["data.spec.horizon=2.2"], "horizon"),
     (["data.sim.num_pedestrians=-3"], "num_pedestrians"),
     (["model=sagnn", "model.actor_scene=false"], "scene node"),
 ]

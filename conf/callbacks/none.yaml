@@ -1,0 +1,2 @@
+# No callbacks of ours (Lightning's own default checkpointing only): no resume, no per-step seeds.
+{}

@@ -1,4 +1,0 @@
-# @package _global_
-# Pipeline variant sagnn_no_scene: model=sagnn_no_scene, default loss and curriculum.
-defaults:
-  - override /model: sagnn_no_scene

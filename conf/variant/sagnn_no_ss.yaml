@@ -1,5 +1,0 @@
-# @package _global_
-# Pipeline variant: SA-GNN trained on detections from the first step (the paper's "w/o SS" row).
-defaults:
-  - override /model: sagnn
-  - override /curriculum: none

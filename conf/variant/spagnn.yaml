@@ -1,4 +1,0 @@
-# @package _global_
-# Pipeline variant spagnn: model=spagnn, default loss and curriculum.
-defaults:
-  - override /model: spagnn

@@ -1,4 +1,0 @@
-# @package _global_
-# Pipeline variant stgat: model=stgat, default loss and curriculum.
-defaults:
-  - override /model: stgat

@@ -1,0 +1,218 @@
+"""The typed top-level blocks of ``conf/config.yaml``: keys, types and allowed ranges.
+
+Each block (``optim``, ``detection``, ``grid``, ``actor_grid``, ``metrics``) and the top-level
+scalars (:class:`RunConfig`) is a dataclass whose fields are the block's keys, with their types;
+``__post_init__`` checks the ranges and raises :class:`ConfigError` with one message naming the
+key, the value and what is allowed. The values themselves live once, in ``conf/config.yaml`` (and
+the ``scale`` option that resizes them): the fields have no defaults. The dataclasses are stored in
+Hydra's ConfigStore (group ``schema``, :func:`register`) so a config may name them as schemas;
+:func:`pedpnp.runs.config_check.check_config` checks a composed config against them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+
+class ConfigError(ValueError):
+    """A config value that cannot work; the message names key, value and what is allowed."""
+
+
+def fail(key: str, value: Any, allowed: str) -> None:
+    """Raise :class:`ConfigError` as ``<key> = <value!r>: <allowed>``."""
+    raise ConfigError(f"{key} = {value!r}: {allowed}")
+
+
+def _positive(block: str, obj: Any, names: tuple[str, ...], unit: str = "") -> None:
+    for name in names:
+        if getattr(obj, name) <= 0:
+            fail(f"{block}{name}", getattr(obj, name), f"must be > 0{unit}")
+
+
+def _at_least_one(block: str, obj: Any, names: tuple[str, ...]) -> None:
+    for name in names:
+        if getattr(obj, name) < 1:
+            fail(f"{block}{name}", getattr(obj, name), "must be >= 1")
+
+
+def _one_of(key: str, value: Any, allowed: dict[str, str]) -> None:
+    if value not in allowed:
+        fail(key, value, "allowed: " + ", ".join(f"{k}{allowed[k]}" for k in allowed))
+
+
+@dataclass
+class RunConfig:
+    """The top-level scalars (the groups and blocks are checked on their own)."""
+
+    seed: int
+    experiment_name: str
+    optimized_metric: str
+    optimized_mode: str
+    match_radius: float
+    resume: bool
+    ckpt_every_n_steps: int
+    nan_policy: str
+
+    def __post_init__(self) -> None:
+        if self.match_radius <= 0:
+            fail("match_radius", self.match_radius, "must be > 0 metres")
+        if self.ckpt_every_n_steps < 0:
+            fail(
+                "ckpt_every_n_steps",
+                self.ckpt_every_n_steps,
+                "expected an int >= 0 (0: after validation only)",
+            )
+        _one_of("nan_policy", self.nan_policy, {"stop": "", "skip": ""})
+        _one_of("optimized_mode", self.optimized_mode, {"min": "", "max": ""})
+
+
+@dataclass
+class OptimConfig:
+    """``optim``: the optimiser."""
+
+    lr: float
+
+    def __post_init__(self) -> None:
+        _positive("optim.", self, ("lr",))
+
+
+@dataclass
+class DetectionConfig:
+    """``detection``: anchors, decoding and the operating point (:mod:`pedpnp.training.module`)."""
+
+    pos_radius: float
+    min_points: int
+    score_threshold: float
+    operating_point: str
+    nms_radius: float
+    pre_nms_top_k: int
+    max_detections: int
+    box_size: list[float]
+    header_width: int
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.score_threshold < 1.0:
+            fail("detection.score_threshold", self.score_threshold, "must lie in [0, 1)")
+        _positive("detection.", self, ("pos_radius", "nms_radius"), " metres")
+        _at_least_one("detection.", self, ("max_detections", "pre_nms_top_k"))
+        _one_of(
+            "detection.operating_point",
+            self.operating_point,
+            {
+                "recall": " (cut at the validation recall point)",
+                "fixed": " (keep every detection >= detection.score_threshold)",
+            },
+        )
+
+
+@dataclass
+class GridConfig:
+    """``grid``: the BEV input grid, the LiDAR sweeps and the forecast horizon."""
+
+    x_min: float
+    x_max: float
+    y_min: float
+    y_max: float
+    resolution: float
+    z_min: float
+    z_max: float
+    z_res: float
+    num_sweeps: int
+    horizon: float
+    dt: float
+
+    def __post_init__(self) -> None:
+        _positive("grid.", self, ("resolution", "z_res", "dt", "horizon"))
+        for axis in ("x", "y"):
+            extent = getattr(self, f"{axis}_max") - getattr(self, f"{axis}_min")
+            cells = extent / self.resolution
+            if abs(cells - round(cells)) > 1e-6 or round(cells) % 8:
+                fail(
+                    f"grid.{axis}_max - grid.{axis}_min",
+                    extent,
+                    f"must be a multiple of 8 cells of {self.resolution} m (the backbone "
+                    "down-samples by 8 inside and 4 at its output)",
+                )
+        steps = self.horizon / self.dt
+        if abs(steps - round(steps)) > 1e-6:
+            fail("grid.horizon", self.horizon, f"must be a whole multiple of grid.dt = {self.dt}")
+        _at_least_one("grid.", self, ("num_sweeps",))
+
+
+@dataclass
+class ActorGridConfig:
+    """``actor_grid``: the per-actor grid the motion heads forecast on."""
+
+    height: int
+    width: int
+    resolution: float
+    offset_x: float
+
+    def __post_init__(self) -> None:
+        if self.height < 1 or self.width < 1 or self.resolution <= 0:
+            fail(
+                "actor_grid",
+                dataclasses.asdict(self),
+                "height, width >= 1 and resolution > 0 are required",
+            )
+
+
+@dataclass
+class MetricsConfig:
+    """``metrics``: what validation and test compute (:mod:`pedpnp.metrics`)."""
+
+    ap_thresholds: list[float]
+    recall_point: float
+    calibration_bins: int
+    ap_bins: int
+    min_rmse_top_m: int
+    figures_every_n_epochs: int
+    num_panels: int
+    dt: float
+    coverage_threshold: float
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.recall_point < 1.0:
+            fail("metrics.recall_point", self.recall_point, "must lie in (0, 1)")
+        if any(t <= 0 for t in self.ap_thresholds):
+            fail("metrics.ap_thresholds", self.ap_thresholds, "every threshold must be > 0 m")
+        _at_least_one("metrics.", self, ("calibration_bins", "ap_bins", "min_rmse_top_m"))
+
+
+#: The typed blocks, by top-level key.
+BLOCKS: dict[str, type] = {
+    "optim": OptimConfig,
+    "detection": DetectionConfig,
+    "grid": GridConfig,
+    "actor_grid": ActorGridConfig,
+    "metrics": MetricsConfig,
+}
+#: The config groups of ``conf/`` that the composed config holds (checked by their ``_target_``).
+GROUPS = (
+    "paths",
+    "data",
+    "model",
+    "backbone",
+    "loss",
+    "curriculum",
+    "trainer",
+    "callbacks",
+    "logger",
+)
+#: Every key a composed training config may have at the top (besides ``hydra``).
+TOP_LEVEL = frozenset({f.name for f in dataclasses.fields(RunConfig)} | set(BLOCKS) | set(GROUPS))
+
+
+def register() -> None:
+    """Store the dataclasses in Hydra's ConfigStore as ``schema/<block>`` (and ``schema/run``)."""
+    from hydra.core.config_store import ConfigStore
+
+    cs = ConfigStore.instance()
+    cs.store(group="schema", name="run", node=RunConfig)
+    for key, cls in BLOCKS.items():
+        cs.store(group="schema", name=key, node=cls)
+
+
+register()
