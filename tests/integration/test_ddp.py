@@ -13,7 +13,7 @@ from pathlib import Path
 
 import mlflow
 import pytest
-from hydra import compose, initialize_config_dir
+from tests.helpers.config import compose_config
 from tests.helpers.paths import CONF
 from torch import nn
 
@@ -120,8 +120,7 @@ def test_ddp_test_metrics_equal_one_process_evaluation(ddp_run, tmp_path):
 
 
 def _cfg(*overrides: str):
-    with initialize_config_dir(version_base="1.3", config_dir=str(CONF)):
-        return compose("config", overrides=list(overrides))
+    return compose_config(*overrides)
 
 
 def test_ddp_configs_compose_and_one_process_is_refused():

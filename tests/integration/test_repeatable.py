@@ -12,7 +12,7 @@ import time
 from pathlib import Path
 
 import torch
-from tests.helpers.paths import CONF
+from tests.helpers.config import compose_config
 
 from pedpnp.data.simtown import SimConfig, write_split
 
@@ -91,12 +91,9 @@ def _index_backward(src: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
 def test_default_trainer_makes_index_backward_deterministic():
     """Without ``trainer.deterministic`` the CPU kernel accumulates with atomic adds on several
     threads, and two runs of one seed at scale=cpu drifted apart after five steps."""
-    from hydra import compose, initialize_config_dir
     from hydra.utils import instantiate
 
-    conf = CONF
-    with initialize_config_dir(version_base="1.3", config_dir=str(conf)):
-        cfg = compose("config", overrides=["scale=smoke"])
+    cfg = compose_config("scale=smoke")
     was = (
         torch.are_deterministic_algorithms_enabled(),
         torch.is_deterministic_algorithms_warn_only_enabled(),

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
+from tests.helpers.config import compose_config
 from tests.helpers.paths import CONF
 
 from pedpnp.core.amp import full_precision, upcast
@@ -65,10 +65,7 @@ def smoke_batches(tmp_path_factory):
 
 
 def smoke_config(model: str, cache: Path):
-    with initialize_config_dir(version_base="1.3", config_dir=str(CONF)):
-        return compose(
-            "config", overrides=[f"model={model}", "scale=smoke", f"data.cache_dir={cache}"]
-        )
+    return compose_config(f"model={model}", "scale=smoke", f"data.cache_dir={cache}")
 
 
 def run(model: str, cache: Path, train_batch, test_batch, autocast: bool) -> dict:

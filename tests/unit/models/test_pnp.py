@@ -9,7 +9,7 @@ import sys
 import torch
 from omegaconf import OmegaConf
 from tests.helpers import factories
-from tests.helpers.factories import make_batch, module_kwargs
+from tests.helpers.factories import module_kwargs
 
 from pedpnp.core.geometry import BEVGrid
 from pedpnp.core.paths import CONF_DIR
@@ -31,10 +31,10 @@ def make_net(**detection) -> PnPNet:
     )
 
 
-def test_a_batch_runs_through_the_network_with_the_expected_shapes():
+def test_a_batch_runs_through_the_network_with_the_expected_shapes(tiny_batch):
     torch.manual_seed(0)
     net = make_net(score_threshold=0.0).eval()
-    batch = make_batch()
+    batch = tiny_batch
     with torch.no_grad():
         pred = net.predict(batch)
     assert isinstance(pred, Prediction)
@@ -49,10 +49,10 @@ def test_a_batch_runs_through_the_network_with_the_expected_shapes():
     assert torch.equal(pred.detections_all.scores, det.scores)  # no operating point found yet
 
 
-def test_the_operating_point_cuts_what_the_head_sees():
+def test_the_operating_point_cuts_what_the_head_sees(tiny_batch):
     torch.manual_seed(0)
     net = make_net(score_threshold=0.0).eval()
-    batch = make_batch()
+    batch = tiny_batch
     with torch.no_grad():
         everything = net.predict(batch).detections_all
         tau = float(everything.scores.median())

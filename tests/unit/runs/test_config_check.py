@@ -4,8 +4,7 @@ import subprocess
 import sys
 
 import pytest
-from hydra import compose, initialize_config_dir
-from tests.helpers.paths import CONF
+from tests.helpers.config import compose_config
 
 from pedpnp.runs.config_check import ConfigError, check_config
 from pedpnp.training.factory import build
@@ -58,15 +57,13 @@ BAD_AT_BUILD = [
 
 
 def composed(overrides: list[str]):
-    with initialize_config_dir(version_base="1.3", config_dir=str(CONF)):
-        return compose("config", overrides=["scale=smoke", *overrides])
+    return compose_config("scale=smoke", *overrides)
 
 
 def test_the_shipped_configs_pass():
     for model in ("fcn", "fcn_coordconv", "sagnn_no_scene", "sagnn_no_s2a", "sagnn"):
         for scale in ("smoke", "cpu", "paper"):
-            with initialize_config_dir(version_base="1.3", config_dir=str(CONF)):
-                check_config(compose("config", overrides=[f"model={model}", f"scale={scale}"]))
+            check_config(compose_config(f"model={model}", f"scale={scale}"))
 
 
 @pytest.mark.parametrize(("overrides", "message"), BAD, ids=[" ".join(o) for o, _ in BAD])
@@ -78,8 +75,8 @@ def test_bad_config_is_refused_with_a_named_message(overrides, message):
 
 
 @pytest.mark.parametrize(("overrides", "message"), BAD_AT_BUILD)
-def test_bad_values_are_refused_when_built(overrides, message):
-    cfg = composed(overrides)
+def test_bad_values_are_refused_when_built(cfg_smoke, overrides, message):
+    cfg = cfg_smoke(*overrides)  # its own cache folder: a build that got further writes nothing here
     check_config(cfg)
     with pytest.raises(Exception) as err:
         build(cfg)

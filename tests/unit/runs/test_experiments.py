@@ -4,16 +4,13 @@ params.yaml trains exactly the tables' rows."""
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import pytest
 import yaml
 from hydra import compose, initialize_config_dir
+from tests.helpers.paths import CONF, ROOT
 
 from pedpnp.report import spec
 
-ROOT = Path(__file__).resolve().parents[3]
-CONF = ROOT / "conf"
 SHIPPED = sorted(p.stem for p in (CONF / "experiment").glob("*.yaml"))
 
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 import ast
 import re
 from importlib import import_module
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[3]
+from tests.helpers.paths import ROOT
+
 SRC = ROOT / "src" / "pedpnp"
 #: ``python -m pedpnp.train`` etc.: one-line spellings of the cli modules (README, dvc.yaml).
 SPELLINGS = {"train.py", "evaluate.py", "simulate.py"}

@@ -5,23 +5,20 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-from hydra import compose, initialize_config_dir
 from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.loggers import CSVLogger
 from omegaconf import OmegaConf
+from tests.helpers.config import compose_config
 
 from pedpnp.cli.train import make_callbacks, make_logger
 from pedpnp.runs.logger import ResilientMLFlowLogger
 from pedpnp.runs.resume import config_hash
 from pedpnp.training.callbacks import FigureLogger, ResumeCheckpoint, StepSeeds
 
-CONF = Path(__file__).resolve().parents[3] / "conf"
-
 
 def composed(tmp_path: Path, *overrides: str, out: str = "run"):
     paths = [f"paths.output_dir={tmp_path}/{out}", f"paths.root_dir={tmp_path}"]
-    with initialize_config_dir(version_base="1.3", config_dir=str(CONF)):
-        return compose("config", overrides=["scale=smoke", *paths, *overrides])
+    return compose_config("scale=smoke", *paths, *overrides)
 
 
 def test_default_callbacks_resume_and_keep_the_best(tmp_path: Path) -> None:
