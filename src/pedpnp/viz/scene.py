@@ -3,52 +3,46 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from pedpnp.core.geometry import box_corners
 from pedpnp.data.types import BITS, OCC_PARKED, RawFrame
 
+#: RGB of the map channels drawn (later channels paint over earlier ones).
+MAP_COLOURS = {
+    "road": (0.80, 0.80, 0.80),
+    "driving_lane": (0.72, 0.72, 0.74),
+    "parking": (0.78, 0.74, 0.66),
+    "driveway": (0.85, 0.75, 0.55),
+    "sidewalk": (0.93, 0.90, 0.80),
+    "crosswalk": (1.0, 1.0, 1.0),
+    "intersection": (0.68, 0.68, 0.72),
+    "signal_green": (0.55, 0.90, 0.55),
+    "signal_red": (0.95, 0.60, 0.60),
+    "building": (0.55, 0.45, 0.40),
+    "lane_divider": (0.95, 0.85, 0.2),
+    "lane_boundary": (1.0, 1.0, 1.0),
+    "stop_line": (1.0, 1.0, 1.0),
+}
 
-def plot_frame(frame: RawFrame, path: str | Path, few: int = 10) -> Path:
-    """Write a BEV PNG of ``frame`` (ego frame, x right, y up) to ``path`` and return it.
 
-    Shows the map (a colour per channel), the LiDAR points (t0 sweep dark, older sweeps light), the
-    occluders (parked cars grey, moving cars blue), and every labelled pedestrian as a circle
-    coloured by its t0 point count (green >= ``few``, orange 1..few-1, red 0) with its future as a
-    line; crossers are marked ``x``, jaywalkers ``J``, group members joined to nothing but ringed.
-    """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.patches import Polygon
-
-    g = frame.meta.get("grid")
-    x0, x1, y0, y1 = g[:4] if g else (-20, 20, -20, 20)
+def _map_image(frame: RawFrame) -> np.ndarray:
+    """``(H, W, 3)`` RGB of the frame's map channels on a light grey background."""
     names = frame.meta.get("map_channels", [])
-    colours = {
-        "road": (0.80, 0.80, 0.80),
-        "driving_lane": (0.72, 0.72, 0.74),
-        "parking": (0.78, 0.74, 0.66),
-        "driveway": (0.85, 0.75, 0.55),
-        "sidewalk": (0.93, 0.90, 0.80),
-        "crosswalk": (1.0, 1.0, 1.0),
-        "intersection": (0.68, 0.68, 0.72),
-        "signal_green": (0.55, 0.90, 0.55),
-        "signal_red": (0.95, 0.60, 0.60),
-        "building": (0.55, 0.45, 0.40),
-        "lane_divider": (0.95, 0.85, 0.2),
-        "lane_boundary": (1.0, 1.0, 1.0),
-        "stop_line": (1.0, 1.0, 1.0),
-    }
     h, w = frame.map.shape[1:] if frame.map.ndim == 3 else (1, 1)
     img = np.ones((h, w, 3)) * 0.97
     for i, name in enumerate(names):  # later channels paint over earlier ones
-        if name in colours and i < frame.map.shape[0]:
-            img[frame.map[i] > 0] = colours[name]
-    fig, ax = plt.subplots(figsize=(9, 9), dpi=110)
-    ax.imshow(img, origin="lower", extent=(x0, x1, y0, y1), interpolation="nearest")
+        if name in MAP_COLOURS and i < frame.map.shape[0]:
+            img[frame.map[i] > 0] = MAP_COLOURS[name]
+    return img
+
+
+def _draw_scene(ax: Any, frame: RawFrame) -> None:
+    """LiDAR points (t0 sweep by height, older sweeps light), occluders and the ego."""
+    from matplotlib.patches import Polygon
+
     p = frame.points
     old = p[p[:, 3] > 0]
     now = p[p[:, 3] == 0]
@@ -64,6 +58,12 @@ def plot_frame(frame: RawFrame, path: str | Path, few: int = 10) -> Path:
         ax.add_patch(Polygon(ego, fc="#222", ec="k"))
     else:
         ax.plot([0], [0], "k^", ms=9)
+
+
+def _draw_pedestrians(ax: Any, frame: RawFrame, few: int) -> None:
+    """Each labelled pedestrian: a circle coloured by point count, its future, behaviour tags."""
+    import matplotlib.pyplot as plt
+
     beh = frame.extras.get("behaviour", np.zeros(len(frame.gt_boxes), np.uint8))
     for i, box in enumerate(frame.gt_boxes):
         n = int(frame.gt_num_points[i])
@@ -78,6 +78,11 @@ def plot_frame(frame: RawFrame, path: str | Path, few: int = 10) -> Path:
         tag += "w" if beh[i] & BITS["waiting"] else ""
         if tag:
             ax.text(box[0] + 0.4, box[1] + 0.4, tag, fontsize=7, color="k")
+
+
+def _finish_axes(ax: Any, frame: RawFrame, few: int, extent: tuple[float, ...]) -> None:
+    """Limits, axis labels and the title (counts and legend)."""
+    x0, x1, y0, y1 = extent
     ax.set_xlim(x0, x1)
     ax.set_ylim(y0, y1)
     ax.set_aspect("equal")
@@ -92,6 +97,29 @@ def plot_frame(frame: RawFrame, path: str | Path, few: int = 10) -> Path:
         fontsize=7,
         wrap=True,
     )
+
+
+def plot_frame(frame: RawFrame, path: str | Path, few: int = 10) -> Path:
+    """Write a BEV PNG of ``frame`` (ego frame, x right, y up) to ``path`` and return it.
+
+    Shows the map (a colour per channel), the LiDAR points (t0 sweep dark, older sweeps light), the
+    occluders (parked cars grey, moving cars blue), and every labelled pedestrian as a circle
+    coloured by its t0 point count (green >= ``few``, orange 1..few-1, red 0) with its future as a
+    line; crossers are marked ``x``, jaywalkers ``J``, group members joined to nothing but ringed.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    g = frame.meta.get("grid")
+    x0, x1, y0, y1 = g[:4] if g else (-20, 20, -20, 20)
+    img = _map_image(frame)
+    fig, ax = plt.subplots(figsize=(9, 9), dpi=110)
+    ax.imshow(img, origin="lower", extent=(x0, x1, y0, y1), interpolation="nearest")
+    _draw_scene(ax, frame)
+    _draw_pedestrians(ax, frame, few)
+    _finish_axes(ax, frame, few, (x0, x1, y0, y1))
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, bbox_inches="tight")

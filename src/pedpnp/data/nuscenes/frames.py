@@ -25,14 +25,115 @@ from the futures by :class:`~pedpnp.data.datamodule.FrameDataset` on the scene g
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
-from pedpnp.core.geometry import BEVGrid, quaternion_to_matrix, wrap_angle
+from pedpnp.core.geometry import BEVGrid, Rigid, quaternion_to_matrix, wrap_angle
 from pedpnp.data.cache import quantise_points
 from pedpnp.data.types import RawFrame
 
 from .maps import MAP_CHANNELS, MapExpansion
 from .tables import LIDAR_CHANNEL, NuScenesDB, NuScenesError, read_lidar
+
+
+def _keyframes(db: NuScenesDB, scene_name: str) -> tuple[list[dict], list[dict]]:
+    """The scene's samples, in order, and the ``LIDAR_TOP`` keyframe sample_data of each."""
+    scene = db.scenes[scene_name]
+    samples = db.scene_samples.get(scene["token"], [])
+    if not samples:
+        raise NuScenesError(f"{db.folder / 'sample.json'}: scene {scene_name} has no samples")
+    kf = []
+    for s in samples:
+        if s["token"] not in db.keyframe_lidar:
+            raise NuScenesError(
+                f"{db.folder / 'sample_data.json'}: sample {s['token']} of {scene_name} has no "
+                f"{LIDAR_CHANNEL} keyframe"
+            )
+        kf.append(db.keyframe_lidar[s["token"]])
+    return samples, kf
+
+
+@dataclass
+class _Tracks:
+    """Pedestrian tracks over a scene's K keyframes and P instances (sorted by token): centres
+    ``(K, P, 3)``, rotations ``(K, P, 4)``, sizes ``(K, P, 3)``, point counts and validity ``(K, P)``."""
+
+    pos: np.ndarray
+    quat: np.ndarray
+    size: np.ndarray
+    npts: np.ndarray
+    valid: np.ndarray
+
+
+def _pedestrian_tracks(db: NuScenesDB, samples: list[dict]) -> _Tracks:
+    """The :class:`_Tracks` of the pedestrian annotations of ``samples``."""
+    index = {s["token"]: k for k, s in enumerate(samples)}
+    anns = [a for s in samples for a in db.pedestrians.get(s["token"], [])]
+    inst = sorted({a["instance_token"] for a in anns})
+    ii = {t: i for i, t in enumerate(inst)}
+    K, P = len(samples), len(inst)
+    pos, quat = np.zeros((K, P, 3)), np.tile([1.0, 0, 0, 0], (K, P, 1))
+    size, npts, valid = np.zeros((K, P, 3)), np.zeros((K, P), np.int64), np.zeros((K, P), bool)
+    if anns:
+        k = np.array([index[a["sample_token"]] for a in anns])
+        i = np.array([ii[a["instance_token"]] for a in anns])
+        pos[k, i] = np.array([a["translation"] for a in anns], float)
+        quat[k, i] = np.array([a["rotation"] for a in anns], float)
+        size[k, i] = np.array([a["size"] for a in anns], float)
+        npts[k, i] = np.array([a["num_lidar_pts"] for a in anns], np.int64)
+        valid[k, i] = True
+    return _Tracks(pos, quat, size, npts, valid)
+
+
+def _keyframe_points(
+    db: NuScenesDB,
+    keyframe: dict,
+    e0: Rigid,
+    grid: BEVGrid,
+    num_sweeps: int,
+    sweep_stride: int,
+    min_point_range: float,
+) -> np.ndarray:
+    """Points ``(P, 4)`` of a keyframe's sweeps: each sweep sensor -> ego(t_s) -> global -> ego(t0),
+    one matrix per sweep; inside the grid, snapped."""
+    parts = []
+    for s, sd in enumerate(db.sweep_chain(keyframe, num_sweeps, sweep_stride)):
+        raw = read_lidar(db.root / sd["filename"])
+        raw = raw[np.hypot(raw[:, 0], raw[:, 1]) >= min_point_range]
+        to_e0 = e0.inverse() @ db.ego(sd) @ db.sensor(sd)
+        xyz = to_e0.apply(raw[:, :3].astype(np.float64))
+        xyz = xyz[grid.contains(xyz[:, :2])]
+        parts.append(np.concatenate([xyz, np.full((len(xyz), 1), float(s))], 1))
+    points = quantise_points(np.concatenate(parts, 0))
+    return points[grid.contains(points[:, :2])]
+
+
+def _keyframe_labels(
+    tr: _Tracks, k: int, e0: Rigid, grid: BEVGrid, steps: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Labels at keyframe ``k``: instance indices ``(N,)``, boxes ``(N, 5)``, futures ``(N, T, 2)``
+    (the annotation at keyframe ``k + step``, else the last valid position) and validity ``(T, N)``."""
+    K, num_future = tr.valid.shape[0], len(steps)
+    pos = tr.pos
+    cand = np.flatnonzero(tr.valid[k])
+    c0 = e0.apply_inverse(pos[k, cand])
+    lab = cand[grid.contains(c0[:, :2])]
+    c0 = e0.apply_inverse(pos[k, lab])
+    forward = quaternion_to_matrix(tr.quat[k, lab])[..., 0] @ e0.R  # box x axis in the ego frame
+    heading = np.arctan2(forward[:, 1], forward[:, 0])
+    boxes = np.stack(
+        [c0[:, 0], c0[:, 1], wrap_angle(heading), tr.size[k, lab, 1], tr.size[k, lab, 0]], -1
+    )
+    fk = k + steps
+    inb = fk < K
+    fkc = np.minimum(fk, K - 1)
+    fv = tr.valid[fkc][:, lab] & inb[:, None]  # (T, N)
+    track = np.concatenate([pos[k, lab][None], pos[fkc][:, lab]], 0)  # (T + 1, N, 3)
+    last = np.maximum.accumulate(np.where(fv, np.arange(1, num_future + 1)[:, None], 0), 0)
+    filled = np.take_along_axis(track, last[..., None], 0)  # (T, N, 3)
+    fut = e0.apply_inverse(filled)[..., :2].transpose(1, 0, 2)
+    return lab, boxes, fut, fv
 
 
 def scene_frames(
@@ -50,69 +151,15 @@ def scene_frames(
 ) -> list[RawFrame]:
     """The frames of one scene (see the module docstring); ``future_step`` keyframes per future
     step (``dt / 0.5 s``). Shapes follow :class:`~pedpnp.data.types.RawFrame`."""
-    scene = db.scenes[scene_name]
-    samples = db.scene_samples.get(scene["token"], [])
-    if not samples:
-        raise NuScenesError(f"{db.folder / 'sample.json'}: scene {scene_name} has no samples")
-    kf = []
-    for s in samples:
-        if s["token"] not in db.keyframe_lidar:
-            raise NuScenesError(
-                f"{db.folder / 'sample_data.json'}: sample {s['token']} of {scene_name} has no "
-                f"{LIDAR_CHANNEL} keyframe"
-            )
-        kf.append(db.keyframe_lidar[s["token"]])
-    # pedestrian tracks over the scene's K keyframes and P instances: (K, P, ...)
-    index = {s["token"]: k for k, s in enumerate(samples)}
-    anns = [a for s in samples for a in db.pedestrians.get(s["token"], [])]
-    inst = sorted({a["instance_token"] for a in anns})
-    ii = {t: i for i, t in enumerate(inst)}
-    K, P = len(samples), len(inst)
-    pos, quat = np.zeros((K, P, 3)), np.tile([1.0, 0, 0, 0], (K, P, 1))
-    size, npts, valid = np.zeros((K, P, 3)), np.zeros((K, P), np.int64), np.zeros((K, P), bool)
-    if anns:
-        k = np.array([index[a["sample_token"]] for a in anns])
-        i = np.array([ii[a["instance_token"]] for a in anns])
-        pos[k, i] = np.array([a["translation"] for a in anns], float)
-        quat[k, i] = np.array([a["rotation"] for a in anns], float)
-        size[k, i] = np.array([a["size"] for a in anns], float)
-        npts[k, i] = np.array([a["num_lidar_pts"] for a in anns], np.int64)
-        valid[k, i] = True
+    samples, kf = _keyframes(db, scene_name)
+    tracks = _pedestrian_tracks(db, samples)
     steps = np.arange(1, num_future + 1) * future_step
     t_first = samples[0]["timestamp"]
     frames = []
-    for k in range(0, K, keyframe_stride):
+    for k in range(0, len(samples), keyframe_stride):
         e0 = db.ego(kf[k])
-        # LiDAR: each sweep sensor -> ego(t_s) -> global -> ego(t0), one matrix per sweep
-        parts = []
-        for s, sd in enumerate(db.sweep_chain(kf[k], num_sweeps, sweep_stride)):
-            raw = read_lidar(db.root / sd["filename"])
-            raw = raw[np.hypot(raw[:, 0], raw[:, 1]) >= min_point_range]
-            to_e0 = e0.inverse() @ db.ego(sd) @ db.sensor(sd)
-            xyz = to_e0.apply(raw[:, :3].astype(np.float64))
-            xyz = xyz[grid.contains(xyz[:, :2])]
-            parts.append(np.concatenate([xyz, np.full((len(xyz), 1), float(s))], 1))
-        points = quantise_points(np.concatenate(parts, 0))
-        points = points[grid.contains(points[:, :2])]
-        # labels at t0
-        cand = np.flatnonzero(valid[k])
-        c0 = e0.apply_inverse(pos[k, cand])
-        lab = cand[grid.contains(c0[:, :2])]
-        c0 = e0.apply_inverse(pos[k, lab])
-        forward = quaternion_to_matrix(quat[k, lab])[..., 0] @ e0.R  # box x axis in the ego frame
-        heading = np.arctan2(forward[:, 1], forward[:, 0])
-        boxes = np.stack(
-            [c0[:, 0], c0[:, 1], wrap_angle(heading), size[k, lab, 1], size[k, lab, 0]], -1
-        )
-        # futures: the annotation at keyframe k + step, else the last valid position
-        fk = k + steps
-        inb = fk < K
-        fkc = np.minimum(fk, K - 1)
-        fv = valid[fkc][:, lab] & inb[:, None]  # (T, N)
-        track = np.concatenate([pos[k, lab][None], pos[fkc][:, lab]], 0)  # (T + 1, N, 3)
-        last = np.maximum.accumulate(np.where(fv, np.arange(1, num_future + 1)[:, None], 0), 0)
-        filled = np.take_along_axis(track, last[..., None], 0)  # (T, N, 3)
-        fut = e0.apply_inverse(filled)[..., :2].transpose(1, 0, 2)
+        points = _keyframe_points(db, kf[k], e0, grid, num_sweeps, sweep_stride, min_point_range)
+        lab, boxes, fut, fv = _keyframe_labels(tracks, k, e0, grid, steps)
         yaw0 = float(np.arctan2(e0.R[1, 0], e0.R[0, 0]))
         frame = RawFrame(
             points=points,
@@ -124,7 +171,7 @@ def scene_frames(
             gt_boxes=boxes.reshape(-1, 5).astype(np.float32),
             gt_future=np.ascontiguousarray(fut.reshape(len(lab), num_future, 2), np.float32),
             gt_future_valid=np.ascontiguousarray(fv.T, bool),
-            gt_num_points=npts[k, lab].astype(np.int32),
+            gt_num_points=tracks.npts[k, lab].astype(np.int32),
             meta={
                 "scene_id": int(scene_id),
                 "t0": round((samples[k]["timestamp"] - t_first) * 1e-6, 6),

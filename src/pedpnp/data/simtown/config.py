@@ -105,6 +105,13 @@ class SimConfig(SimKnobs, FrameSpec):
         self._check_knobs()
 
     def _check_knobs(self) -> None:
+        """Raise a ValueError naming the first knob out of range."""
+        self._check_counts()
+        self._check_probabilities()
+        self._check_sensor()
+
+    def _check_counts(self) -> None:
+        """Counts are whole numbers, times whole multiples of the simulation step."""
         for name in ("frames_per_scene", "beams", "azimuth_steps"):
             v = getattr(self, name)
             if int(v) != v or v < 1:
@@ -115,6 +122,9 @@ class SimConfig(SimKnobs, FrameSpec):
                 raise ValueError(f"SimConfig: {name}={v!r} must be a non-negative integer")
         for name in ("sweep_dt", "dt", "horizon", "frame_stride"):
             sim_steps(name, getattr(self, name))
+
+    def _check_probabilities(self) -> None:
+        """Rates are non-negative, probabilities in [0, 1], the ego speed range ordered."""
         if self.spawn_rate < 0:
             raise ValueError(f"SimConfig: spawn_rate={self.spawn_rate!r} must be >= 0")
         for name in ("crossing_prob", "standing_prob", "jaywalk_prob", "group_prob"):
@@ -129,6 +139,9 @@ class SimConfig(SimKnobs, FrameSpec):
             raise ValueError(
                 f"SimConfig: ego_speed={self.ego_speed!r} must be [min, max] with 0 <= min <= max"
             )
+
+    def _check_sensor(self) -> None:
+        """The LiDAR's field of view, range, height and noise are physical."""
         if not -90.0 < self.fov_down < self.fov_up < 90.0:
             raise ValueError(
                 f"SimConfig: fov_down={self.fov_down!r}, fov_up={self.fov_up!r} must satisfy "

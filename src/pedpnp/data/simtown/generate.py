@@ -63,6 +63,123 @@ def timeline(cfg: SimConfig) -> Timeline:
     return Timeline(t0, sweeps, future, int(future.max()) + 1)
 
 
+@dataclass
+class _Render:
+    """What every frame of a rendered scene shares: config, world, tracks, ego poses ``(steps,
+    3)``, moving cars ``(steps, M, 6)``, the timeline, the sweeps by step and group sizes."""
+
+    cfg: SimConfig
+    world: World
+    peds: PedTracks
+    ego: np.ndarray
+    cars: np.ndarray
+    tl: Timeline
+    sweeps: dict[int, tuple[np.ndarray, np.ndarray]]
+    group_size: np.ndarray
+
+
+def _render_sweeps(sc: _Render, rng: np.random.Generator) -> None:
+    """Ray-cast each sweep time once into ``sc.sweeps`` (world points, per-pedestrian counts)."""
+    n = sc.peds.radius.shape[0]
+    for s in np.unique(sc.tl.sweeps):  # each sweep time once, shared across frames
+        cyl, idx = sc.peds.cylinders(int(s))
+        boxes = np.concatenate([sc.world.boxes, sc.cars[int(s)]], 0)
+        pts, cnt = render_sweep(sc.cfg.lidar, sc.ego[s], boxes, cyl, rng)
+        counts = np.zeros(n, np.int32)
+        counts[idx] = cnt
+        sc.sweeps[int(s)] = (pts, counts)
+
+
+def _frame_points(sc: _Render, f: int, e0: np.ndarray) -> np.ndarray:
+    """Frame ``f``'s points ``(P, 4)``: its sweeps in the t0 ego frame, inside the grid, snapped."""
+    grid = sc.cfg.grid
+    parts = []
+    for k, s in enumerate(sc.tl.sweeps[f]):
+        pw = sc.sweeps[int(s)][0]
+        xy = world_to_ego(pw[:, :2], e0)
+        inside = grid.contains(xy)
+        sweep_col = np.full((int(inside.sum()), 1), float(k))
+        parts.append(np.concatenate([xy[inside], pw[inside, 2:3], sweep_col], 1))
+    raw = np.concatenate(parts, 0)
+    points = np.empty(raw.shape, np.float32)
+    points[:, :3] = quantise(raw[:, :3])
+    points[:, 3] = raw[:, 3]
+    return points[grid.contains(points[:, :2])]  # again: snapping can reach the border
+
+
+def _behaviour(sc: _Render, s0: int, lab: np.ndarray) -> np.ndarray:
+    """Behaviour bits ``(N,)`` of pedestrians ``lab`` at step ``s0``: the tracks' own, group, and
+    occlusion by geometry (segment sensor -> centroid vs parked, moving, building footprints)."""
+    peds, world = sc.peds, sc.world
+    beh = peds.behaviour[s0, lab].astype(np.uint8)
+    beh = beh | np.where(sc.group_size[lab] > 1, B_GROUP, 0).astype(np.uint8)
+    sensor, cen = sc.ego[s0][:2], peds.xy[s0, lab]
+    for bit, bx in (
+        (B_BEHIND_PARKED, world.cars),
+        (B_BEHIND_MOVING, sc.cars[int(s0)]),
+        (B_BEHIND_BUILDING, world.buildings),
+    ):
+        near = np.hypot(bx[:, 0] - sensor[0], bx[:, 1] - sensor[1]) < sc.cfg.max_range + 30
+        hit = segment_hits_boxes(sensor, cen, bx[near]).any(1)
+        beh = beh | np.where(hit, bit, 0).astype(np.uint8)
+    return beh
+
+
+def _occluders(sc: _Render, s0: int, e0: np.ndarray) -> np.ndarray:
+    """Parked and moving cars ``(K, 7)`` in the ego frame (kind last), within 5 m of the grid."""
+    grid, world, cars = sc.cfg.grid, sc.world, sc.cars
+    occ = np.concatenate(
+        [
+            np.concatenate([world.cars, np.full((len(world.cars), 1), OCC_PARKED)], 1),
+            np.concatenate([cars[int(s0)], np.full((cars.shape[1], 1), OCC_MOVING)], 1),
+        ],
+        0,
+    )
+    occ[:, :6] = boxes_to_ego(occ[:, :6], e0)
+    keep = (
+        (occ[:, 0] > grid.x_min - 5)
+        & (occ[:, 0] < grid.x_max + 5)
+        & (occ[:, 1] > grid.y_min - 5)
+        & (occ[:, 1] < grid.y_max + 5)
+    )
+    return occ[keep]
+
+
+def _sim_frame(sc: _Render, f: int, scene_id: int) -> RawFrame:
+    """Frame ``f`` of the scene (not yet validated)."""
+    grid, peds, tl = sc.cfg.grid, sc.peds, sc.tl
+    s0 = tl.t0[f]
+    e0 = sc.ego[s0]
+    xy0 = world_to_ego(peds.xy[s0], e0)
+    lab = np.flatnonzero(peds.alive[s0] & grid.contains(xy0))
+    size = 2 * peds.radius[lab]
+    heading = wrap_angle(peds.heading[s0, lab] - e0[2])
+    gt_boxes = np.stack([xy0[lab, 0], xy0[lab, 1], heading, size, size], -1)
+    fut = world_to_ego(peds.xy[tl.future[f]][:, lab], e0)  # (T, N, 2)
+    valid = peds.alive[tl.future[f]][:, lab]
+    return RawFrame(
+        points=_frame_points(sc, f, e0),
+        map=rasterize_map(sc.world, grid, e0, t=float(s0) * SIM_DT),
+        gt_boxes=gt_boxes.astype(np.float32).reshape(-1, 5),
+        gt_future=np.ascontiguousarray(fut.transpose(1, 0, 2), np.float32),
+        gt_future_valid=np.ascontiguousarray(valid.T, bool),
+        gt_num_points=sc.sweeps[int(s0)][1][lab].astype(np.int32),
+        meta={
+            "scene_id": int(scene_id),
+            "t0": round(float(s0) * SIM_DT, 6),
+            "dataset": "simtown",
+            "map_channels": list(MAP_CHANNELS),
+            "grid": [grid.x_min, grid.x_max, grid.y_min, grid.y_max, grid.resolution],
+            "ego_pose_world": [float(v) for v in e0],
+        },
+        extras={
+            "behaviour": _behaviour(sc, s0, lab),
+            "track_id": lab.astype(np.int32),
+            "occluders": _occluders(sc, s0, e0).astype(np.float32).reshape(-1, 7),
+        },
+    )
+
+
 def render_frames(
     cfg: SimConfig,
     world: World,
@@ -80,90 +197,15 @@ def render_frames(
     below ``num_sweeps * sweep_dt`` they are).
     """
     tl = timeline(cfg)
-    grid, spec = cfg.grid, cfg.lidar
     n = peds.radius.shape[0]
     if cars is None:
         cars = np.zeros((tl.num_steps, 0, 6))
-    sweeps: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-    for s in np.unique(tl.sweeps):  # each sweep time once, shared across frames
-        cyl, idx = peds.cylinders(int(s))
-        boxes = np.concatenate([world.boxes, cars[int(s)]], 0)
-        pts, cnt = render_sweep(spec, ego[s], boxes, cyl, rng)
-        counts = np.zeros(n, np.int32)
-        counts[idx] = cnt
-        sweeps[int(s)] = (pts, counts)
-
     group_size = np.bincount(peds.leader, minlength=n)[peds.leader]
+    sc = _Render(cfg, world, peds, ego, cars, tl, {}, group_size)
+    _render_sweeps(sc, rng)
     frames = []
-    for f, s0 in enumerate(tl.t0):
-        e0 = ego[s0]
-        parts = []
-        for k, s in enumerate(tl.sweeps[f]):
-            pw = sweeps[int(s)][0]
-            xy = world_to_ego(pw[:, :2], e0)
-            inside = grid.contains(xy)
-            sweep_col = np.full((int(inside.sum()), 1), float(k))
-            parts.append(np.concatenate([xy[inside], pw[inside, 2:3], sweep_col], 1))
-        raw = np.concatenate(parts, 0)
-        points = np.empty(raw.shape, np.float32)
-        points[:, :3] = quantise(raw[:, :3])
-        points[:, 3] = raw[:, 3]
-        points = points[grid.contains(points[:, :2])]  # again: snapping can reach the border
-
-        xy0 = world_to_ego(peds.xy[s0], e0)
-        lab = np.flatnonzero(peds.alive[s0] & grid.contains(xy0))
-        size = 2 * peds.radius[lab]
-        heading = wrap_angle(peds.heading[s0, lab] - e0[2])
-        gt_boxes = np.stack([xy0[lab, 0], xy0[lab, 1], heading, size, size], -1)
-        fut = world_to_ego(peds.xy[tl.future[f]][:, lab], e0)  # (T, N, 2)
-        valid = peds.alive[tl.future[f]][:, lab]
-        # behaviour bits, and occlusion by geometry: segment sensor -> centroid vs footprints
-        beh = peds.behaviour[s0, lab].astype(np.uint8)
-        beh = beh | np.where(group_size[lab] > 1, B_GROUP, 0).astype(np.uint8)
-        sensor, cen = e0[:2], peds.xy[s0, lab]
-        for bit, bx in (
-            (B_BEHIND_PARKED, world.cars),
-            (B_BEHIND_MOVING, cars[int(s0)]),
-            (B_BEHIND_BUILDING, world.buildings),
-        ):
-            near = np.hypot(bx[:, 0] - sensor[0], bx[:, 1] - sensor[1]) < cfg.max_range + 30
-            hit = segment_hits_boxes(sensor, cen, bx[near]).any(1)
-            beh = beh | np.where(hit, bit, 0).astype(np.uint8)
-        occ = np.concatenate(
-            [
-                np.concatenate([world.cars, np.full((len(world.cars), 1), OCC_PARKED)], 1),
-                np.concatenate([cars[int(s0)], np.full((cars.shape[1], 1), OCC_MOVING)], 1),
-            ],
-            0,
-        )
-        occ[:, :6] = boxes_to_ego(occ[:, :6], e0)
-        keep = (
-            (occ[:, 0] > grid.x_min - 5)
-            & (occ[:, 0] < grid.x_max + 5)
-            & (occ[:, 1] > grid.y_min - 5)
-            & (occ[:, 1] < grid.y_max + 5)
-        )
-        frame = RawFrame(
-            points=points,
-            map=rasterize_map(world, grid, e0, t=float(s0) * SIM_DT),
-            gt_boxes=gt_boxes.astype(np.float32).reshape(-1, 5),
-            gt_future=np.ascontiguousarray(fut.transpose(1, 0, 2), np.float32),
-            gt_future_valid=np.ascontiguousarray(valid.T, bool),
-            gt_num_points=sweeps[int(s0)][1][lab].astype(np.int32),
-            meta={
-                "scene_id": int(scene_id),
-                "t0": round(float(s0) * SIM_DT, 6),
-                "dataset": "simtown",
-                "map_channels": list(MAP_CHANNELS),
-                "grid": [grid.x_min, grid.x_max, grid.y_min, grid.y_max, grid.resolution],
-                "ego_pose_world": [float(v) for v in e0],
-            },
-            extras={
-                "behaviour": beh,
-                "track_id": lab.astype(np.int32),
-                "occluders": occ[keep].astype(np.float32).reshape(-1, 7),
-            },
-        )
+    for f in range(len(tl.t0)):
+        frame = _sim_frame(sc, f, scene_id)
         frame.validate(f"simtown scene {scene_id} frame {f}")
         frames.append(frame)
     return frames

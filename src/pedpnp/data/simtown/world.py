@@ -195,42 +195,42 @@ def _cut(start: np.ndarray, ln: np.ndarray, holes: list[tuple[float, float]]):
     return a[order], (b - a)[order]
 
 
-def make_world(
-    rng: np.random.Generator,
-    x_lo: float,
-    x_hi: float,
-    num_parked_cars: int,
-    crosswalk_range: tuple[float, float] | None = None,
-    cars_range: tuple[float, float] | None = None,
-    y_lim: float = 80.0,
-    keep_clear: float | None = None,
-) -> World:
-    """A random town section over ``x in [x_lo, x_hi]``, ``|y| <= y_lim``.
+@dataclass
+class _Street:
+    """Widths drawn for one scene and the cross street's position ``xi`` (see :class:`World`)."""
 
-    The intersection (and the mid-block crosswalk, with probability 0.5) are placed in
-    ``crosswalk_range`` and parked cars in ``cars_range`` (default: the whole street), so the caller
-    can put them where the sensor will be; neither comes within 4 m of ``x = keep_clear`` (where
-    the ego stands at the start). Deterministic given ``rng``.
-    """
-    lane = float(rng.uniform(3.0, 3.75))
-    park = float(rng.uniform(2.0, 2.5))
-    side = float(rng.uniform(2.5, 4.5))
-    cross_lane = float(rng.uniform(3.0, 3.5))
-    curb, outer = lane + park, lane + park + side
-    cxo = cross_lane + side
-    cw_lo, cw_hi = crosswalk_range or (x_lo, x_hi)
-    xi = float(rng.uniform(cw_lo, cw_hi))
-    if keep_clear is not None and abs(xi - keep_clear) < cxo + 4.0:
-        xi = keep_clear + np.sign(xi - keep_clear + 1e-9) * (cxo + 4.0 + rng.uniform(0.0, 6.0))
+    lane: float
+    park: float
+    side: float
+    cross_lane: float
+    xi: float = 0.0
 
-    # crosswalks: E/W across the main street, N/S across the cross street (each joins two corners)
-    cws = [[xi + s * (cross_lane + side / 2), 0.0, side / 2, curb, G_MAIN] for s in (-1.0, 1.0)] + [
-        [xi, s * (curb + side / 2), cross_lane, side / 2, G_CROSS] for s in (-1.0, 1.0)
-    ]
+    @property
+    def curb(self) -> float:
+        return self.lane + self.park
+
+    @property
+    def outer(self) -> float:
+        return self.curb + self.side
+
+    @property
+    def cxo(self) -> float:
+        """``|x - xi|`` of the cross street's building line."""
+        return self.cross_lane + self.side
+
+
+def _crosswalks(
+    rng: np.random.Generator, st: _Street, cw_range: tuple[float, float], keep_clear: float | None
+) -> tuple[np.ndarray, bool]:
+    """Crosswalks ``(K, 5)``: E/W across the main street, N/S across the cross street (each joins
+    two corners), and with probability 0.5 a mid-block one (whether it was placed is returned)."""
+    xi, side, curb, cxo = st.xi, st.side, st.curb, st.cxo
+    cws = [[xi + s * (st.cross_lane + side / 2), 0.0, side / 2, curb, G_MAIN] for s in (-1.0, 1.0)]
+    cws += [[xi, s * (curb + side / 2), st.cross_lane, side / 2, G_CROSS] for s in (-1.0, 1.0)]
     mid_ok = False
     if rng.random() < 0.5:
         # a mid-block crosswalk at least 12 m from the intersection corridor, inside the range
-        cands = rng.uniform(cw_lo, cw_hi, 8)
+        cands = rng.uniform(cw_range[0], cw_range[1], 8)
         far = np.abs(cands - xi) > cxo + CROSSWALK_WIDTH / 2 + 12.0
         if keep_clear is not None:
             far &= np.abs(cands - keep_clear) > CROSSWALK_WIDTH / 2 + 4.0
@@ -239,20 +239,36 @@ def make_world(
             grp = G_MID if rng.random() < 0.6 else G_ZEBRA
             cws.append([xm, 0.0, CROSSWALK_WIDTH / 2, curb, grp])
             mid_ok = True
-    crosswalks = np.array(cws, np.float64)
+    return np.array(cws, np.float64), mid_ok
 
-    # driveways: up to 2 per side, away from crosswalks and the intersection
-    corridor = (xi - cxo - 1.0, xi + cxo + 1.0)
+
+def _driveways(
+    rng: np.random.Generator, st: _Street, crosswalks: np.ndarray, c_range: tuple[float, float]
+) -> tuple[np.ndarray, dict[float, list[tuple[float, float]]]]:
+    """Driveways ``(D, 4)``, up to 2 per side away from crosswalks and the intersection, and the
+    x intervals per side (``-1.0``, ``1.0``) that buildings must leave open."""
+    corridor = (st.xi - st.cxo - 1.0, st.xi + st.cxo + 1.0)
     ways, holes = [], {-1.0: [corridor], 1.0: [corridor]}
-    c_lo, c_hi = cars_range or (x_lo, x_hi)
     for s in (-1.0, 1.0):
-        for x in rng.uniform(c_lo, c_hi, 2):
+        for x in rng.uniform(c_range[0], c_range[1], 2):
             clear = np.abs(x - crosswalks[:, 0]) > crosswalks[:, 2] + DRIVEWAY_WIDTH
             if clear.all() and not corridor[0] - 3 < x < corridor[1] + 3:
-                ways.append([x, s * (curb + side / 2), DRIVEWAY_WIDTH / 2, side / 2])
+                ways.append([x, s * (st.curb + st.side / 2), DRIVEWAY_WIDTH / 2, st.side / 2])
                 holes[s].append((x - DRIVEWAY_WIDTH / 2 - 0.5, x + DRIVEWAY_WIDTH / 2 + 0.5))
-    driveways = np.array(ways, np.float64).reshape(-1, 4)
+    return np.array(ways, np.float64).reshape(-1, 4), holes
 
+
+def _buildings(
+    rng: np.random.Generator,
+    st: _Street,
+    x_lo: float,
+    x_hi: float,
+    y_lim: float,
+    holes: dict[float, list[tuple[float, float]]],
+) -> np.ndarray:
+    """Building rows ``(B, 6)`` along both sides of the main street (leaving ``holes`` open) and
+    along the cross street, on both of its sides and both halves (y > 0 and y < 0)."""
+    outer = st.outer
     buildings = []
     for s in (-1.0, 1.0):
         start, ln = _row_of_boxes(rng, x_lo, x_hi, (8.0, 25.0), (0.0, 5.0))
@@ -271,17 +287,28 @@ def make_world(
             depth = rng.uniform(8.0, 14.0, start.size)
             height = rng.uniform(6.0, 20.0, start.size)
             cyy = sy * (start + ln / 2)
-            cxx = xi + s * (cxo + depth / 2)
+            cxx = st.xi + s * (st.cxo + depth / 2)
             buildings.append(np.stack([cxx, cyy, 0 * ln + np.pi / 2, ln, depth, height], -1))
-    buildings = np.concatenate(buildings, 0)
+    return np.concatenate(buildings, 0)
 
-    # Parked cars: candidate slots along each parking lane, then a random subset (gaps emerge).
+
+def _parked_cars(
+    rng: np.random.Generator,
+    st: _Street,
+    crosswalks: np.ndarray,
+    driveways: np.ndarray,
+    c_range: tuple[float, float],
+    num: int,
+) -> np.ndarray:
+    """Parked cars ``(C, 6)``: candidate slots along each parking lane, then a random subset (gaps
+    emerge), none at the intersection, a mid-block crosswalk or a driveway."""
+    c_lo, c_hi = c_range
     slot = 6.5
     n_slots = max(int((c_hi - c_lo) / slot), 1)
     sx = c_lo + (np.arange(n_slots) + 0.5) * slot
     sx = np.concatenate([sx, sx])
-    sy = np.repeat([-1.0, 1.0], n_slots) * (lane + park / 2)
-    ok = np.abs(sx - xi) > cxo + 4.0
+    sy = np.repeat([-1.0, 1.0], n_slots) * (st.lane + st.park / 2)
+    ok = np.abs(sx - st.xi) > st.cxo + 4.0
     mid = crosswalks[4:, 0]
     if mid.size:
         ok &= np.abs(sx[:, None] - mid[None]).min(1) > CROSSWALK_WIDTH / 2 + 3.5
@@ -290,10 +317,10 @@ def make_world(
         near = np.abs(sx[:, None] - driveways[None, :, 0]) < DRIVEWAY_WIDTH / 2 + 3.0
         ok &= ~(same & near).any(1)
     idx = np.flatnonzero(ok)
-    idx = rng.permutation(idx)[: min(num_parked_cars, idx.size)]
+    idx = rng.permutation(idx)[: min(num, idx.size)]
     idx.sort()
     c = idx.size
-    cars = np.stack(
+    return np.stack(
         [
             sx[idx] + rng.uniform(-0.7, 0.7, c),
             sy[idx] + rng.uniform(-0.15, 0.15, c),
@@ -304,7 +331,11 @@ def make_world(
         ],
         -1,
     ).reshape(c, 6)
-    signals = Signals(
+
+
+def _signals(rng: np.random.Generator, mid_ok: bool) -> Signals:
+    """Random signal timings (the mid-block ones drawn only if that crosswalk exists)."""
+    return Signals(
         green_main=float(rng.uniform(9.0, 14.0)),
         green_cross=float(rng.uniform(7.0, 11.0)),
         offset=float(rng.uniform(0.0, 40.0)),
@@ -312,20 +343,55 @@ def make_world(
         mid_walk=float(rng.uniform(5.0, 8.0)) if mid_ok else 6.0,
         mid_offset=float(rng.uniform(0.0, 24.0)) if mid_ok else 0.0,
     )
+
+
+def make_world(
+    rng: np.random.Generator,
+    x_lo: float,
+    x_hi: float,
+    num_parked_cars: int,
+    crosswalk_range: tuple[float, float] | None = None,
+    cars_range: tuple[float, float] | None = None,
+    y_lim: float = 80.0,
+    keep_clear: float | None = None,
+) -> World:
+    """A random town section over ``x in [x_lo, x_hi]``, ``|y| <= y_lim``.
+
+    The intersection (and the mid-block crosswalk, with probability 0.5) are placed in
+    ``crosswalk_range`` and parked cars in ``cars_range`` (default: the whole street), so the caller
+    can put them where the sensor will be; neither comes within 4 m of ``x = keep_clear`` (where
+    the ego stands at the start). Deterministic given ``rng``.
+    """
+    st = _Street(
+        lane=float(rng.uniform(3.0, 3.75)),
+        park=float(rng.uniform(2.0, 2.5)),
+        side=float(rng.uniform(2.5, 4.5)),
+        cross_lane=float(rng.uniform(3.0, 3.5)),
+    )
+    cw_range = crosswalk_range or (x_lo, x_hi)
+    xi = float(rng.uniform(*cw_range))
+    if keep_clear is not None and abs(xi - keep_clear) < st.cxo + 4.0:
+        xi = keep_clear + np.sign(xi - keep_clear + 1e-9) * (st.cxo + 4.0 + rng.uniform(0.0, 6.0))
+    st.xi = xi
+    crosswalks, mid_ok = _crosswalks(rng, st, cw_range, keep_clear)
+    c_range = cars_range or (x_lo, x_hi)
+    driveways, holes = _driveways(rng, st, crosswalks, c_range)
+    buildings = _buildings(rng, st, x_lo, x_hi, y_lim, holes)
+    cars = _parked_cars(rng, st, crosswalks, driveways, c_range, num_parked_cars)
     return World(
         x_lo=x_lo,
         x_hi=x_hi,
         y_lim=y_lim,
-        lane_width=lane,
-        parking_width=park,
-        sidewalk_width=side,
+        lane_width=st.lane,
+        parking_width=st.park,
+        sidewalk_width=st.side,
         cross_x=xi,
-        cross_lane=cross_lane,
+        cross_lane=st.cross_lane,
         crosswalks=crosswalks,
         driveways=driveways,
         buildings=buildings,
         cars=cars,
-        signals=signals,
+        signals=_signals(rng, mid_ok),
     )
 
 
@@ -391,6 +457,87 @@ def _in_rects(x: np.ndarray, y: np.ndarray, rects: np.ndarray) -> np.ndarray:
     return (np.abs(x - r[..., 0]) < r[..., 2]) & (np.abs(y - r[..., 1]) < r[..., 3])
 
 
+@dataclass
+class _Cells:
+    """World coordinates of a grid's cell centres and the street masks every channel builds on."""
+
+    x: np.ndarray  # (H, W) world x
+    y: np.ndarray  # (H, W) world y
+    ax: np.ndarray  # |x - cross_x|
+    ay: np.ndarray  # |y|
+    in_x: np.ndarray  # inside the world's x range
+    in_y: np.ndarray  # inside its |y| range
+    half: float  # half-width of a painted line, grown by a cell's half extent
+    main: np.ndarray  # main street asphalt
+    cross: np.ndarray  # cross street asphalt
+
+
+def _cells(world: World, grid: BEVGrid, wxy: np.ndarray, ego_pose: np.ndarray) -> _Cells:
+    """:class:`_Cells` for cell centres ``wxy (H, W, 2)`` in the world."""
+    x, y = wxy[..., 0], wxy[..., 1]
+    ay, ax = np.abs(y), np.abs(x - world.cross_x)
+    in_x = (x >= world.x_lo) & (x <= world.x_hi)
+    in_y = ay <= world.y_lim
+    half = LINE_HALF_WIDTH + grid.resolution / 2 * (
+        abs(np.cos(ego_pose[2])) + abs(np.sin(ego_pose[2]))
+    )
+    main = in_x & (ay < world.curb)
+    cross = in_y & (ax < world.cross_curb)
+    return _Cells(x, y, ax, ay, in_x, in_y, half, main, cross)
+
+
+def _stop_lines(world: World, cl: _Cells, lane: np.ndarray) -> np.ndarray:
+    """Stop lines: ``STOP_LINE_GAP`` before each crosswalk, across the approaching lane
+    (right-hand traffic: +x at y < 0, -x at y > 0, +y at x > cross_x, -y at x < cross_x)."""
+    x, y, half = cl.x, cl.y, cl.half
+    stop = np.zeros_like(cl.main)
+    for c in world.crosswalks:
+        if c[4] == G_CROSS:
+            ys = c[1] + np.sign(c[1]) * (c[3] + STOP_LINE_GAP)
+            appr = np.sign(c[1]) * (x - world.cross_x) < 0
+            stop |= cl.cross & (np.abs(y - ys) < half) & appr
+            continue
+        at_inter = c[4] == G_MAIN
+        for s in (-1.0, 1.0):  # s = -1: stop on the -x side for +x traffic (y < 0)
+            if at_inter and np.sign(c[0] - world.cross_x) != s:
+                continue
+            xs = c[0] + s * (c[2] + STOP_LINE_GAP)
+            appr = (y > 0) if s > 0 else (y < 0)
+            stop |= lane & cl.main & (np.abs(x - xs) < half) & appr
+    return stop
+
+
+def _driveway_masks(world: World, cl: _Cells) -> tuple[np.ndarray, np.ndarray]:
+    """``(driveway rectangles, their kerb cuts through the parking lane)`` as ``(H, W)`` masks."""
+    if not world.driveways.size:
+        empty = np.zeros_like(cl.main)
+        return empty, empty
+    dw = world.driveways
+    cut = np.stack(
+        [
+            dw[:, 0],
+            np.sign(dw[:, 1]) * (world.lane_width + world.parking_width / 2),
+            dw[:, 2],
+            np.full(len(dw), world.parking_width / 2),
+        ],
+        -1,
+    )
+    return _in_rects(cl.x, cl.y, dw).any(0), _in_rects(cl.x, cl.y, cut).any(0)
+
+
+def _building_mask(
+    world: World, grid: BEVGrid, wxy: np.ndarray, ego_pose: np.ndarray
+) -> np.ndarray:
+    """``(H, W)``: cells inside a building footprint (only buildings that can reach the grid)."""
+    b = world.buildings
+    reach = np.hypot(grid.x_max - grid.x_min, grid.y_max - grid.y_min) + np.hypot(b[:, 3], b[:, 4])
+    centre = ego_to_world(
+        np.array([(grid.x_min + grid.x_max) / 2, (grid.y_min + grid.y_max) / 2]), ego_pose
+    )
+    near = np.hypot(b[:, 0] - centre[0], b[:, 1] - centre[1]) < reach / 2
+    return _boxes_on_cells(wxy, b[near], ego_pose)
+
+
 def rasterize_map(world: World, grid: BEVGrid, ego_pose: np.ndarray, t: float = 0.0) -> np.ndarray:
     """The map raster ``(M, H, W)`` uint8 of :data:`MAP_CHANNELS` on ``grid`` in the ego frame, with
     the pedestrian signals as shown at scene time ``t``.
@@ -404,86 +551,34 @@ def rasterize_map(world: World, grid: BEVGrid, ego_pose: np.ndarray, t: float = 
     ego_pose = np.asarray(ego_pose, np.float64)
     centres = grid.cell_centres().numpy().astype(np.float64)  # (H, W, 2)
     wxy = ego_to_world(centres, ego_pose)
-    x, y = wxy[..., 0], wxy[..., 1]
-    ay, ax = np.abs(y), np.abs(x - world.cross_x)
-    in_x = (x >= world.x_lo) & (x <= world.x_hi)
-    in_y = ay <= world.y_lim
-    half = LINE_HALF_WIDTH + grid.resolution / 2 * (
-        abs(np.cos(ego_pose[2])) + abs(np.sin(ego_pose[2]))
+    cl = _cells(world, grid, wxy, ego_pose)
+    ax, ay, in_x, in_y, half, main, cross = (
+        cl.ax,
+        cl.ay,
+        cl.in_x,
+        cl.in_y,
+        cl.half,
+        cl.main,
+        cl.cross,
     )
-    main = in_x & (ay < world.curb)
-    cross = in_y & (ax < world.cross_curb)
     road = main | cross
     inter = main & cross
-    cw_in = _in_rects(x, y, world.crosswalks)  # (K, H, W)
+    cw_in = _in_rects(cl.x, cl.y, world.crosswalks)  # (K, H, W)
     cw = cw_in.any(0) & road
     lane = (main & (ay < world.lane_width)) | cross
     divider = ((in_x & (ay < half) & ~cross) | (in_y & (ax < half) & ~main)) & ~cw
     boundary = (in_x & (np.abs(ay - world.lane_width) < half) & ~cross) & ~cw
-    # stop lines: STOP_LINE_GAP before each crosswalk, across the approaching lane (right-hand
-    # traffic: +x at y < 0, -x at y > 0, +y at x > cross_x, -y at x < cross_x)
-    stop = np.zeros_like(road)
-    for c in world.crosswalks:
-        if c[4] == G_CROSS:
-            ys = c[1] + np.sign(c[1]) * (c[3] + STOP_LINE_GAP)
-            appr = np.sign(c[1]) * (x - world.cross_x) < 0
-            stop |= cross & (np.abs(y - ys) < half) & appr
-            continue
-        at_inter = c[4] == G_MAIN
-        for s in (-1.0, 1.0):  # s = -1: stop on the -x side for +x traffic (y < 0)
-            if at_inter and np.sign(c[0] - world.cross_x) != s:
-                continue
-            xs = c[0] + s * (c[2] + STOP_LINE_GAP)
-            appr = (y > 0) if s > 0 else (y < 0)
-            stop |= lane & main & (np.abs(x - xs) < half) & appr
-    stop &= ~cw & ~inter
-    if world.driveways.size:
-        dw = world.driveways
-        cut = np.stack(
-            [
-                dw[:, 0],
-                np.sign(dw[:, 1]) * (world.lane_width + world.parking_width / 2),
-                dw[:, 2],
-                np.full(len(dw), world.parking_width / 2),
-            ],
-            -1,
-        )
-        drive = _in_rects(x, y, dw).any(0)
-        kerb_cut = _in_rects(x, y, cut).any(0)
-    else:
-        drive = kerb_cut = np.zeros_like(road)
+    stop = _stop_lines(world, cl, lane) & ~cw & ~inter
+    drive, kerb_cut = _driveway_masks(world, cl)
     parking = main & (ay >= world.lane_width) & ~cw & ~cross & ~kerb_cut
     side_main = in_x & (ay >= world.curb) & (ay < world.outer) & ~cross
     side_cross = in_y & (ax >= world.cross_curb) & (ax < world.cross_outer) & ~main
     sidewalk = side_main | side_cross
     drive = drive & sidewalk
-    b = world.buildings
-    reach = np.hypot(grid.x_max - grid.x_min, grid.y_max - grid.y_min) + np.hypot(b[:, 3], b[:, 4])
-    centre = ego_to_world(
-        np.array([(grid.x_min + grid.x_max) / 2, (grid.y_min + grid.y_max) / 2]), ego_pose
-    )
-    near = np.hypot(b[:, 0] - centre[0], b[:, 1] - centre[1]) < reach / 2
-    building = _boxes_on_cells(wxy, b[near], ego_pose) & ~road & ~sidewalk
+    building = _building_mask(world, grid, wxy, ego_pose) & ~road & ~sidewalk
     green_k = world.signals.ped_green(world.crosswalks[:, 4], t)
     signalled = world.crosswalks[:, 4] != G_ZEBRA
     sig_g = (cw_in & (green_k & signalled)[:, None, None]).any(0) & cw
     sig_r = (cw_in & (~green_k & signalled)[:, None, None]).any(0) & cw
-    out = np.stack(
-        [
-            road,
-            lane,
-            divider,
-            boundary,
-            stop,
-            parking,
-            drive,
-            sidewalk,
-            cw,
-            inter,
-            sig_g,
-            sig_r,
-            building,
-        ],
-        0,
-    )
-    return out.astype(np.uint8)
+    channels = [road, lane, divider, boundary, stop, parking, drive, sidewalk, cw, inter]
+    return np.stack([*channels, sig_g, sig_r, building], 0).astype(np.uint8)

@@ -90,6 +90,20 @@ def _block_sum(n: int, s: int, like: Tensor) -> Tensor:
     return torch.eye(n, dtype=like.dtype, device=like.device).repeat_interleave(s, 1)
 
 
+def _precision_terms(weights: Tensor, cv: Tensor, s: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Precision entries ``a, b, c`` (``[[a, b], [b, c]]``) of covariances ``cv (n, 2, 2)`` and each
+    component's log weight and normaliser per sub-point, ``log_norm (n,)`` (weights ``(n,)``)."""
+    det = (cv[:, 0, 0] * cv[:, 1, 1] - cv[:, 0, 1] * cv[:, 1, 0]).clamp_min(1e-20)
+    a, b, c = cv[:, 1, 1] / det, -cv[:, 0, 1] / det, cv[:, 0, 0] / det  # precision
+    log_norm = (
+        torch.log(weights.clamp_min(1e-30))
+        - math.log(2 * math.pi)
+        - 0.5 * torch.log(det)
+        - 2 * math.log(s)  # the mean over a cell's s*s sub-points
+    )
+    return a, b, c, log_norm
+
+
 def gaussian_mixture_pmf(
     weights: Tensor,
     mean: Tensor,
@@ -127,14 +141,7 @@ def gaussian_mixture_pmf(
     xs, ys = xs.to(mean.dtype), ys.to(mean.dtype)
     mu = mean.reshape(m * k, 2)
     cv = cov.reshape(m * k, 2, 2)
-    det = (cv[:, 0, 0] * cv[:, 1, 1] - cv[:, 0, 1] * cv[:, 1, 0]).clamp_min(1e-20)
-    a, b, c = cv[:, 1, 1] / det, -cv[:, 0, 1] / det, cv[:, 0, 0] / det  # precision
-    log_norm = (
-        torch.log(weights.reshape(m * k).clamp_min(1e-30))
-        - math.log(2 * math.pi)
-        - 0.5 * torch.log(det)
-        - 2 * math.log(s)  # the mean over a cell's s*s sub-points
-    )
+    a, b, c, log_norm = _precision_terms(weights.reshape(m * k), cv, s)
     row = torch.arange(m, device=mu.device).repeat_interleave(k)  # mixture of each component
     sd_x = cv[:, 0, 0].detach().sqrt()
     sd_y = cv[:, 1, 1].detach().sqrt()
