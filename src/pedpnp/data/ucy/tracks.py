@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import functools
 import os
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -131,32 +131,46 @@ def scene_t0s(num_annotated: int, cfg: SimConfig, dt: float, history: int) -> np
     return t0[(t0 <= last).all(1)]
 
 
-def replay_scene(
-    pos: np.ndarray,
-    valid: np.ndarray,
-    pids: np.ndarray,
-    t0s: np.ndarray,
-    cfg: SimConfig,
-    dt: float,
-    seed: int,
-    scene_id: int = 0,
-    source: str = "ucy",
-) -> list[RawFrame]:
-    """The frames at annotated steps ``t0s (F,)`` of one file's tracks (see the module docstring)."""
-    rng = np.random.default_rng(seed)
-    grid, spec = cfg.grid, cfg.lidar
-    n_steps = round(cfg.horizon / cfg.dt)
-    if abs(cfg.dt - dt) > 1e-9:
-        raise ValueError(f"{source}: sim.dt={cfg.dt} must equal the annotation step {dt} s")
-    sw = cfg.sweep_dt / dt  # sweep spacing in annotated steps
-    lo, hi = int(t0s.min() - (cfg.num_sweeps - 1) * sw) - 1, int(t0s.max() + n_steps) + 1
+@dataclass
+class _EgoPath:
+    """The sensor's straight path: ``speed`` m/s along ``heading`` from ``start`` at step
+    ``t_first`` (annotated steps of ``dt`` seconds)."""
+
+    start: np.ndarray
+    heading: float
+    speed: float
+    t_first: float
+    dt: float
+
+    def at(self, t: float) -> np.ndarray:
+        """Pose ``(x, y, yaw)`` at fractional annotated step ``t``."""
+        d = self.speed * (t - self.t_first) * self.dt
+        x0, y0, h = self.start[0], self.start[1], self.heading
+        return np.array([x0 + d * np.cos(h), y0 + d * np.sin(h), h])
+
+
+def _seen_positions(
+    pos: np.ndarray, valid: np.ndarray, t0s: np.ndarray, sw: float, num_sweeps: int, n_steps: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Annotated positions ``(Q, 2)`` in the scene's window of steps (first sweep to last
+    future, 1 step of margin) and their mean (the origin if there are none)."""
+    lo, hi = int(t0s.min() - (num_sweeps - 1) * sw) - 1, int(t0s.max() + n_steps) + 1
     window = slice(max(lo, 0), min(hi + 1, pos.shape[0]))
     seen = pos[window][valid[window]]
     centre = seen.mean(0) if seen.size else np.zeros(2)
-    height = np.random.default_rng([seed, 1]).uniform(1.5, 1.9, pids.size)
+    return seen, centre
 
-    # ego: 4-12 m from the middle of the tracks where no track passes within 2.5 m, facing the
-    # middle (+-45 deg), parked or creeping
+
+def _place_ego(
+    rng: np.random.Generator,
+    centre: np.ndarray,
+    seen: np.ndarray,
+    t_first: float,
+    cfg: SimConfig,
+    dt: float,
+) -> _EgoPath:
+    """Ego: 4-12 m from the middle of the tracks where no track passes within 2.5 m, facing the
+    middle (+-45 deg), parked or creeping."""
     ang = rng.uniform(-np.pi, np.pi, 32)
     rad = rng.uniform(4.0, 12.0, 32)
     cands = centre + np.stack([rad * np.cos(ang), rad * np.sin(ang)], -1)
@@ -169,14 +183,18 @@ def replay_scene(
     to_mid = centre - start
     heading = float(np.arctan2(to_mid[1], to_mid[0]) + rng.uniform(-np.pi / 4, np.pi / 4))
     speed = 0.0 if rng.random() < cfg.ego_stop_prob else float(rng.uniform(*cfg.ego_speed))
-    t_first = float(t0s[0] - (cfg.num_sweeps - 1) * sw)
+    return _EgoPath(start, heading, speed, t_first, dt)
 
-    def ego_at(t: float) -> np.ndarray:
-        d = speed * (t - t_first) * dt
-        return np.array([start[0] + d * np.cos(heading), start[1] + d * np.sin(heading), heading])
 
-    # static occluders where no track passes (inflated by 0.5 m), and not on the sensor
-    k = int(cfg.num_parked_cars)
+def _static_boxes(
+    rng: np.random.Generator,
+    centre: np.ndarray,
+    seen: np.ndarray,
+    path: np.ndarray,
+    k: int,
+) -> np.ndarray:
+    """Up to ``k`` static occluders ``(B, 6)`` where no track passes (inflated by 0.5 m), and not
+    on the sensor's ``path (2, 2)``."""
     cand = np.stack(
         [
             centre[0] + rng.uniform(-12, 12, 8 * k + 1),
@@ -190,98 +208,165 @@ def replay_scene(
     )
     grown = cand.copy()
     grown[:, 3:5] += 1.0
-    path = np.stack([ego_at(t)[:2] for t in (t_first, float(t0s[-1]))])
     keep_out = np.concatenate([seen.reshape(-1, 2), path], 0)  # (Q, 2)
     c, s = np.cos(grown[:, 2]), np.sin(grown[:, 2])
     d = keep_out[:, None, :] - grown[None, :, :2]
     lx = d[..., 0] * c + d[..., 1] * s
     ly = -d[..., 0] * s + d[..., 1] * c
     blocked = ((np.abs(lx) <= grown[:, 3] / 2) & (np.abs(ly) <= grown[:, 4] / 2)).any(0)
-    boxes = cand[~blocked][:k]
+    return cand[~blocked][:k]
 
+
+@dataclass
+class _Replay:
+    """What every frame of a replayed scene shares: the tracks, the sensor and its sweeps."""
+
+    pos: np.ndarray
+    valid: np.ndarray
+    pids: np.ndarray
+    cfg: SimConfig
+    dt: float
+    sw: float  # sweep spacing in annotated steps
+    n_steps: int
+    ego: _EgoPath
+    boxes: np.ndarray
+    sweeps: dict[float, tuple[np.ndarray, np.ndarray]]
+
+
+def _render_sweeps(
+    rp: _Replay, t0s: np.ndarray, height: np.ndarray, rng: np.random.Generator
+) -> None:
+    """Ray-cast each sweep time of the scene once into ``rp.sweeps`` (world points, per-track
+    point counts), shared by every frame that uses it."""
+    cfg, spec = rp.cfg, rp.cfg.lidar
     sweep_times = np.unique(
-        np.round((t0s[:, None] - np.arange(cfg.num_sweeps)[None] * sw) * 1e6) / 1e6
+        np.round((t0s[:, None] - np.arange(cfg.num_sweeps)[None] * rp.sw) * 1e6) / 1e6
     )
-    sweeps = {}
-    for t in sweep_times:  # each sweep once, shared by every frame that uses it
-        xy, ok = _interp(pos, valid, float(t))
+    for t in sweep_times:
+        xy, ok = _interp(rp.pos, rp.valid, float(t))
         idx = np.flatnonzero(ok)
         cyl = np.concatenate(
             [xy[idx], np.full((idx.size, 1), PED_RADIUS), height[idx, None]], 1
         ).reshape(-1, 4)
-        pts, cnt = render_sweep(spec, ego_at(float(t)), boxes, cyl, rng)
-        counts = np.zeros(pids.size, np.int32)
+        pts, cnt = render_sweep(spec, rp.ego.at(float(t)), rp.boxes, cyl, rng)
+        counts = np.zeros(rp.pids.size, np.int32)
         counts[idx] = cnt
-        sweeps[round(float(t), 6)] = (pts, counts)
+        rp.sweeps[round(float(t), 6)] = (pts, counts)
 
-    frames = []
-    zero_map = np.zeros((len(MAP_CHANNELS), *grid.shape), np.uint8)
-    for f, s0 in enumerate(t0s):
-        e0 = ego_at(float(s0))
-        parts = []
-        for j in range(cfg.num_sweeps):
-            pw = sweeps[round(float(s0 - j * sw), 6)][0]
-            xy = world_to_ego(pw[:, :2], e0)
-            inside = grid.contains(xy)
-            parts.append(
-                np.concatenate([xy[inside], pw[inside, 2:3], np.full((inside.sum(), 1), j)], 1)
-            )
-        raw = np.concatenate(parts, 0)
-        points = np.empty(raw.shape, np.float32)
-        points[:, :3] = quantise(raw[:, :3])
-        points[:, 3] = raw[:, 3]
-        points = points[grid.contains(points[:, :2])]
 
-        xy0 = world_to_ego(pos[s0], e0)
-        lab = np.flatnonzero(valid[s0] & grid.contains(xy0))
-        # heading: from the previous to the next annotation where available
-        nxt = np.where(
-            valid[min(s0 + 1, len(pos) - 1), lab],
-            pos[min(s0 + 1, len(pos) - 1), lab].T,
-            pos[s0, lab].T,
-        ).T
-        prv = np.where(valid[max(s0 - 1, 0), lab], pos[max(s0 - 1, 0), lab].T, pos[s0, lab].T).T
-        d = nxt - prv
-        head = np.where(np.hypot(d[:, 0], d[:, 1]) > 1e-6, np.arctan2(d[:, 1], d[:, 0]), 0.0)
-        steps = s0 + 1 + np.arange(n_steps)
-        inb = steps < len(pos)
-        fut_w = pos[np.minimum(steps, len(pos) - 1)][:, lab]  # (T, N, 2)
-        fv = valid[np.minimum(steps, len(pos) - 1)][:, lab] & inb[:, None]
-        # an invalid step repeats the last valid position (as SimTown does after a despawn)
-        last = np.repeat(pos[s0, lab][None], n_steps, 0)
-        for j in range(n_steps):  # T steps, vectorised over pedestrians
-            last[j] = np.where(fv[j][:, None], fut_w[j], last[j - 1] if j else pos[s0, lab])
-        fut = world_to_ego(last, e0)
-        size = np.full(lab.size, 2 * PED_RADIUS)
-        gt_boxes = np.stack(
-            [xy0[lab, 0], xy0[lab, 1], wrap_angle(head - e0[2]), size, size], -1
-        ).reshape(-1, 5)
-        hit = segment_hits_boxes(e0[:2], pos[s0, lab], boxes).any(1)
-        occ = np.concatenate([boxes, np.full((len(boxes), 1), OCC_PARKED)], 1).reshape(-1, 7)
-        occ[:, :6] = boxes_to_ego(occ[:, :6], e0)
-        frame = RawFrame(
-            points=points,
-            map=zero_map.copy(),
-            gt_boxes=gt_boxes.astype(np.float32),
-            gt_future=np.ascontiguousarray(fut.transpose(1, 0, 2), np.float32),
-            gt_future_valid=np.ascontiguousarray(fv.T, bool),
-            gt_num_points=sweeps[round(float(s0), 6)][1][lab].astype(np.int32),
-            meta={
-                "scene_id": int(scene_id),
-                "t0": round(float(s0) * dt, 6),
-                "t0_step": int(s0),
-                "dataset": "ucy",
-                "source": source,
-                "map_channels": list(MAP_CHANNELS),
-                "grid": [grid.x_min, grid.x_max, grid.y_min, grid.y_max, grid.resolution],
-                "ego_pose_world": [float(v) for v in e0],
-            },
-            extras={
-                "behaviour": np.where(hit, B_BEHIND_PARKED, 0).astype(np.uint8),
-                "track_id": pids[lab].astype(np.int32),
-                "occluders": occ.astype(np.float32),
-            },
+def _frame_points(rp: _Replay, s0: int, e0: np.ndarray) -> np.ndarray:
+    """The frame's points ``(P, 4)``: its sweeps in the t0 ego frame, inside the grid, snapped."""
+    grid = rp.cfg.grid
+    parts = []
+    for j in range(rp.cfg.num_sweeps):
+        pw = rp.sweeps[round(float(s0 - j * rp.sw), 6)][0]
+        xy = world_to_ego(pw[:, :2], e0)
+        inside = grid.contains(xy)
+        parts.append(
+            np.concatenate([xy[inside], pw[inside, 2:3], np.full((inside.sum(), 1), j)], 1)
         )
+    raw = np.concatenate(parts, 0)
+    points = np.empty(raw.shape, np.float32)
+    points[:, :3] = quantise(raw[:, :3])
+    points[:, 3] = raw[:, 3]
+    return points[grid.contains(points[:, :2])]
+
+
+def _track_labels(
+    rp: _Replay, s0: int, e0: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Labels at step ``s0``: track indices ``(N,)``, boxes ``(N, 5)``, futures ``(T, N, 2)``
+    in the ego frame (an invalid step repeats the last valid position) and validity ``(T, N)``."""
+    pos, valid, n_steps = rp.pos, rp.valid, rp.n_steps
+    xy0 = world_to_ego(pos[s0], e0)
+    lab = np.flatnonzero(valid[s0] & rp.cfg.grid.contains(xy0))
+    # heading: from the previous to the next annotation where available
+    nxt = np.where(
+        valid[min(s0 + 1, len(pos) - 1), lab],
+        pos[min(s0 + 1, len(pos) - 1), lab].T,
+        pos[s0, lab].T,
+    ).T
+    prv = np.where(valid[max(s0 - 1, 0), lab], pos[max(s0 - 1, 0), lab].T, pos[s0, lab].T).T
+    d = nxt - prv
+    head = np.where(np.hypot(d[:, 0], d[:, 1]) > 1e-6, np.arctan2(d[:, 1], d[:, 0]), 0.0)
+    steps = s0 + 1 + np.arange(n_steps)
+    inb = steps < len(pos)
+    fut_w = pos[np.minimum(steps, len(pos) - 1)][:, lab]  # (T, N, 2)
+    fv = valid[np.minimum(steps, len(pos) - 1)][:, lab] & inb[:, None]
+    # an invalid step repeats the last valid position (as SimTown does after a despawn)
+    last = np.repeat(pos[s0, lab][None], n_steps, 0)
+    for j in range(n_steps):  # T steps, vectorised over pedestrians
+        last[j] = np.where(fv[j][:, None], fut_w[j], last[j - 1] if j else pos[s0, lab])
+    fut = world_to_ego(last, e0)
+    size = np.full(lab.size, 2 * PED_RADIUS)
+    gt_boxes = np.stack(
+        [xy0[lab, 0], xy0[lab, 1], wrap_angle(head - e0[2]), size, size], -1
+    ).reshape(-1, 5)
+    return lab, gt_boxes, fut, fv
+
+
+def _replay_frame(rp: _Replay, s0: int, scene_id: int, source: str) -> RawFrame:
+    """The frame at annotated step ``s0`` (not yet validated)."""
+    grid = rp.cfg.grid
+    e0 = rp.ego.at(float(s0))
+    points = _frame_points(rp, s0, e0)
+    lab, gt_boxes, fut, fv = _track_labels(rp, s0, e0)
+    hit = segment_hits_boxes(e0[:2], rp.pos[s0, lab], rp.boxes).any(1)
+    occ = np.concatenate([rp.boxes, np.full((len(rp.boxes), 1), OCC_PARKED)], 1).reshape(-1, 7)
+    occ[:, :6] = boxes_to_ego(occ[:, :6], e0)
+    return RawFrame(
+        points=points,
+        map=np.zeros((len(MAP_CHANNELS), *grid.shape), np.uint8),
+        gt_boxes=gt_boxes.astype(np.float32),
+        gt_future=np.ascontiguousarray(fut.transpose(1, 0, 2), np.float32),
+        gt_future_valid=np.ascontiguousarray(fv.T, bool),
+        gt_num_points=rp.sweeps[round(float(s0), 6)][1][lab].astype(np.int32),
+        meta={
+            "scene_id": int(scene_id),
+            "t0": round(float(s0) * rp.dt, 6),
+            "t0_step": int(s0),
+            "dataset": "ucy",
+            "source": source,
+            "map_channels": list(MAP_CHANNELS),
+            "grid": [grid.x_min, grid.x_max, grid.y_min, grid.y_max, grid.resolution],
+            "ego_pose_world": [float(v) for v in e0],
+        },
+        extras={
+            "behaviour": np.where(hit, B_BEHIND_PARKED, 0).astype(np.uint8),
+            "track_id": rp.pids[lab].astype(np.int32),
+            "occluders": occ.astype(np.float32),
+        },
+    )
+
+
+def replay_scene(
+    pos: np.ndarray,
+    valid: np.ndarray,
+    pids: np.ndarray,
+    t0s: np.ndarray,
+    cfg: SimConfig,
+    dt: float,
+    seed: int,
+    scene_id: int = 0,
+    source: str = "ucy",
+) -> list[RawFrame]:
+    """The frames at annotated steps ``t0s (F,)`` of one file's tracks (see the module docstring)."""
+    rng = np.random.default_rng(seed)
+    n_steps = round(cfg.horizon / cfg.dt)
+    if abs(cfg.dt - dt) > 1e-9:
+        raise ValueError(f"{source}: sim.dt={cfg.dt} must equal the annotation step {dt} s")
+    sw = cfg.sweep_dt / dt  # sweep spacing in annotated steps
+    seen, centre = _seen_positions(pos, valid, t0s, sw, cfg.num_sweeps, n_steps)
+    height = np.random.default_rng([seed, 1]).uniform(1.5, 1.9, pids.size)
+    t_first = float(t0s[0] - (cfg.num_sweeps - 1) * sw)
+    ego = _place_ego(rng, centre, seen, t_first, cfg, dt)
+    path = np.stack([ego.at(t)[:2] for t in (t_first, float(t0s[-1]))])
+    boxes = _static_boxes(rng, centre, seen, path, int(cfg.num_parked_cars))
+    rp = _Replay(pos, valid, pids, cfg, dt, sw, n_steps, ego, boxes, {})
+    _render_sweeps(rp, t0s, height, rng)
+    frames = []
+    for f, s0 in enumerate(t0s):
+        frame = _replay_frame(rp, s0, scene_id, source)
         frame.validate(f"{source} scene {scene_id} frame {f}")
         frames.append(frame)
     return frames
