@@ -3,7 +3,9 @@
 Runs the test split through :class:`~pedpnp.training.module.PnPModule`'s evaluation and writes, into
 ``out_dir`` (default: the Hydra output dir ``outputs/evaluate/<time>/``):
 
-* ``metrics.json``: one flat object (the schema below) that the tables stage reads;
+* ``metrics.json``: one flat object that the tables stage reads: the meta fields, then every
+  scalar of :class:`~pedpnp.metrics.suite.PnPMetrics` (definitions and the key-by-key schema:
+  ``docs/metrics.md``);
 * ``curves.npz``: the PR and reliability curves behind the figures (:func:`write_curves`);
 * ``figures/``: ``pr_scene.png`` and ``pr_agg.png`` (precision-recall per future step of the scene
   occupancy and of the aggregated actor forecasts), ``reliability.png``,
@@ -25,48 +27,6 @@ both values. A checkpoint written before hyper-parameters were saved is upgraded
 (:func:`pedpnp.training.checkpoint.upgrade_checkpoint`) from the run's ``config.yaml``, looked for
 beside it and one folder up (the Hydra output dir of ``pedpnp.train`` holds ``model.ckpt`` and
 ``checkpoints/``).
-
-``metrics.json`` schema (``schema = "pedpnp.metrics/1"``; numbers are floats, NaN is written as
-``null``; ``{t}`` is the 1-based future step, ``t * dt`` seconds ahead; ``{d}`` a detection-AP
-distance as in ``metrics.ap_thresholds``, e.g. ``0.5``; ``{M}`` is ``metrics.min_rmse_top_m``):
-
-==================================== =====================================================
-meta: ``schema``, ``split``,         strings / ints: what was evaluated, ``num_steps`` T,
-``ckpt``, ``run_id``, ``num_frames``, ``dt`` seconds per step, ``recall_point``
-``num_steps``, ``dt``, ``recall_point``
-``det_ap_{d}``                       detection AP at centre distance ``d`` m (ignoring
-                                     pedestrians without LiDAR points)
-``scene_avg_map``, ``scene_final_map``, scene-occupancy AP: mean over steps, last step, per
-``scene_ap_step{t}``                 step (10000-bin histogram, within 1e-3 of exact)
-``scene_base_rate``                  share of occupied pixels (AP of a constant predictor)
-``scene_max_recall``                 recall at the lowest non-zero threshold, step mean
-``scene_ace``, ``scene_mce``,        calibration errors (percent), steps pooled / last
-``scene_ace_final``, ``scene_mce_final``
-``agg_avg_map``, ``agg_final_map``,  the same AP and recall for ``P_agg``, the actor
-``agg_ap_step{t}``, ``agg_max_recall`` forecasts aggregated into the scene grid
-``motion_nll``, ``motion_expected_rmse``, motion metrics on true positives above the score at
-``motion_argmax_rmse``,              which detection recall is ``recall_point``: mean over
-``motion_min_rmse_{M}``              evaluable (actor, step) pairs; ``_final``: last step;
-(+ ``_final``, ``_step{t}``)         ``_step{t}`` per step. NLL in nats, errors in metres
-``motion_count``, ``motion_outside`` true positives evaluated; of them, truth off the grid
-``motion_threshold``, ``motion_recall``, the score threshold, achieved recall and precision
-``motion_precision``                 there (NaN threshold: recall never reached)
-``motion_nll_all_tp``,               NLL over all true positives, any score (and count)
-``motion_count_all_tp``
-``undetected_occupancy`` (+ ``_final``, probability the detected actors' forecasts put on the
-``_step{t}``), ``undetected_count``  missed pedestrians' futures (fraction), and how many
-``op_threshold``, ``op_found``       the operating point the head's detections were cut at
-                                     (found on validation; ``op_found`` 0: recall point
-                                     never reached, every detection >= the score threshold)
-``op_recall``, ``op_precision``,     what that threshold reached on this split, and the
-``op_detections_per_frame``          detections per frame it kept
-``det_recall_point_threshold``,      this split's own recall-point score, and the recall
-``det_max_recall``                   of every detection
-``missed_{m}_prob``, ``missed_{m}_recall`` (+ ``_final``, ``_step{t}``), ``m`` = ``scene`` or
-``agg``: the mean probability the scene output (or P_agg) puts on the cell of each missed
-pedestrian's true future position, and the share at or above ``metrics.coverage_threshold``;
-``missed_pairs``, ``missed_pedestrians`` how many (pedestrian, step) pairs and pedestrians
-==================================== =====================================================
 
 Operating point: the threshold is the checkpoint's buffer ``net.op_threshold``, found on the
 validation split by training. A checkpoint without it (written before the buffer existed) gets one

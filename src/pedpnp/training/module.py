@@ -31,22 +31,11 @@ from typing import Any
 import lightning as L
 import torch
 from torch import Tensor, nn
-from torchmetrics import MeanMetric, SumMetric
 
 from pedpnp.core.amp import full_precision
-from pedpnp.core.geometry import BEVGrid, world_to_actor
+from pedpnp.core.geometry import BEVGrid
 from pedpnp.data.types import Batch
-from pedpnp.metrics import (
-    DetectionAP,
-    MissedCoverage,
-    MotionAtRecall,
-    MotionNLL,
-    OccupancyAP,
-    OccupancyCalibration,
-    OperatingPoint,
-    UndetectedOccupancy,
-    greedy_match,
-)
+from pedpnp.metrics import PnPMetrics, greedy_match
 from pedpnp.models.detection import DetectionConfig, Detections, encode_targets
 from pedpnp.models.motion.categorical import HeadOutput
 from pedpnp.models.pnp import PnPNet
@@ -171,30 +160,15 @@ class PnPModule(L.LightningModule):
         cfg = {**METRIC_DEFAULTS, **(metrics or {})}
         cfg["ap_thresholds"] = tuple(cfg["ap_thresholds"])
         self.metric_cfg = cfg
-        cover = float(cfg["coverage_threshold"])
-        actor, scene = self.net.actor_grid, self.net.scene_grid
         self.metrics = nn.ModuleDict(
             {
-                stage: nn.ModuleDict(
-                    {
-                        "det": DetectionAP(thresholds=cfg["ap_thresholds"]),
-                        "scene": OccupancyAP(num_steps=num_steps, num_bins=cfg["ap_bins"]),
-                        # P_agg of the actor forecasts: the recall-vs-threshold comparison
-                        "agg": OccupancyAP(num_steps=num_steps, num_bins=cfg["ap_bins"]),
-                        "calib": OccupancyCalibration(num_steps, cfg["calibration_bins"]),
-                        "motion": MotionNLL(num_steps=num_steps),
-                        "motion_at_recall": MotionAtRecall(
-                            num_steps, actor, cfg["recall_point"], cfg["min_rmse_top_m"]
-                        ),
-                        "undetected": UndetectedOccupancy(num_steps, actor),
-                        "op": OperatingPoint(cfg["recall_point"]),
-                        # scene output and P_agg on the pedestrians no kept detection matched
-                        "missed_scene": MissedCoverage(num_steps, scene, cover),
-                        "missed_agg": MissedCoverage(num_steps, scene, cover),
-                        # share of occupied pixels: the AP of an uninformed predictor
-                        "occupied": MeanMetric(),
-                        "frames": SumMetric(),
-                    }
+                stage: PnPMetrics.from_config(
+                    cfg,
+                    num_steps,
+                    self.net.actor_grid,
+                    self.net.scene_grid,
+                    match_radius=match_radius,
+                    min_points=self.net.detection.min_points,
                 )
                 for stage in ("val", "test")
             }
@@ -377,75 +351,16 @@ class PnPModule(L.LightningModule):
         stage: str,
         det_all: Detections | None = None,
     ) -> dict[str, Any]:
-        """Update ``stage``'s metrics with one batch's outputs: ``det`` the detections at the
-        operating point (the head's input), ``det_all`` every decoded detection (detection AP and
-        the operating point; default ``det``). Returns what the qualitative panels draw
-        (:class:`~pedpnp.training.callbacks.FigureLogger`): ``detections``, ``pmf (D, T, h, w)``,
-        ``scene`` and ``agg (B, T, Hs, Ws)``, ``missed (N,)`` the truths no kept detection matched.
+        """Update ``stage``'s :class:`~pedpnp.metrics.suite.PnPMetrics` with one batch: ``det``
+        the detections at the operating point (the head's input), ``det_all`` every decoded
+        detection (detection AP and the operating point; default ``det``). Returns what the
+        qualitative panels draw (:class:`~pedpnp.training.callbacks.FigureLogger`):
+        ``detections``, ``pmf (D, T, h, w)``, ``scene`` and ``agg (B, T, Hs, Ws)``, ``missed (N,)``
+        the truths no kept detection matched.
         """
-        metrics = self.metrics[stage]
         det_all = det if det_all is None else det_all
-        detectable = self._detectable(batch)
-        metrics["det"].update(
-            det_all.boxes[:, :2],
-            det_all.scores,
-            det_all.batch_idx,
-            batch.gt_boxes[:, :2],
-            batch.batch_idx,
-            gt_ignore=~detectable,
-        )
-        metrics["scene"].update(out.scene, batch.occupancy)
-        metrics["calib"].update(out.scene, batch.occupancy)
-        metrics["occupied"].update(batch.occupancy.float().mean(), weight=batch.occupancy.numel())
-        metrics["frames"].update(float(batch.num_frames))
-        pmf, poses = out.motion.pmf(), det.boxes[:, :3]
-        agg = out.p_agg.clamp(0.0, 1.0)
-        metrics["agg"].update(agg, batch.occupancy)
-
-        # Motion: true positives are detections matched to detectable truths (the positives of
-        # detection AP and of the recall point), futures taken into each detection's frame.
-        pos_idx = torch.nonzero(detectable)[:, 0]
-        m_all = self._match(det_all, batch, pos_idx)
-        metrics["op"].update(det_all.scores, m_all >= 0, int(detectable.sum()))
-        m = self._match(det, batch, pos_idx)
-        gt_index = torch.where(m >= 0, pos_idx[m.clamp_min(0)] if pos_idx.numel() else m, -1)
-        tp = gt_index >= 0
-        truth = gt_index[tp]
-        targets = world_to_actor(poses[tp], batch.gt_future[truth])
-        valid = batch.gt_future_valid[truth]
-        # the head's own NLL (the motion covers every detection: targets placed at the TP rows)
-        nll = None
-        if tp.any():
-            full = targets.new_zeros(tp.shape[0], *targets.shape[1:])
-            full[tp] = targets
-            nll, inside = out.motion.nll(full)
-            nll = nll[tp]
-            metrics["motion"].update(nll, valid & inside[tp])
-        metrics["motion_at_recall"].update(
-            det.scores, gt_index, pmf[tp], targets, valid, int(detectable.sum()), nll=nll
-        )
-
-        # Undetected occupancy: truths (seen by LiDAR or not) that no detection matched.
-        match_all = self._match(det, batch)
-        matched = torch.zeros(batch.gt_boxes.shape[0], dtype=torch.bool, device=poses.device)
-        matched[match_all[match_all >= 0]] = True
-        missed = ~matched
-        for name, probs in (("missed_scene", out.scene), ("missed_agg", agg)):
-            metrics[name].update(
-                probs.clamp(0.0, 1.0),
-                batch.gt_future[missed],
-                batch.gt_future_valid[missed],
-                batch.batch_idx[missed],
-            )
-        metrics["undetected"].update(
-            pmf,
-            poses,
-            det.batch_idx,
-            batch.gt_future[missed],
-            batch.gt_future_valid[missed],
-            batch.batch_idx[missed],
-        )
-        return {"detections": det, "pmf": pmf, "scene": out.scene, "agg": agg, "missed": missed}
+        drawn = self.metrics[stage].update(batch, det_all, det, out)
+        return {"detections": det, "scene": out.scene, **drawn}
 
     def validation_step(self, batch: Batch, batch_idx: int) -> dict[str, Any]:
         return self._eval_step(batch, "val")
@@ -455,78 +370,13 @@ class PnPModule(L.LightningModule):
 
     def summary(self, stage: str) -> tuple[dict[str, float], dict[str, Any]]:
         """Compute every metric of ``stage``: flat scalars (the logged keys, without the stage
-        prefix; see :mod:`pedpnp.evaluate` for the schema) and the curves for the figures."""
-        metrics = self.metrics[stage]
-        T = self.num_steps
-        v: dict[str, float] = {}
-        for key, val in metrics["det"].compute().items():  # MLflow refuses "@" in names
-            v[f"det_{key.replace('@', '_')}"] = float(val)
-        scene, agg = metrics["scene"].compute(), metrics["agg"].compute()
-        curves = {}
-        for name in ("scene", "agg"):  # curves() is no compute(): reduce its states explicitly
-            with metrics[name].sync_context():  # a no-op without a process group
-                curves[name] = metrics[name].curves()
-        for name, res in (("scene", scene), ("agg", agg)):
-            v[f"{name}_avg_map"] = float(res["avg_map"])
-            v[f"{name}_final_map"] = float(res["final_map"])
-            for t in range(T):
-                v[f"{name}_ap_step{t + 1}"] = float(res["ap_per_step"][t])
-            # recall at the lowest threshold above the bottom bin (p >= ~1e-7), mean over steps
-            v[f"{name}_max_recall"] = float(curves[name]["recall"][:, 1].nanmean())
-        v["scene_base_rate"] = float(metrics["occupied"].compute())
-        calib = metrics["calib"].compute()
-        for key in ("ace", "mce", "ace_final", "mce_final"):
-            v[f"scene_{key}"] = float(calib[key])
-        curves["calibration"] = {
-            k: calib[k] for k in ("bin_accuracy", "bin_confidence", "bin_count")
-        }
-        # the operating point: the threshold this pass applied, what it reached on this split,
-        # and the recall-point threshold of this split (on validation: the next pass's)
-        applied = self.operating_threshold()
-        v["op_threshold"] = applied
-        v["op_found"] = float(self.operating_point == "recall" and not self.op_threshold.isnan())
-        at = metrics["op"].at(applied)
-        v["op_recall"], v["op_precision"] = at["recall"], at["precision"]
-        frames = float(metrics["frames"].compute())
-        v["op_detections_per_frame"] = at["detections"] / frames if frames else math.nan
-        op = metrics["op"].compute()
-        v["det_recall_point_threshold"] = float(op["threshold"])
-        v["det_max_recall"] = float(op["max_recall"])
-        motion_at_recall = metrics["motion_at_recall"]
-        motion_at_recall.fixed_threshold = applied if self.operating_point == "recall" else None
-        mr = motion_at_recall.compute()
-        m_top = int(self.metric_cfg["min_rmse_top_m"])
-        for key, name in (
-            ("nll", "nll"),
-            ("expected_rmse", "expected_rmse"),
-            ("argmax_rmse", "argmax_rmse"),
-            ("min_rmse", f"min_rmse_{m_top}"),
-        ):
-            v[f"motion_{name}"] = float(mr[key])
-            v[f"motion_{name}_final"] = float(mr[f"{key}_final"])
-            for t in range(T):
-                v[f"motion_{name}_step{t + 1}"] = float(mr[f"{key}_per_step"][t])
-        for key in ("count", "outside", "threshold", "recall", "precision"):
-            v[f"motion_{key}"] = float(mr[key])
-        all_tp = metrics["motion"].compute()
-        v["motion_nll_all_tp"] = float(all_tp["nll"])
-        v["motion_count_all_tp"] = float(all_tp["count"])
-        und = metrics["undetected"].compute()
-        v["undetected_occupancy"] = float(und["value"])
-        v["undetected_occupancy_final"] = float(und["value_final"])
-        for t in range(T):
-            v[f"undetected_occupancy_step{t + 1}"] = float(und["per_step"][t])
-        v["undetected_count"] = float(und["count"])
-        for name in ("scene", "agg"):
-            cov = metrics[f"missed_{name}"].compute()
-            for key, out_key in (("mean_prob", "prob"), ("recall", "recall")):
-                v[f"missed_{name}_{out_key}"] = float(cov[key])
-                v[f"missed_{name}_{out_key}_final"] = float(cov[f"{key}_final"])
-                for t in range(T):
-                    v[f"missed_{name}_{out_key}_step{t + 1}"] = float(cov[f"{key}_per_step"][t])
-        v["missed_pairs"] = float(cov["count"])
-        v["missed_pedestrians"] = float(cov["num_missed"])
-        return v, curves
+        prefix; schema: docs/metrics.md) and the curves for the figures."""
+        recall = self.operating_point == "recall"
+        return self.metrics[stage].compute(
+            self.operating_threshold(),
+            op_found=recall and not bool(self.op_threshold.isnan()),
+            motion_at_op=recall,
+        )
 
     def _log_epoch(self, stage: str) -> None:
         values, curves = self.summary(stage)
@@ -536,8 +386,7 @@ class PnPModule(L.LightningModule):
             sync_dist=True,
         )
         self.results[stage] = {"scalars": values, "curves": curves}
-        for m in self.metrics[stage].values():
-            m.reset()
+        self.metrics[stage].reset()
 
     def on_validation_epoch_end(self) -> None:
         self._log_epoch("val")

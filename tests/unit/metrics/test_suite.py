@@ -1,0 +1,175 @@
+"""PnPMetrics: the one producer of the metrics.json keys, against docs/metrics.md and independent
+references (scikit-learn's AP, a hand-computed NLL)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+
+import numpy as np
+import pytest
+import torch
+from sklearn.metrics import average_precision_score
+from tests.helpers.factories import ACTOR, INPUT, T, make_batch, make_module
+from tests.helpers.paths import ROOT
+
+from pedpnp.data.types import Batch
+from pedpnp.metrics import PnPMetrics
+from pedpnp.models.detection import Detections
+from pedpnp.models.motion.categorical import CategoricalMotion, HeadOutput
+from pedpnp.training.module import metrics_meta
+
+DOC = ROOT / "docs" / "metrics.md"
+TOP_M = 5
+SCENE = INPUT.scaled(4)  # 8 x 8, the factories' scene grid
+
+
+def _suite() -> PnPMetrics:
+    return PnPMetrics(
+        T,
+        ACTOR,
+        SCENE,
+        match_radius=0.5,
+        min_points=1,
+        ap_thresholds=(0.3, 0.5),
+        min_rmse_top_m=TOP_M,
+    )
+
+
+def _output(batch: Batch, det: Detections, seed: int = 0) -> HeadOutput:
+    """Random forecasts for ``det`` and random scene / P_agg maps in (0, 1)."""
+    g = _gen(seed)
+    logits = torch.randn(det.boxes.shape[0], T, *ACTOR.shape, generator=g)
+    shape = batch.occupancy.shape
+    scene = torch.rand(shape, generator=g)
+    return HeadOutput(CategoricalMotion(logits, ACTOR), scene, torch.rand(shape, generator=g))
+
+
+def _batch() -> Batch:
+    """The factories' batch with its futures moved off the cell edges (they sit on them: straight
+    0.5 m steps along the heading), so that rounding cannot pick a neighbouring cell."""
+    batch = make_batch(seed=3)
+    shift = torch.tensor([0.11, -0.07]) + 0.05 * torch.rand(
+        *batch.gt_future.shape, generator=_gen()
+    )
+    return dataclasses.replace(batch, gt_future=batch.gt_future + shift)
+
+
+def _gen(seed: int = 0) -> torch.Generator:
+    return torch.Generator().manual_seed(seed)
+
+
+def _perfect(batch: Batch) -> Detections:
+    """One detection on every truth, distinct scores in (0.5, 1)."""
+    n = batch.gt_boxes.shape[0]
+    return Detections(batch.gt_boxes.clone(), torch.linspace(0.95, 0.55, n), batch.batch_idx)
+
+
+def _scored(det: Detections | None = None) -> tuple[dict[str, float], Batch, HeadOutput]:
+    batch = _batch()
+    det = _perfect(batch) if det is None else det
+    out = _output(batch, det)
+    suite = _suite()
+    suite.update(batch, det, det, out)
+    scalars, _ = suite.compute(0.05, op_found=True, motion_at_op=True)
+    return scalars, batch, out
+
+
+def _pattern(key: str) -> str:
+    """A produced key as docs/metrics.md spells it: ``{t}`` steps, ``{d}`` distances, ``{M}``."""
+    key = re.sub(r"_step\d+$", "_step{t}", key)
+    key = re.sub(r"^det_ap_\d+(\.\d+)?$", "det_ap_{d}", key)
+    return key.replace(f"min_rmse_{TOP_M}", "min_rmse_{M}")
+
+
+def _table_keys(heading: str) -> list[str]:
+    """The backquoted keys in the first column of the table under ``heading`` in docs/metrics.md."""
+    lines = DOC.read_text().splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith(heading))
+    keys = []
+    for line in lines[start + 1 :]:
+        if not line.strip():
+            if keys:
+                break
+            continue
+        if not line.startswith("|"):
+            break
+        first = line.split("|")[1]
+        keys += re.findall(r"`([^`]+)`", first)
+    return keys
+
+
+def test_the_keys_are_exactly_the_documented_ones():
+    scalars, _, _ = _scored()
+    produced = {_pattern(k) for k in scalars}
+    documented = _table_keys("Scalars")
+    assert len(documented) == len(set(documented)), "a key is listed twice in docs/metrics.md"
+    assert produced - set(documented) == set(), "produced but not in docs/metrics.md"
+    assert set(documented) - produced == set(), "in docs/metrics.md but not produced"
+    # every step and distance is there, once
+    assert {k for k in scalars if k.startswith("scene_ap_step")} == {
+        "scene_ap_step1",
+        "scene_ap_step2",
+    }
+    assert {k for k in scalars if k.startswith("det_ap_")} == {"det_ap_0.3", "det_ap_0.5"}
+
+
+def test_the_meta_fields_are_documented():
+    meta = {"schema", *metrics_meta(make_module(), "x.ckpt", None, num_frames=2)}
+    assert meta == set(_table_keys("Meta fields"))
+
+
+def test_perfect_detections_score_ap_1_and_full_recall():
+    scalars, batch, _ = _scored()
+    assert scalars["det_ap_0.3"] == 1.0 and scalars["det_ap_0.5"] == 1.0
+    assert scalars["op_recall"] == 1.0 and scalars["op_precision"] == 1.0
+    assert scalars["op_detections_per_frame"] == pytest.approx(batch.gt_boxes.shape[0] / 2)
+    assert scalars["op_threshold"] == 0.05 and scalars["op_found"] == 1.0
+    assert scalars["det_max_recall"] == 1.0
+    assert scalars["motion_count"] == batch.gt_boxes.shape[0]
+    # nothing missed: no pair behind the undetected and missed-coverage means
+    assert scalars["undetected_count"] == 0.0 and scalars["missed_pedestrians"] == 0.0
+    assert math.isnan(scalars["undetected_occupancy"]) and math.isnan(scalars["missed_scene_prob"])
+
+
+def test_scene_ap_matches_sklearn_on_the_same_pixels():
+    scalars, batch, out = _scored()
+    occ = batch.occupancy
+    assert scalars["scene_base_rate"] == pytest.approx(float(occ.float().mean()))
+    aps = []
+    for t in range(T):
+        y, p = occ[:, t].reshape(-1).numpy(), out.scene[:, t].reshape(-1).double().numpy()
+        aps.append(average_precision_score(y, p))
+        assert scalars[f"scene_ap_step{t + 1}"] == pytest.approx(aps[-1], abs=1e-3)
+    assert scalars["scene_avg_map"] == pytest.approx(float(np.mean(aps)), abs=1e-3)
+    assert scalars["scene_final_map"] == scalars[f"scene_ap_step{T}"]
+
+
+def test_motion_nll_is_the_mean_log_probability_of_the_truth_cell():
+    scalars, batch, out = _scored()
+    boxes, future = batch.gt_boxes.double(), batch.gt_future.double()
+    c, s = torch.cos(boxes[:, 2])[:, None], torch.sin(boxes[:, 2])[:, None]
+    d = future - boxes[:, None, :2]
+    local = torch.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], -1)
+    assert bool(ACTOR.contains(local).all())  # every truth on the grid: every pair counts
+    rc = ACTOR.pixel_index(local)
+    logp = torch.log_softmax(out.motion.logits.reshape(*local.shape[:2], -1).double(), -1)
+    flat = rc[..., 0] * ACTOR.shape[1] + rc[..., 1]
+    nll = -logp.gather(2, flat[..., None].long())[..., 0]  # (N, T)
+    for t in range(T):
+        assert scalars[f"motion_nll_step{t + 1}"] == pytest.approx(
+            float(nll[:, t].mean()), rel=1e-5
+        )
+    assert scalars["motion_nll"] == pytest.approx(float(nll.mean()), rel=1e-5)
+    assert scalars["motion_nll_all_tp"] == pytest.approx(float(nll.mean()), rel=1e-5)
+
+
+def test_a_missed_pedestrian_is_counted_once():
+    batch = _batch()
+    full = _perfect(batch)
+    keep = torch.arange(full.scores.shape[0]) != 0
+    scalars, _, _ = _scored(Detections(full.boxes[keep], full.scores[keep], full.batch_idx[keep]))
+    assert scalars["undetected_count"] == 1.0 and scalars["missed_pedestrians"] == 1.0
+    assert scalars["missed_pairs"] == T
+    assert scalars["op_recall"] == pytest.approx(0.8) and scalars["motion_count"] == 4.0
