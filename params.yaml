@@ -1,11 +1,10 @@
 # The paper-tables pipeline (dvc.yaml). `dvc repro` reads these; change one and only the stages
-# that depend on it rerun. See README "Reproducing the paper's tables".
+# that depend on it rerun. See docs/results.md.
 #
 # scale: a conf/scale option. `cpu` trains each run for `epochs` on a 2-core CPU; `smoke` is the
 # same pipeline in minutes (the test suite runs it with two experiments and two seeds).
-# The default (48 runs of 1 epoch, 80 optimiser steps each) is sized for 2 CPU cores: it ran end to
-# end in 1 h 32 min there (README "Reproducing the paper's tables"); raise `epochs` for
-# better-trained rows.
+# The default (40 runs of 1 epoch, 80 optimiser steps each) is sized for 2 CPU cores (wall time:
+# docs/results.md); raise `epochs` for better-trained rows.
 scale: cpu
 epochs: 1
 # Scheduled sampling (curriculum=paper, every row but sagnn_no_ss): the ground-truth share is fitted
@@ -15,9 +14,9 @@ ss_fit_fraction: 0.7
 # data: simtown (built in; the paper's four ATG4D tables) or nuscenes (your copy, found through
 # PEDPNP_NUSCENES_ROOT; the supplement's nuScenes comparison and detection AP at 0.5/1/2/4 m).
 data: simtown
-# The paper's numbers, for the reference columns of every table.
-paper_tables: ../shared/paper/paper_tables.csv
-paper_detection: ../shared/paper/paper_detection_nuscenes.csv
+# The paper's numbers, for the reference columns of every table (packaged with pedpnp; README there).
+paper_tables: src/pedpnp/resources/paper/paper_tables.csv
+paper_detection: src/pedpnp/resources/paper/paper_detection_nuscenes.csv
 # conf/experiment options (`+experiment=<name>`); each is one row of one of the paper's tables
 # (src/pedpnp/report/spec.py; tables may share a row), and together they are exactly the tables'
 # rows (tests/unit/runs/test_experiments.py). `experiments` train with every seed in `seeds`,

@@ -1,9 +1,10 @@
 # Real pedestrian tracks (ETH/UCY format) replayed through the SimTown sensor model; empty map.
-# Splits by file (leave-Zara03-out style). Point `root` (or PEDPNP_UCY_ROOT) at any folder of such files.
+# Splits by file (leave-Zara03-out style). `root: null` = the tracks packaged with pedpnp
+# (src/pedpnp/resources/eth_ucy, README there); data.root= or PEDPNP_UCY_ROOT: any folder of such files.
 # Timing follows the literature, not the scale: dt = 0.4 s (the annotation step), 12 future steps
 # (4.8 s), 8 history steps; the scale still sets the grid, sweeps and sensor sizes.
 _target_: pedpnp.data.ucy.datamodule.UCYDataModule
-root: ${oc.env:PEDPNP_UCY_ROOT,../shared/data/eth_ucy}
+root: ${oc.env:PEDPNP_UCY_ROOT,null}
 cache_dir: ${oc.env:PEDPNP_CACHE,.cache}
 history_steps: 8
 scene_stride: 4

@@ -13,10 +13,7 @@ from pathlib import Path
 
 import pytest
 import yaml
-from tests.helpers.paths import ROOT, SHARED
-
-PAPER = SHARED / "paper" / "paper_tables.csv"
-PAPER_DETECTION = PAPER.with_name("paper_detection_nuscenes.csv")
+from tests.helpers.paths import ROOT
 
 
 def _params() -> dict:
@@ -43,13 +40,11 @@ def _pipeline_copy(work: Path, **overrides: object) -> Path:
             if src.is_dir()
             else shutil.copy(src, work)
         )
-    params = {**_params(), "paper_tables": str(PAPER), "paper_detection": str(PAPER_DETECTION)}
-    (work / "params.yaml").write_text(yaml.safe_dump({**params, **overrides}))
+    (work / "params.yaml").write_text(yaml.safe_dump({**_params(), **overrides}))
     assert _dvc(["init", "--no-scm", "-q"], work).returncode == 0
     return work
 
 
-@pytest.mark.skipif(not PAPER.is_file(), reason="needs ../shared/paper/paper_tables.csv")
 @pytest.mark.timeout(900)  # 8 trainings + evaluations: ~3 min on 2 cores, more when shared
 def test_dvc_repro_at_smoke_params(tmp_path: Path) -> None:
     """The shipped dvc.yaml over a copy of conf/ and src/ with smoke params: 2 experiments x 2 seeds."""
@@ -104,7 +99,6 @@ def test_dvc_repro_at_smoke_params(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow  # about 2 min: the nuScenes fixture, 2 trainings and evaluations
-@pytest.mark.skipif(not PAPER_DETECTION.is_file(), reason="needs the paper's detection CSV")
 def test_dvc_repro_on_nuscenes_gives_the_nuscenes_tables(tmp_path: Path) -> None:
     """``data: nuscenes`` runs the same stages on a nuScenes copy (the tiny fixture database) and
     the tables stage writes the supplement's comparison and detection AP at 0.5/1/2/4 m, with the

@@ -25,7 +25,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--eval", type=Path, default=Path("eval"), help="evaluation tree (eval)")
     parser.add_argument("--out", type=Path, default=Path("tables"), help="output folder (tables)")
     parser.add_argument(
-        "--paper", type=Path, default=DEFAULT_PAPER, help=f"paper tables CSV ({DEFAULT_PAPER})"
+        "--paper",
+        type=Path,
+        default=DEFAULT_PAPER,
+        help=f"paper tables CSV (default: the packaged copy, {DEFAULT_PAPER})",
     )
     parser.add_argument(
         "--paper-detection",

@@ -241,9 +241,14 @@ def check_split_names(names: Sequence[str], key: str) -> None:
             raise ValueError(f"data.{key}: unknown split {name!r}; allowed: train, val, test")
 
 
-def resolve_data_root(root: str | Path) -> Path:
+def resolve_data_root(root: str | Path | None, default: Path | None = None) -> Path:
     """``root`` as given when it exists (absolute, or relative to the working directory), else
-    relative to the repository root (so ``../shared/data/eth_ucy`` works from any directory)."""
+    relative to the repository root (so ``data/x`` works from any directory); ``root`` None or
+    empty: ``default`` (a packaged folder, :func:`pedpnp.core.paths.resource_path`)."""
+    if root is None or str(root) == "":
+        if default is None:
+            raise ValueError("data.root is not set and this dataset has no packaged default")
+        return default
     path = Path(root).expanduser()
     if path.is_absolute() or path.exists() or not (_REPO / path).exists():
         return path

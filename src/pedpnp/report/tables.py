@@ -38,12 +38,13 @@ from pathlib import Path
 from typing import Any
 
 from pedpnp.core.io import atomic_write_text
-from pedpnp.core.paths import REPO_ROOT
+from pedpnp.core.paths import paper_tables
 from pedpnp.report.evaldir import ReportError, discover, load_metrics, metric, progress
 from pedpnp.report.spec import FALLBACK_NOTES, TABLE_SETS, TABLES, Column, Row, TableSpec
 from pedpnp.report.stats import ALPHA, Comparison, Summary, compare, summarize
 
-DEFAULT_PAPER = REPO_ROOT.parent / "shared" / "paper" / "paper_tables.csv"
+#: The paper's reference numbers, packaged (``pedpnp/resources/paper/``, README there).
+DEFAULT_PAPER = paper_tables()
 #: The paper's nuScenes detection table; by default looked for beside ``--paper``.
 DETECTION_PAPER_NAME = "paper_detection_nuscenes.csv"
 LAMBDA_COLUMNS = ("lambda1", "lambda2", "lambda3", "lambda4")

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 from scipy import stats
-from tests.helpers.paths import SHARED
+from tests.helpers.paths import PAPER
 
 from pedpnp.cli import tables as tables_cli
 from pedpnp.report import tables
@@ -223,15 +223,10 @@ def test_cli_writes_tables(shared_eval, tmp_path, capsys) -> None:
 
 
 def test_default_paper_path() -> None:
-    assert SHARED / "paper" / "paper_tables.csv" == tables.DEFAULT_PAPER
+    assert PAPER == tables.DEFAULT_PAPER and PAPER.is_file()
+    assert PAPER.with_name(tables.DETECTION_PAPER_NAME).is_file()
 
 
-SHARED_PAPER = tables.DEFAULT_PAPER.parent
-
-
-@pytest.mark.skipif(
-    not (SHARED_PAPER / tables.DETECTION_PAPER_NAME).is_file(), reason="needs ../shared/paper"
-)
 def test_nuscenes_tables_carry_the_papers_nuscenes_numbers(fake_eval, tmp_path) -> None:
     out = tmp_path / "nus"
     res = tables.make_tables(fake_eval.root, out, tables.DEFAULT_PAPER, data="nuscenes")

@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from pedpnp.core.io import file_sha256
+from pedpnp.core.paths import ucy_dir
 from pedpnp.data.datamodule import CachedDataModule, check_split_names, resolve_data_root
 from pedpnp.data.simtown.config import SimConfig
 from pedpnp.data.simtown.world import MAP_CHANNELS
@@ -24,7 +25,8 @@ class UCYDataModule(CachedDataModule):
     ``spec`` is the :class:`~pedpnp.data.spec.FrameSpec` (``dt`` must be the annotation step,
     0.4 s); ``sim`` holds :class:`~pedpnp.data.simtown.SimKnobs` fields, of which the sensor, ego
     and timing ones are used (``num_parked_cars`` = static occluders per scene);
-    ``history_steps`` annotated steps must precede each t0.
+    ``history_steps`` annotated steps must precede each t0. ``root`` None: the packaged tracks
+    (:func:`pedpnp.core.paths.ucy_dir`).
     """
 
     map_channel_names = MAP_CHANNELS
@@ -35,7 +37,7 @@ class UCYDataModule(CachedDataModule):
         voxel: dict[str, float],
         files: dict[str, Sequence[str]],
         sim: dict[str, Any] | None = None,
-        root: str = "../shared/data/eth_ucy",
+        root: str | None = None,
         splits: dict[str, Sequence[int]] | None = None,
         history_steps: int = 8,
         cache_dir: str = ".cache",
@@ -56,7 +58,7 @@ class UCYDataModule(CachedDataModule):
             generate_workers,
         )
         check_split_names(list(files), "files")
-        self.data_root = resolve_data_root(root)
+        self.data_root = resolve_data_root(root, default=ucy_dir())
         self.files = {k: [str(f) for f in v] for k, v in files.items()}
         self.history_steps = int(history_steps)
         limits = dict(splits or {})
@@ -70,7 +72,7 @@ class UCYDataModule(CachedDataModule):
                 if not path.is_file():
                     raise ValueError(
                         f"data.files: {path} not found (set data.root or PEDPNP_UCY_ROOT to the "
-                        "folder holding the ETH/UCY files)"
+                        "folder holding the ETH/UCY files; unset: the packaged ones)"
                     )
                 digests[name] = file_sha256(path)
         key = tracks_config_hash(self.sim_cfg, self.files, digests)

@@ -1,18 +1,16 @@
-"""ETH/UCY reader and replay: counts on the shared files, row errors, futures = file positions."""
+"""ETH/UCY reader and replay: counts on the packaged files, row errors, futures = file positions."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
-from tests.helpers.paths import SHARED
+from tests.helpers.paths import UCY
 
 from pedpnp.core.geometry import world_to_ego
 from pedpnp.data.simtown import SimConfig
 from pedpnp.data.ucy.tracks import dense_tracks, read_tracks, replay_scene, scene_t0s
 
-UCY = SHARED / "data" / "eth_ucy"
 ZARA1 = UCY / "crowds_zara01.txt"
-pytestmark = pytest.mark.skipif(not ZARA1.exists(), reason="shared UCY files not present")
 
 CFG = SimConfig(
     x_min=-12.8, x_max=12.8, y_min=-12.8, y_max=12.8, resolution=0.4, num_sweeps=2,
