@@ -76,7 +76,7 @@ def test_bad_config_is_refused_with_a_named_message(overrides, message):
 
 @pytest.mark.parametrize(("overrides", "message"), BAD_AT_BUILD)
 def test_bad_values_are_refused_when_built(cfg_smoke, overrides, message):
-    cfg = cfg_smoke(*overrides)  # its own cache folder: a build that got further writes nothing here
+    cfg = cfg_smoke(*overrides)  # a private cache folder: nothing a build writes is shared
     check_config(cfg)
     with pytest.raises(Exception) as err:
         build(cfg)
