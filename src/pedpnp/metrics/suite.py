@@ -65,6 +65,22 @@ def _per_step(v: dict[str, float], name: str, values: Tensor) -> None:
         v[f"{name}_step{t + 1}"] = float(values[t])
 
 
+def match_detections(
+    det: DetectionsLike, batch: BatchLike, radius: float, truths: Tensor | None = None
+) -> Tensor:
+    """``(D,)`` index into ``truths`` (default: all of ``batch``'s truths) of each detection's
+    greedy centre-distance match within ``radius`` metres, -1 for none (:func:`greedy_match`)."""
+    idx = slice(None) if truths is None else truths
+    return greedy_match(
+        det.boxes[:, :2],
+        det.scores,
+        det.batch_idx,
+        batch.gt_boxes[idx, :2],
+        batch.batch_idx[idx],
+        radius,
+    )
+
+
 class PnPMetrics(nn.Module):
     """The metrics of one evaluation split (val or test) of a PnP model: ``update`` per batch,
     ``compute`` the flat ``metrics.json`` scalars (docs/metrics.md) and the curves.
@@ -169,16 +185,7 @@ class PnPMetrics(nn.Module):
 
     # -- update ------------------------------------------------------------------------------
     def _match(self, det: DetectionsLike, batch: BatchLike, truths: Tensor | None = None) -> Tensor:
-        """``(D,)`` index into ``truths`` (default all truths) of each detection's match, -1 none."""
-        idx = slice(None) if truths is None else truths
-        return greedy_match(
-            det.boxes[:, :2],
-            det.scores,
-            det.batch_idx,
-            batch.gt_boxes[idx, :2],
-            batch.batch_idx[idx],
-            self.match_radius,
-        )
+        return match_detections(det, batch, self.match_radius, truths)
 
     def update(
         self, batch: BatchLike, det_all: DetectionsLike, det: DetectionsLike, out: HeadOutput

@@ -35,7 +35,8 @@ from torch import Tensor, nn
 from pedpnp.core.amp import full_precision
 from pedpnp.core.geometry import BEVGrid
 from pedpnp.data.types import Batch
-from pedpnp.metrics import PnPMetrics, greedy_match
+from pedpnp.metrics import PnPMetrics
+from pedpnp.metrics.suite import match_detections
 from pedpnp.models.detection import DetectionConfig, Detections, encode_targets
 from pedpnp.models.motion.categorical import HeadOutput
 from pedpnp.models.pnp import PnPNet
@@ -235,17 +236,8 @@ class PnPModule(L.LightningModule):
         return batch.gt_num_points >= self.net.detection.min_points
 
     def _match(self, det: Detections, batch: Batch, truths: Tensor | None = None) -> Tensor:
-        """``(D,)`` index (into ``truths``, default all truths) of the matched truth of each
-        detection, -1 when unmatched."""
-        idx = slice(None) if truths is None else truths
-        return greedy_match(
-            det.boxes[:, :2],
-            det.scores,
-            det.batch_idx,
-            batch.gt_boxes[idx, :2],
-            batch.batch_idx[idx],
-            self.match_radius,
-        )
+        """``(D,)`` index of each detection's matched truth, -1 when unmatched."""
+        return match_detections(det, batch, self.match_radius, truths)
 
     def training_step(self, batch: Batch, batch_idx: int) -> Tensor | None:
         """The weighted loss of one batch; ``None`` (no update) for a non-finite loss under
