@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
@@ -25,10 +26,13 @@ def interpolated_average_precision(scores: Tensor, tp: Tensor, num_gt: int | Ten
         Scalar float64 tensor. The PR curve has one point per distinct score (detections with equal
         scores enter together, as in scikit-learn); precision is replaced by its monotone envelope
         ``p_interp(r) = max_{r' >= r} p(r')`` and ``AP = sum_k (r_k - r_{k-1}) p_interp(r_k)`` with
-        ``r_0 = 0``. 0 when ``num_gt == 0`` or there are no detections.
+        ``r_0 = 0``. NaN when ``num_gt == 0`` (undefined: no positive to find, written as
+        ``null``), 0 when there are positives but no detections.
     """
     num_gt = int(num_gt)
-    if num_gt == 0 or scores.numel() == 0:
+    if num_gt == 0:
+        return torch.full((), math.nan, dtype=torch.float64)
+    if scores.numel() == 0:
         return torch.zeros((), dtype=torch.float64)
     scores = scores.detach().double().reshape(-1)
     tp = tp.detach().double().reshape(-1)
@@ -62,10 +66,11 @@ class DetectionAP(Metric):
     AP (:func:`interpolated_average_precision`): the area under the precision-recall curve over all
     detections of all updates, with precision made monotone (all-point interpolation, VOC 2010+ /
     COCO without the 101-point recall sampling); recall is relative to all non-ignored truths, so
-    truths never matched cap the reachable recall. 0 when there is no non-ignored truth.
+    truths never matched cap the reachable recall. NaN when there is no non-ignored truth.
 
     ``compute()`` returns ``{f"ap@{t:g}": scalar tensor}``, e.g. ``{"ap@0.5": ...}``. Edge
-    cases: no truth, no detection, or nothing updated -> 0 (documented, no crash); any score
+    cases: no (non-ignored) truth or nothing updated -> NaN (undefined, never 0, which would
+    read as a detector that finds nothing); truths but no detection -> 0; any score
     works (0 and 1 included; only the order matters); NaN / inf coordinates or scores raise
     ``ValueError``.
     """

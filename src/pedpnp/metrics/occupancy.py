@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor
 from torchmetrics import Metric
@@ -21,7 +23,7 @@ def binned_average_precision(pos_hist: Tensor, neg_hist: Tensor) -> Tensor:
     at the lower edge of bin ``k`` when its bin index is ``>= k``), so this is exactly
     scikit-learn's ``average_precision_score`` of the scores quantised to their bins (each bin one
     tied score): ``AP = sum_k pos_k / P * TP_k / (TP_k + FP_k)`` with ``TP_k``, ``FP_k`` the counts in
-    bins ``>= k``. Returns ``(...)`` float64; 0 where there is no positive.
+    bins ``>= k``. Returns ``(...)`` float64; NaN where there is no positive (undefined).
     """
     pos = torch.flip(pos_hist.double(), [-1])
     neg = torch.flip(neg_hist.double(), [-1])
@@ -31,7 +33,8 @@ def binned_average_precision(pos_hist: Tensor, neg_hist: Tensor) -> Tensor:
     precision = torch.where(denom > 0, tp / denom.clamp_min(1.0), torch.zeros_like(tp))
     num_pos = tp[..., -1:]
     d_recall = torch.where(num_pos > 0, pos / num_pos.clamp_min(1.0), torch.zeros_like(pos))
-    return (d_recall * precision).sum(-1)
+    ap = (d_recall * precision).sum(-1)
+    return torch.where(num_pos[..., 0] > 0, ap, torch.full_like(ap, math.nan))
 
 
 class OccupancyAP(Metric):
@@ -68,11 +71,12 @@ class OccupancyAP(Metric):
     overlapping them heavily) and ``<= 5e-4`` on moderate ones (logits N(-1 + 1.5 y, 1), 20 k
     pixels a step); the tests assert ``< 1e-3``.
 
-    ``compute()`` returns ``{"ap_per_step": (T,), "avg_map": mean over steps,
-    "final_map": last step}`` (float64; a step without positives has AP 0, like scikit-learn
-    >= 1.3; all pixels positive gives 1). :meth:`curves` gives the PR and recall-vs-threshold
-    curves. NaN or probabilities outside [0, 1] raise ``ValueError``, and so do targets other than
-    0/1 (or bool). Nothing updated: every AP is 0.
+    ``compute()`` returns ``{"ap_per_step": (T,), "avg_map": mean over the steps with a
+    positive, "final_map": last step}`` (float64; a step without positives has AP NaN, undefined
+    and written as ``null``, not scikit-learn's 0, which would read as a useless forecast; no
+    positive at any step: ``avg_map`` NaN too; all pixels positive gives 1). :meth:`curves` gives
+    the PR and recall-vs-threshold curves. NaN or probabilities outside [0, 1] raise
+    ``ValueError``, and so do targets other than 0/1 (or bool). Nothing updated: every AP is NaN.
 
     Args:
         num_steps: future steps ``T``.
@@ -139,7 +143,7 @@ class OccupancyAP(Metric):
     def compute(self) -> dict[str, Tensor]:
         """``{"ap_per_step": (T,), "avg_map": (), "final_map": ()}``."""
         ap = binned_average_precision(self.pos_hist, self.neg_hist)
-        return {"ap_per_step": ap, "avg_map": ap.mean(), "final_map": ap[-1]}
+        return {"ap_per_step": ap, "avg_map": ap.nanmean(), "final_map": ap[-1]}
 
     def curves(self) -> dict[str, Tensor]:
         """Precision-recall and recall-vs-threshold curves per step, from the histograms.

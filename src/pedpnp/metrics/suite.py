@@ -19,7 +19,7 @@ from pedpnp.metrics.calibration import OccupancyCalibration
 from pedpnp.metrics.coverage import MissedCoverage
 from pedpnp.metrics.detection import DetectionAP
 from pedpnp.metrics.matching import greedy_match
-from pedpnp.metrics.motion import MotionAtRecall, MotionNLL
+from pedpnp.metrics.motion import MotionAtRecall, MotionNLL, cell_nll
 from pedpnp.metrics.occupancy import OccupancyAP
 from pedpnp.metrics.operating_point import OperatingPoint
 from pedpnp.metrics.undetected import UndetectedOccupancy
@@ -126,6 +126,7 @@ class PnPMetrics(nn.Module):
         super().__init__()
         self.num_steps, self.match_radius = int(num_steps), float(match_radius)
         self.min_points, self.top_m = int(min_points), int(min_rmse_top_m)
+        self.actor_grid = actor_grid
         T = self.num_steps
         self.parts = nn.ModuleDict(
             {
@@ -238,14 +239,16 @@ class PnPMetrics(nn.Module):
         poses = det.boxes[:, :3]
         targets = world_to_actor(poses[tp], batch.gt_future[truth])
         valid = batch.gt_future_valid[truth]
-        # the head's own NLL (the motion covers every detection: targets placed at the TP rows)
+        # the head's own NLL (the motion covers every detection: targets placed at the TP rows);
+        # an off-grid truth scores the border cell in its direction (metrics.motion.cell_nll)
         nll = None
         if tp.any():
             full = targets.new_zeros(tp.shape[0], *targets.shape[1:])
             full[tp] = targets
             nll, inside = out.motion.nll(full)
-            nll = nll[tp]
-            self["motion"].update(nll, valid & inside[tp])
+            nll, inside = nll[tp], inside[tp]
+            border = cell_nll(pmf[tp], targets, self.actor_grid).to(nll)
+            self["motion"].update(torch.where(inside, nll, border), valid, ~inside)
         self["motion_at_recall"].update(
             det.scores, gt_index, pmf[tp], targets, valid, num_pos, nll=nll
         )
@@ -336,11 +339,20 @@ class PnPMetrics(nn.Module):
             v[f"motion_{name}"] = float(mr[key])
             v[f"motion_{name}_final"] = float(mr[f"{key}_final"])
             _per_step(v, f"motion_{name}", mr[f"{key}_per_step"])
-        for key in ("count", "outside", "threshold", "recall", "precision"):
+        for key in ("count", "outside"):  # true positives; per step: (actor, step) pairs
+            v[f"motion_{key}"] = float(mr[key])
+            v[f"motion_{key}_final"] = float(mr[f"{key}_per_step"][-1])
+            _per_step(v, f"motion_{key}", mr[f"{key}_per_step"])
+        v["motion_pairs"] = float(mr["pairs"])
+        v["motion_pairs_outside"] = float(mr["outside_pairs"])
+        for key in ("threshold", "recall", "precision"):
             v[f"motion_{key}"] = float(mr[key])
         all_tp = self["motion"].compute()
         v["motion_nll_all_tp"] = float(all_tp["nll"])
         v["motion_count_all_tp"] = float(all_tp["count"])
+        v["motion_outside_all_tp"] = float(all_tp["outside"])
+        v["motion_pairs_all_tp"] = float(all_tp["pairs"])
+        v["motion_pairs_outside_all_tp"] = float(all_tp["outside_pairs"])
         und = self["undetected"].compute()
         v["undetected_occupancy"] = float(und["value"])
         v["undetected_occupancy_final"] = float(und["value_final"])

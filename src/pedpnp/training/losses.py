@@ -10,6 +10,14 @@ each term is normalised:
 * ``mean``: ``L_class`` and ``L_scene`` are divided by the number of selected samples, ``L_reg`` by
   the number of positive anchors, ``L_pred`` by the number of (actor, step) targets on the grid;
   every term is O(1) and the λ weight equally-scaled terms.
+
+Off-grid motion targets (a future position outside the actor grid, common when the horizon
+outruns the grid: data=ucy at scale=cpu) are not dropped from ``L_pred`` for a grid head: the
+categorical NLL is taken at the *border cell* where the segment from the actor to the target
+leaves the grid (:func:`grid_border_future`), so the head learns to push mass outward in the
+right direction instead of never seeing its fastest walkers. The metrics score an off-grid truth
+on the same cell (:func:`pedpnp.metrics.motion.onto_grid`). Density and sample heads (Gaussian,
+KDE) keep the true target: their loss is defined off the grid.
 """
 
 from __future__ import annotations
@@ -19,6 +27,9 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 from torch import Tensor
+
+from pedpnp.core.geometry import BEVGrid, se2_matrix, transform_points, world_to_actor
+from pedpnp.metrics.motion import onto_grid
 
 REDUCTIONS = ("sum", "mean")
 
@@ -88,6 +99,17 @@ def motion_nll_loss(
     or (``sum``) their sum over the batch's ``num_frames`` frames."""
     w = weight.float()
     return _reduce((nll * w).sum(), w.sum(), num_frames, reduction)
+
+
+def grid_border_future(future: Tensor, poses: Tensor, actor_grid: BEVGrid) -> tuple[Tensor, Tensor]:
+    """Ego-frame ``future (N, T, 2)`` of actors at ``poses (N, 3)`` with every off-grid target
+    moved onto the border cell of ``actor_grid`` along the ray from the actor (on-grid targets
+    and NaN unchanged): the categorical-NLL target of a grid head. Returns ``(future', off (N, T))``
+    where ``off`` marks the moved (finite, off-grid) targets."""
+    local = world_to_actor(poses, future)
+    off = torch.isfinite(local).all(-1) & ~actor_grid.contains(local)
+    moved = transform_points(se2_matrix(poses), onto_grid(local, actor_grid))
+    return torch.where(off[..., None], moved, future), off
 
 
 def scene_occupancy_loss(

@@ -38,7 +38,7 @@ from pedpnp.data.types import Batch
 from pedpnp.metrics import PnPMetrics
 from pedpnp.metrics.suite import match_detections
 from pedpnp.models.detection import DetectionConfig, Detections, encode_targets
-from pedpnp.models.motion.categorical import HeadOutput
+from pedpnp.models.motion.categorical import CategoricalMotion, HeadOutput
 from pedpnp.models.pnp import PnPNet
 from pedpnp.training.callbacks import NonFiniteLossError
 from pedpnp.training.curriculum import Curriculum
@@ -47,6 +47,7 @@ from pedpnp.training.losses import (
     LossWeights,
     detection_class_loss,
     detection_reg_loss,
+    grid_border_future,
     motion_nll_loss,
     scene_occupancy_loss,
 )
@@ -261,6 +262,8 @@ class PnPModule(L.LightningModule):
         }
         boxes, frame_of, future, valid = self._training_boxes(batch, scores, offsets)
         out = net.head(context, boxes, frame_of)
+        if isinstance(out.motion, CategoricalMotion):  # grid heads: off-grid -> border cell
+            future, _ = grid_border_future(future, boxes[:, :3], out.motion.actor_grid)
         per_step, applies = out.motion.loss_world(future, boxes[:, :3])
         terms["pred"] = motion_nll_loss(per_step, valid & applies, b, reduction=red)
         terms["scene"] = scene_occupancy_loss(

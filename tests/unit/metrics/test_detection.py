@@ -50,7 +50,7 @@ def reference_ap(batches, thr) -> float:
         m2 = _ref_greedy([d for d in dets if d[4] not in m1], ign, thr)
         ranked += [(d[2], d[4] in m1) for d in dets if d[4] not in m2]
     if num_gt == 0:
-        return 0.0
+        return math.nan
     taus = sorted({s for s, _ in ranked}, reverse=True)
     prec, rec = [], []
     for tau in taus:
@@ -202,19 +202,19 @@ def test_perfect_detector_and_high_scoring_false_positive() -> None:
     assert _run(pxy2, ps3, pb2, gxy, gb)["ap@0.5"].item() == 1.0
 
 
-def test_no_truth_gives_zero_and_no_detection_gives_zero() -> None:
-    assert (
-        _run(np.array([[0.0, 0]]), [0.5], [0], np.zeros((0, 2)), np.zeros(0, int))["ap@0.5"].item()
-        == 0.0
-    )
+def test_no_truth_is_undefined_and_no_detection_gives_zero() -> None:
+    """No positive: AP is undefined (NaN, written as null), never 0; positives but no detection:
+    0 (the detector found nothing)."""
+    no_truth = _run(np.array([[0.0, 0]]), [0.5], [0], np.zeros((0, 2)), np.zeros(0, int))
+    assert math.isnan(no_truth["ap@0.5"].item())
+    only_ignored = _run(np.array([[0.0, 0]]), [0.5], [0], np.zeros((1, 2)), [0], np.array([True]))
+    assert math.isnan(only_ignored["ap@0.5"].item())  # an ignored truth is no positive
     assert (
         _run(np.zeros((0, 2)), [], np.zeros(0, int), np.zeros((2, 2)), [0, 1])["ap@0.5"].item()
         == 0.0
     )
-    assert DetectionAP(thresholds=(0.3, 2)).compute() == {
-        "ap@0.3": torch.tensor(0.0, dtype=torch.float64),
-        "ap@2": torch.tensor(0.0, dtype=torch.float64),
-    }
+    empty = DetectionAP(thresholds=(0.3, 2)).compute()  # nothing updated
+    assert set(empty) == {"ap@0.3", "ap@2"} and all(v.isnan() for v in empty.values())
 
 
 def test_ignore_mask() -> None:

@@ -71,3 +71,15 @@ def test_states_reduce_across_ranks() -> None:
         for k in want:
             torch.testing.assert_close(got[k], want[k], equal_nan=True)
     assert r0.compute()["count"] != want["count"]
+
+
+def test_off_grid_pairs_are_counted_and_averaged() -> None:
+    metric = MotionNLL(num_steps=2)
+    nll = torch.tensor([[1.0, 9.0], [2.0, 4.0]])
+    valid = torch.tensor([[True, True], [True, False]])
+    outside = torch.tensor([[False, True], [True, True]])  # (1, 1) is invalid: not counted
+    metric.update(nll, valid, outside)
+    out = metric.compute()
+    assert out["nll"].item() == pytest.approx(4.0)  # the off-grid pairs are in the mean
+    assert out["pairs"].item() == 3 and out["outside_pairs"].item() == 2
+    assert out["count"].item() == 2 and out["outside"].item() == 2

@@ -10,9 +10,26 @@ import torch
 
 from pedpnp.core.geometry import BEVGrid
 from pedpnp.metrics import MotionAtRecall, motion_errors, recall_threshold
+from pedpnp.metrics.motion import onto_grid
 
 GRID = BEVGrid.centred(6, 8, 0.5, offset_x=0.5)  # x in [-1.5, 2.5), y in [-1.5, 1.5)
 T = 3
+
+
+def border_point(x: float, y: float) -> tuple[float, float]:
+    """The point of the segment origin -> (x, y) where it crosses the centre line of GRID's
+    outermost ring of cells, by bisection on the scale (the rule of ``onto_grid``)."""
+    half = GRID.resolution / 2
+
+    def ok(s: float) -> bool:
+        return (GRID.x_min + half <= s * x <= GRID.x_max - half
+                and GRID.y_min + half <= s * y <= GRID.y_max - half)  # fmt: skip
+
+    lo, hi = 0.0, 1.0
+    for _ in range(80):
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if ok(mid) else (lo, mid)
+    return lo * x, lo * y
 
 
 def ref_errors(p: np.ndarray, truth: tuple[float, float], top_m: int) -> dict[str, float]:
@@ -26,10 +43,10 @@ def ref_errors(p: np.ndarray, truth: tuple[float, float], top_m: int) -> dict[st
             cells.append((p[r, c], math.hypot(cx - truth[0], cy - truth[1]), r * w + c))
     x, y = truth
     inside = GRID.x_min <= x < GRID.x_max and GRID.y_min <= y < GRID.y_max
-    nll = math.nan
-    if inside:
-        r, c = int((y - GRID.y_min) // GRID.resolution), int((x - GRID.x_min) // GRID.resolution)
-        nll = -math.log(max(p[r, c], 1e-30))
+    if not inside:
+        x, y = border_point(x, y)
+    r, c = int((y - GRID.y_min) // GRID.resolution), int((x - GRID.x_min) // GRID.resolution)
+    nll = -math.log(max(p[r, c], 1e-30))
     mass = sum(q for q, _, _ in cells)
     ranked = sorted(cells, key=lambda e: (-e[0], e[2]))
     return {
@@ -63,10 +80,8 @@ def test_motion_errors_against_loop(top_m: int) -> None:
             assert bool(out["inside"][n, t]) == want["inside"]
             for k in ("expected_rmse", "argmax_rmse", "min_rmse"):
                 assert out[k][n, t].item() == pytest.approx(want[k], abs=1e-9), (k, n, t)
-            if want["inside"]:
-                assert out["nll"][n, t].item() == pytest.approx(want["nll"], abs=1e-9)
-            else:
-                assert math.isnan(out["nll"][n, t].item())
+            # off the grid: the NLL of the border cell in the truth's direction
+            assert out["nll"][n, t].item() == pytest.approx(want["nll"], abs=1e-9)
 
 
 def test_recall_threshold_hand_made() -> None:
@@ -112,7 +127,7 @@ def brute_force(batches, recall: float, top_m: int) -> dict:
     if k > len(ranked):
         return {"threshold": math.nan}
     tau = ranked[k - 1]
-    out: dict = {"threshold": tau, "count": 0, "outside": 0}
+    out: dict = {"threshold": tau, "count": 0, "outside": 0, "pairs": 0, "outside_pairs": 0}
     pairs = {
         key: [[] for _ in range(T)] for key in ("nll", "expected_rmse", "argmax_rmse", "min_rmse")
     }
@@ -124,7 +139,9 @@ def brute_force(batches, recall: float, top_m: int) -> dict:
         for t, (v, e) in enumerate(steps):
             if v and not e["inside"]:
                 off = True
-            if v and e["inside"]:
+                out["outside_pairs"] += 1
+            if v:  # off-grid pairs are scored too
+                out["pairs"] += 1
                 for key in pairs:
                     pairs[key][t].append(e[key])
         out["outside"] += off
@@ -145,6 +162,9 @@ def test_metric_against_brute_force(recall: float) -> None:
     assert got["threshold"].item() == pytest.approx(want["threshold"])
     assert got["count"].item() == want["count"] and got["outside"].item() == want["outside"]
     assert want["outside"] > 0
+    assert got["pairs"].item() == want["pairs"] == got["count_per_step"].sum().item()
+    assert got["outside_pairs"].item() == want["outside_pairs"] > 0
+    assert got["outside_pairs"].item() == got["outside_per_step"].sum().item()
     for key in ("nll", "expected_rmse", "argmax_rmse", "min_rmse"):
         assert got[key].item() == pytest.approx(want[key], rel=1e-5), key
         np.testing.assert_allclose(got[f"{key}_per_step"].numpy(), want[f"{key}_per_step"],
@@ -228,3 +248,61 @@ def test_merge_equals_single() -> None:
     assert want["count"] > 0
     for k in want:
         torch.testing.assert_close(got[k], want[k], equal_nan=True, check_dtype=False)
+
+
+def test_onto_grid_keeps_direction_and_lands_on_the_border_ring() -> None:
+    grid = BEVGrid.centred(4, 4, 1.0)  # x, y in [-2, 2); ring centre line at +-1.5
+    xy = torch.tensor([[0.3, -0.4], [6.0, 0.0], [3.0, 6.0], [-9.0, -9.0], [math.nan, 1.0]])
+    got = onto_grid(xy, grid)
+    assert got[0].tolist() == pytest.approx([0.3, -0.4])  # on the grid: unchanged
+    assert got[1].tolist() == pytest.approx([1.5, 0.0])
+    assert got[2].tolist() == pytest.approx([0.75, 1.5])  # same direction, y limits
+    assert got[3].tolist() == pytest.approx([-1.5, -1.5])  # the corner cell
+    assert math.isnan(got[4, 0].item())
+    assert grid.contains(got[:4]).all()
+    shifted = BEVGrid(1.0, 5.0, -2.0, 2.0, 1.0)  # the actor (origin) is behind the grid
+    assert onto_grid(torch.tensor([[-3.0, 7.0]]), shifted)[0].tolist() == pytest.approx([1.5, 1.5])
+
+
+def test_ignoring_fast_walkers_does_not_pay() -> None:
+    # two TPs: a slow walker on the grid, a fast one 10 m ahead (off it). Forecast A puts all
+    # its mass at the actor; forecast B splits it between the actor and the border cell ahead.
+    grid = BEVGrid.centred(1, 9, 1.0)  # x in [-4.5, 4.5)
+    targets = torch.tensor([[[0.2, 0.0]], [[10.0, 0.0]]])
+    a = torch.zeros(2, 1, 1, 9, dtype=torch.float64)
+    a[..., 4] = 1.0
+    b = a.clone()
+    b[..., 4], b[..., 8] = 0.5, 0.5
+    res = {}
+    for name, pmf in (("a", a), ("b", b)):
+        metric = MotionAtRecall(1, grid, recall=1.0)
+        metric.update(torch.tensor([0.9, 0.8]), torch.tensor([0, 1]), pmf, targets,
+                      torch.ones(2, 1, dtype=torch.bool), 2)  # fmt: skip
+        res[name] = metric.compute()
+    for out in res.values():
+        assert out["pairs"].item() == 2 and out["outside_pairs"].item() == 1
+        assert out["outside"].item() == 1 and out["count"].item() == 2
+    assert res["a"]["nll"].item() == pytest.approx(-math.log(1e-30) / 2)
+    assert res["b"]["nll"].item() == pytest.approx(math.log(2))
+    # distances are to the true position (10 m), not to the border
+    assert res["a"]["expected_rmse"].item() == pytest.approx((0.2 + 10.0) / 2)
+    assert res["b"]["argmax_rmse"].item() == pytest.approx((0.2 + 10.0) / 2)  # tie: cell 4
+
+
+def test_reference_is_scored_on_the_same_pairs() -> None:
+    batches = _stream(3)
+    metric = MotionAtRecall(T, GRID, recall=0.3, top_m=5)
+    for scores, gt, pmf, targets, valid, ng in batches:
+        metric.update(scores, gt, pmf, targets, valid, ng, reference=pmf)  # reference == model
+    out = metric.compute()
+    for key in ("nll", "expected_rmse", "argmax_rmse", "min_rmse", "count", "outside", "pairs"):
+        torch.testing.assert_close(out[f"reference_{key}"], out[key], check_dtype=False)
+    none = MotionAtRecall(T, GRID, recall=0.3, top_m=5)
+    for b in batches:
+        none.update(*b)
+    got = none.compute()
+    assert math.isnan(got["reference_nll"].item()) and got["reference_pairs"].item() == 0
+    assert got["reference_count"].item() == 0 and got["count"].item() == out["count"].item()
+    with pytest.raises(ValueError, match="reference"):
+        scores, gt, pmf, targets, valid, ng = batches[0]
+        none.update(scores, gt, pmf, targets, valid, ng, reference=pmf[:, :1])

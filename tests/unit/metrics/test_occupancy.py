@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -117,15 +119,21 @@ def test_accumulation_equals_single_update_and_valid_mask() -> None:
     assert not torch.allclose(unmasked.compute()["ap_per_step"], a["ap_per_step"])
 
 
-def test_no_positive_step_is_zero_and_perfect_is_one() -> None:
+def test_no_positive_step_is_undefined_and_perfect_is_one() -> None:
     probs, target = _data(4, T=2)
     target[:, 0] = False
     probs[:, 1] = target[:, 1].double() * 0.5 + 0.25  # positives 0.75, negatives 0.25
     metric = OccupancyAP(2, 100)
     metric.update(probs, target)
     out = metric.compute()
-    assert out["ap_per_step"].tolist() == [0.0, 1.0]
-    assert out["avg_map"].item() == 0.5 and out["final_map"].item() == 1.0
+    assert math.isnan(out["ap_per_step"][0].item()) and out["ap_per_step"][1].item() == 1.0
+    # the mean over the steps that have a positive
+    assert out["avg_map"].item() == 1.0 and out["final_map"].item() == 1.0
+    none = OccupancyAP(2, 100)
+    none.update(probs, torch.zeros_like(target))
+    got = none.compute()
+    assert torch.isnan(got["ap_per_step"]).all() and got["avg_map"].isnan()
+    assert OccupancyAP(2, 100).compute()["final_map"].isnan()  # nothing updated
     with pytest.raises(ValueError):
         metric.update(probs[:, :1], target[:, :1])
 
@@ -151,7 +159,7 @@ def test_states_reduce_across_ranks() -> None:
 @pytest.mark.parametrize("case", ["random", "tied", "all_negative", "all_positive", "zero_one"])
 def test_edge_cases_against_sklearn(case: str) -> None:
     """Binned AP on scores each alone in its bin equals sklearn exactly; the all-negative case is
-    defined as 0 (what sklearn >= 1.3 returns, with a warning), all-positive as 1."""
+    undefined: NaN (sklearn >= 1.3 returns 0 with a warning), all-positive is 1."""
     g = torch.Generator().manual_seed(7)
     nb = 128  # scores at logit-bin centres: distinct scores never share a bin, order is kept
     probs = _bin_centres(torch.randint(0, nb, (2, 2, 16, 16), generator=g), nb)
@@ -169,9 +177,10 @@ def test_edge_cases_against_sklearn(case: str) -> None:
     got = metric.compute()["ap_per_step"].numpy()
     with pytest.warns(UserWarning) if case == "all_negative" else _NullContext():
         want = _sk_per_step(probs, target)
-    np.testing.assert_allclose(got, want, atol=1e-12)
     if case == "all_negative":
-        assert got.tolist() == [0.0, 0.0]
+        assert np.isnan(got).all() and want.tolist() == [0.0, 0.0]
+    else:
+        np.testing.assert_allclose(got, want, atol=1e-12)
     if case == "all_positive":
         assert got.tolist() == [1.0, 1.0]
 
@@ -220,8 +229,8 @@ def test_nan_and_out_of_range_raise() -> None:
     with pytest.raises(ValueError, match=r"\[0, 1\]"):
         metric.update(probs - 0.5, target)
     assert metric.pos_hist.sum() == 0  # nothing was counted by the failed updates
-    metric.update(probs[:0], target[:0])  # empty batch: no crash, AP 0
-    assert metric.compute()["ap_per_step"].tolist() == [0.0, 0.0]
+    metric.update(probs[:0], target[:0])  # empty batch: no crash, AP undefined (NaN)
+    assert metric.compute()["ap_per_step"].isnan().all()
 
 
 CONFIDENT = [(case, seed) for case in ("uniform", "normal", "overlap") for seed in range(3)]

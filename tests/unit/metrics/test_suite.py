@@ -173,3 +173,51 @@ def test_a_missed_pedestrian_is_counted_once():
     assert scalars["undetected_count"] == 1.0 and scalars["missed_pedestrians"] == 1.0
     assert scalars["missed_pairs"] == T
     assert scalars["op_recall"] == pytest.approx(0.8) and scalars["motion_count"] == 4.0
+
+
+def test_an_off_grid_truth_is_counted_and_scored_on_its_border_cell():
+    batch = _batch()
+    box = batch.gt_boxes[0].double()
+    c, s = torch.cos(box[2]), torch.sin(box[2])
+    local = torch.tensor([30.0, 0.9], dtype=torch.float64)  # far ahead of actor 0, at step T
+    world = box[:2] + torch.stack([c * local[0] - s * local[1], s * local[0] + c * local[1]])
+    future = batch.gt_future.clone()
+    future[0, -1] = world.float()
+    batch = dataclasses.replace(batch, gt_future=future)
+    det = _perfect(batch)
+    out = _output(batch, det)
+    suite = _suite()
+    suite.update(batch, det, det, out)
+    scalars, _ = suite.compute(0.05, op_found=True, motion_at_op=True)
+    n = batch.gt_boxes.shape[0]
+    assert scalars["motion_outside"] == 1 and scalars["motion_outside_final"] == 1
+    assert scalars["motion_outside_step1"] == 0 and scalars["motion_pairs_outside"] == 1
+    assert scalars["motion_pairs"] == n * T and scalars["motion_count_final"] == n
+    assert scalars["motion_outside_all_tp"] == 1 and scalars["motion_pairs_outside_all_tp"] == 1
+    # the border cell ahead: (30, 0.9) scaled onto x = 1.75 is (1.75, 0.0525): row 4, col 7
+    logp = torch.log_softmax(out.motion.logits[0, -1].reshape(-1).double(), -1)
+    border = -float(logp[4 * ACTOR.shape[1] + 7])
+    others, _ = scalars_without_actor_0(batch, det, out)
+    want = (border + others["motion_nll_final"] * (n - 1)) / n
+    assert scalars["motion_nll_final"] == pytest.approx(want, rel=1e-5)
+    assert scalars["motion_nll_all_tp"] == pytest.approx(scalars["motion_nll"], rel=1e-6)
+    # the expected distance of actor 0 is to the true point, 30 m away: it dominates the mean
+    assert scalars["motion_expected_rmse_final"] > 25.0 / n
+
+
+def scalars_without_actor_0(batch: Batch, det: Detections, out: HeadOutput):
+    """The same suite on actors 1.. only (their detections and forecasts)."""
+    keep = torch.arange(batch.gt_boxes.shape[0]) != 0
+    sub = dataclasses.replace(
+        batch,
+        gt_boxes=batch.gt_boxes[keep],
+        gt_future=batch.gt_future[keep],
+        gt_future_valid=batch.gt_future_valid[keep],
+        gt_num_points=batch.gt_num_points[keep],
+        batch_idx=batch.batch_idx[keep],
+    )
+    sub_det = Detections(det.boxes[keep], det.scores[keep], det.batch_idx[keep])
+    sub_out = HeadOutput(CategoricalMotion(out.motion.logits[keep], ACTOR), out.scene, out.p_agg)
+    suite = _suite()
+    suite.update(sub, sub_det, sub_det, sub_out)
+    return suite.compute(0.05, op_found=True, motion_at_op=True)

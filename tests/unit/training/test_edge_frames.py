@@ -134,8 +134,8 @@ def test_edge_frame_trains_and_evaluates(case, gt_share):
         n_truth = int((data.gt_num_points >= 1).sum())
         assert values["motion_count_all_tp"] <= n_truth
         assert values["scene_base_rate"] == pytest.approx(float(data.occupancy.float().mean()))
-        if cells is not None and n_truth == 0:  # detections, nothing to find: AP is 0, not NaN
-            assert values["det_ap_0.5"] == 0.0
+        if cells is not None and n_truth == 0:  # detections, nothing to find: AP is undefined
+            assert math.isnan(values["det_ap_0.5"])
             assert values["motion_count_all_tp"] == 0
         for m in module.metrics[stage].values():
             m.reset()

@@ -4,10 +4,13 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from pedpnp.core.geometry import BEVGrid, world_to_actor
+from pedpnp.models.motion.categorical import CategoricalMotion
 from pedpnp.training.losses import (
     LossWeights,
     detection_class_loss,
     detection_reg_loss,
+    grid_border_future,
     hard_negative_mask,
     motion_nll_loss,
     scene_occupancy_loss,
@@ -82,3 +85,22 @@ def test_sum_reduction_is_the_mean_times_samples_per_frame():
     assert ratio > 1.0  # sums grow with the samples; the mean does not
     with pytest.raises(ValueError, match=r"loss\.reduction.*allowed: sum, mean"):
         detection_class_loss(logits, labels, reduction="avg")
+
+
+def test_off_grid_targets_train_the_border_cell_in_their_direction():
+    grid = BEVGrid.centred(4, 4, 1.0)  # x, y in [-2, 2)
+    poses = torch.tensor([[10.0, -3.0, 0.5 * torch.pi]])  # actor x axis = ego y axis
+    local = torch.tensor([[[0.3, 0.4], [8.0, 0.0], [-1.0, -6.0], [float("nan"), 0.0]]])
+    rot = torch.tensor([[0.0, -1.0], [1.0, 0.0]])
+    future = local @ rot.T + poses[:, None, :2]  # the same points in the ego frame
+    moved, off = grid_border_future(future, poses, grid)
+    assert off.tolist() == [[False, True, True, False]]
+    assert torch.equal(moved[0, 0], future[0, 0]) and moved[0, 3, 0].isnan()
+    back = world_to_actor(poses, moved)[0]
+    assert back[1].tolist() == pytest.approx([1.5, 0.0], abs=1e-5)  # the border cell ahead
+    assert back[2].tolist() == pytest.approx([-0.25, -1.5], abs=1e-5)  # same direction
+    logits = torch.zeros(1, 4, 4, 4, requires_grad=True)
+    nll, applies = CategoricalMotion(logits, grid).loss_world(moved, poses)
+    assert applies.tolist() == [[True, True, True, False]]  # off-grid targets now apply
+    motion_nll_loss(nll, applies).backward()
+    assert logits.grad[0, 1, 2, 3] < 0  # row y = 0 (2), col x = 1.5 (3): mass pushed there
