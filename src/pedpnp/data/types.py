@@ -1,4 +1,4 @@
-"""The data contract: a :class:`Frame` per example, a :class:`Batch` per step (see DESIGN.md).
+"""The data contract: a :class:`Frame` per example, a :class:`Batch` per step (docs/design.md, "Data contract").
 
 A frame is a scene at the prediction time t0 in the t0 ego frame. A batch stacks the dense fields
 and concatenates the actors of all frames, with ``batch_idx`` naming each actor's frame.
@@ -84,7 +84,7 @@ class RawFrame:
 
 @dataclass
 class Frame:
-    """One model-ready example: tensors exactly as DESIGN.md's data contract, without the batch dim.
+    """One model-ready example: tensors exactly as the data contract of docs/design.md, without the batch dim.
 
     ``lidar (Z*S, H, W)``, ``map (M, H, W)``, ``occupancy (T, Hs, Ws)``; actor fields as in
     :class:`RawFrame`.
