@@ -28,6 +28,9 @@ splits:
 keyframe_stride: 1     # keyframes between frames (1: every 0.5 s)
 sweep_stride: 1        # LIDAR_TOP sweeps (20 Hz) between stacked sweeps
 min_point_range: 1.0   # metres around the sensor (x-y) dropped: the car's own roof
+# category.name glob patterns that are pedestrians; a Lyft Level-5 database: [pedestrian].
+# A pattern matching no category of category.json is named in one warning.
+pedestrian_categories: ["human.pedestrian.*"]
 scene_stride: 4
 occupancy_radius: 0.3
 batch_size: 4

@@ -22,6 +22,20 @@ Everything is written from the literals below so tests can state their expectati
   intersection road segment x 99.1..100.9, y 199.1..200.9; a lane divider from (90.2, 200.2) to (90.2, 209.8);
   small lane, ped_crossing, stop_line, carpark, road_block, lane_connector polygons and road
   divider / traffic light lines.
+
+``quirks`` reproduces what a real but truncated nuScenes-format database (a Lyft Level-5 copy) does:
+
+* ``dangling_prev``: the sweeps 50 ms before scene-0061's keyframes 2 and 3
+  (``scene-0061_s2_lidar_4``, ``scene-0061_s3_lidar_4``) are not in sample_data.json, but the
+  keyframes' ``prev`` still names them;
+* ``missing_blob``: ``sweeps/LIDAR_TOP/scene-0061_s1_lidar_4.pcd.bin`` is not written;
+* ``lyft_categories``: Lyft's category names ``pedestrian`` and ``car`` instead of nuScenes';
+* ``no_lidar_pts``: ``num_lidar_pts`` is -1 everywhere, and absent in scene-0103, which also has a
+  pedestrian M at global (506.1, 597.9, 1.0) (size 0.6, 0.6, 1.0; yaw 0) around the marker point
+  of every sweep (global (506.1, 597.9, 0.9)) and E raised to z = 1.0 (off the ground points);
+* ``no_map``: no ``maps/expansion`` folder (as ``with_map=False``).
+
+:data:`LYFT_QUIRKS` is all of them but the missing blob.
 """
 
 from __future__ import annotations
@@ -37,6 +51,16 @@ T0 = 1_533_000_000_000_000  # microseconds
 SENSOR_T = [1.0, 0.0, 1.8]
 MARKER = (2.1, 5.1, -0.9)
 NEAR = (0.3, 0.2, -0.5)
+QUIRKS = ("dangling_prev", "missing_blob", "lyft_categories", "no_lidar_pts", "no_map")
+LYFT_QUIRKS = ("dangling_prev", "lyft_categories", "no_lidar_pts", "no_map")
+#: sample_data records left out by the ``dangling_prev`` quirk
+DANGLING = ("scene-0061_s2_lidar_4", "scene-0061_s3_lidar_4")
+MISSING_BLOB = "sweeps/LIDAR_TOP/scene-0061_s1_lidar_4.pcd.bin"
+LYFT_NAMES = {
+    "human.pedestrian.adult": "pedestrian",
+    "human.pedestrian.child": "pedestrian",
+    "vehicle.car": "car",
+}
 
 
 def yaw_quat(yaw: float) -> list[float]:
@@ -44,12 +68,24 @@ def yaw_quat(yaw: float) -> list[float]:
     return [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]
 
 
-def _scenes() -> list[dict]:
+def _scenes(no_lidar_pts: bool = False) -> list[dict]:
     def ego61(k: int, back: float = 0.0) -> tuple[list[float], float]:
         return [100.0, 200.0 + k - back, 0.0], math.pi / 2 + 0.1 * k
 
     a = [([97.7, 204.1 + k, 0.9], math.pi, n) for k, n in enumerate((17, 15, 12, 10))]
     b = [([103.0, 195.0, 0.8], 0.0, 0), ([103.5, 195.0, 0.8], 0.0, 0)]
+    e_z = 1.0 if no_lidar_pts else 0.9
+    extra = (
+        {
+            "ped_m": (
+                "human.pedestrian.adult",
+                [([506.1, 597.9, 1.0], 0.0, -1)] * 4,
+                [0.6, 0.6, 1.0],
+            )
+        }
+        if no_lidar_pts
+        else {}
+    )
     return [
         {
             "name": "scene-0061",
@@ -81,9 +117,10 @@ def _scenes() -> list[dict]:
             "agents": {
                 "ped_e": (
                     "human.pedestrian.adult",
-                    [([503.0, 601.0, 0.9], 0.0, 8)] * 4,
+                    [([503.0, 601.0, e_z], 0.0, 8)] * 4,
                     [0.6, 0.7, 1.7],
-                )
+                ),
+                **extra,
             },
         },
     ]
@@ -167,8 +204,20 @@ def _map() -> dict:
     }
 
 
-def write_tiny_nuscenes(root: str | Path, version: str = VERSION, with_map: bool = True) -> Path:
-    """Write the database described in the module docstring under ``root``; returns ``root``."""
+def write_tiny_nuscenes(
+    root: str | Path,
+    version: str = VERSION,
+    with_map: bool = True,
+    quirks: tuple[str, ...] | list[str] = (),
+) -> Path:
+    """Write the database described in the module docstring under ``root`` (with the named
+    ``quirks`` of :data:`QUIRKS`); returns ``root``."""
+    unknown = set(quirks) - set(QUIRKS)
+    if unknown:
+        raise ValueError(f"unknown fixture quirks {sorted(unknown)}; known: {QUIRKS}")
+    with_map = with_map and "no_map" not in quirks
+    no_pts = "no_lidar_pts" in quirks
+    cat_name = (lambda c: LYFT_NAMES[c]) if "lyft_categories" in quirks else (lambda c: c)
     root = Path(root)
     folder = root / version
     for sub in (folder, root / "samples" / "LIDAR_TOP", root / "sweeps" / "LIDAR_TOP"):
@@ -191,9 +240,11 @@ def write_tiny_nuscenes(root: str | Path, version: str = VERSION, with_map: bool
         {"token": "cs_cam", "sensor_token": "sensor_cam", "translation": [1.5, 0.0, 1.5],
          "rotation": yaw_quat(0.0), "camera_intrinsic": [[1, 0, 0], [0, 1, 0], [0, 0, 1]]},
     ]  # fmt: skip
-    cats = ["human.pedestrian.adult", "human.pedestrian.child", "vehicle.car"]
+    cats = dict.fromkeys(
+        cat_name(c) for c in ("human.pedestrian.adult", "human.pedestrian.child", "vehicle.car")
+    )
     t["category"] = [{"token": f"cat_{c}", "name": c, "description": ""} for c in cats]
-    for si, sc in enumerate(_scenes()):
+    for si, sc in enumerate(_scenes(no_pts)):
         name = sc["name"]
         t["log"].append(
             {"token": f"log{si}", "logfile": f"log{si}", "vehicle": "n015",
@@ -220,7 +271,9 @@ def write_tiny_nuscenes(root: str | Path, version: str = VERSION, with_map: bool
                 )  # fmt: skip
                 sub = "samples" if key else "sweeps"
                 fname = f"{sub}/LIDAR_TOP/{sd}.pcd.bin"
-                _points(rng).tofile(root / fname)
+                pts = _points(rng)
+                if not ("missing_blob" in quirks and fname == MISSING_BLOB):
+                    pts.tofile(root / fname)
                 lidar_chain.append(
                     {"token": sd, "sample_token": s, "ego_pose_token": f"ep_{sd}",
                      "calibrated_sensor_token": "cs_lidar", "timestamp": ts - int(back * 125_000),
@@ -236,22 +289,26 @@ def write_tiny_nuscenes(root: str | Path, version: str = VERSION, with_map: bool
         for j, sd in enumerate(lidar_chain):
             sd["prev"] = lidar_chain[j - 1]["token"] if j else ""
             sd["next"] = lidar_chain[j + 1]["token"] if j + 1 < len(lidar_chain) else ""
+        if "dangling_prev" in quirks:
+            lidar_chain = [sd for sd in lidar_chain if sd["token"] not in DANGLING]
         t["sample_data"].extend(lidar_chain)
         for agent, (cat, track, size) in sc["agents"].items():
             inst = f"{name}_{agent}"
             toks = [f"{inst}_a{k}" for k in range(len(track))]
             t["instance"].append(
-                {"token": inst, "category_token": f"cat_{cat}", "nbr_annotations": len(track),
+                {"token": inst, "category_token": f"cat_{cat_name(cat)}",
+                 "nbr_annotations": len(track),
                  "first_annotation_token": toks[0], "last_annotation_token": toks[-1]}
             )  # fmt: skip
             for k, (xyz, yaw, npts) in enumerate(track):
-                t["sample_annotation"].append(
-                    {"token": toks[k], "sample_token": samples[k], "instance_token": inst,
-                     "visibility_token": "4", "attribute_tokens": [], "translation": xyz,
-                     "size": size, "rotation": yaw_quat(yaw), "prev": toks[k - 1] if k else "",
-                     "next": toks[k + 1] if k + 1 < len(track) else "", "num_lidar_pts": npts,
-                     "num_radar_pts": 0}
-                )  # fmt: skip
+                ann = {"token": toks[k], "sample_token": samples[k], "instance_token": inst,
+                       "visibility_token": "4", "attribute_tokens": [], "translation": xyz,
+                       "size": size, "rotation": yaw_quat(yaw), "prev": toks[k - 1] if k else "",
+                       "next": toks[k + 1] if k + 1 < len(track) else "",
+                       "num_lidar_pts": -1 if no_pts else npts, "num_radar_pts": 0}  # fmt: skip
+                if no_pts and name == "scene-0103":
+                    del ann["num_lidar_pts"]
+                t["sample_annotation"].append(ann)
     t["map"] = [
         {"token": "map0", "log_tokens": ["log0", "log1"], "category": "semantic_prior",
          "filename": "maps/none.png"}

@@ -31,12 +31,18 @@ beside it and one folder up (the Hydra output dir of ``pedpnp.train`` holds ``mo
 Operating point: the threshold is the checkpoint's buffer ``net.op_threshold``, found on the
 validation split by training. A checkpoint without it (written before the buffer existed) gets one
 validation pass here first, which finds it the same way.
+
+Command line: ``ckpt=<path>`` takes any path, Lightning's ``epoch=5-step=348.ckpt`` included (the
+entry point quotes the value for Hydra's override parser, :func:`quote_ckpt_arg`). Exit status: 4
+and one line on stderr for a bad data file (:mod:`pedpnp.cli._errors`).
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import re
+import sys
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -48,6 +54,7 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
+from pedpnp.cli._errors import data_errors_exit
 from pedpnp.core.paths import CONF_DIR
 from pedpnp.core.results import write_curves, write_metrics
 from pedpnp.training.callbacks import FigureLogger, StepSeeds
@@ -254,9 +261,36 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
     return written
 
 
+def hydra_quote(value: str) -> str:
+    """``value`` as a single-quoted Hydra override value that parses back to ``value`` (a
+    backslash is literal unless it precedes a quote or ends the string)."""
+    body = re.sub(r"(\\*)'", lambda m: m.group(1) * 2 + "\\'", value)
+    body = re.sub(r"(\\+)$", lambda m: m.group(1) * 2, body)
+    return f"'{body}'"
+
+
+def quote_ckpt_arg(argv: list[str]) -> list[str]:
+    """``ckpt=<path>`` items of ``argv`` with the path quoted for Hydra (a path may hold ``=``, as
+    Lightning's ``epoch=5-step=348.ckpt`` does); already quoted values are left alone."""
+    out = []
+    for arg in argv:
+        key, eq, value = arg.partition("=")
+        if eq and key.lstrip("+") == "ckpt" and value and value[0] not in "'\"":
+            arg = f"{key}={hydra_quote(value)}"
+        out.append(arg)
+    return out
+
+
 @hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="evaluate")
-def main(cfg: DictConfig) -> None:
-    evaluate(cfg)
+def _main(cfg: DictConfig) -> None:
+    with data_errors_exit():
+        evaluate(cfg)
+
+
+def main() -> None:
+    """Entry point: quote ``ckpt=<path>`` (:func:`quote_ckpt_arg`), then Hydra runs as usual."""
+    sys.argv = [sys.argv[0], *quote_ckpt_arg(sys.argv[1:])]
+    _main()
 
 
 if __name__ == "__main__":

@@ -13,6 +13,9 @@ Extra keys (no ``+`` needed; they are not part of the training config):
   ``<hydra run dir>/<dataset>_frame.png``).
 * ``workers=N``: generation worker processes.
 
+A bad data file (a truncated cache file, a malformed source row, any nuScenes reader error) exits
+with status 4 and one line on stderr naming the file (:mod:`pedpnp.cli._errors`).
+
 Examples::
 
     python -m pedpnp.simulate scale=cpu
@@ -30,6 +33,7 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
+from pedpnp.cli._errors import data_errors_exit
 from pedpnp.core.paths import CONF_DIR
 
 _EXTRA = ("report", "png", "workers")
@@ -68,7 +72,8 @@ def run(cfg: DictConfig) -> dict:
 @hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="config")
 def _main(cfg: DictConfig) -> None:
     OmegaConf.set_struct(cfg, False)
-    run(cfg)
+    with data_errors_exit():
+        run(cfg)
 
 
 def main() -> None:

@@ -43,6 +43,7 @@ from lightning.pytorch.utilities import rank_zero_only
 from lightning.pytorch.utilities.exceptions import SIGTERMException
 from omegaconf import DictConfig, OmegaConf, open_dict
 
+from pedpnp.cli._errors import data_error, exit_data_error
 from pedpnp.core.paths import CONF_DIR
 from pedpnp.core.results import write_metrics
 from pedpnp.data.cache import DataFileError
@@ -135,6 +136,8 @@ def _build(cfg: DictConfig) -> tuple[L.LightningDataModule, PnPModule]:
     try:
         return build(cfg)
     except (ValueError, InstantiationException) as err:  # constructors validate their ranges
+        if (bad := data_error(err)) is not None:  # a data file the constructor read: status 4
+            exit_data_error(bad)
         cause = err.__cause__ if isinstance(err, InstantiationException) and err.__cause__ else err
         where = getattr(err, "full_key", None)
         _exit(2, "config error: %s%s", f"{where}: " if where else "", cause)
@@ -190,7 +193,7 @@ def _fit(trainer: L.Trainer, module: PnPModule, datamodule: Any, ckpt_path: str 
         where = last.parent / f"nonfinite-step{err.global_step}.ckpt"
         _exit(3, "%s; last good state: %s; fix the cause or set nan_policy=skip", err, where)
     except DataFileError as err:  # a truncated / corrupt cache file, a malformed source row
-        _exit(4, "data error: %s", err)
+        exit_data_error(err)
     except SIGTERMException:
         log.warning(
             "SIGTERM: stopped at global step %d; %s holds the last checkpoint; continue with the "

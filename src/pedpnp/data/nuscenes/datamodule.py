@@ -25,6 +25,7 @@ from .frames import scene_frames
 from .maps import MAP_CHANNELS, MapExpansion
 from .tables import (
     KEYFRAME_DT,
+    PEDESTRIAN_CATEGORIES,
     TABLES,
     NuScenesDB,
     NuScenesError,
@@ -36,7 +37,7 @@ from .tables import (
 
 log = logging.getLogger(__name__)
 
-READER_VERSION = 1
+READER_VERSION = 2  # 2: counted num_lidar_pts, dangling prev, category patterns
 
 
 class NuScenesDataModule(CachedDataModule):
@@ -50,7 +51,9 @@ class NuScenesDataModule(CachedDataModule):
     0.5 s keyframe step. ``sim`` (simulator knobs the ``scale`` presets set for SimTown) is
     accepted and unused. ``keyframe_stride`` keyframes
     between frames, ``sweep_stride`` LiDAR sweeps (20 Hz) between stacked sweeps,
-    ``min_point_range`` metres around the sensor dropped. ``generate_workers`` is accepted for the
+    ``min_point_range`` metres around the sensor dropped. ``pedestrian_categories``: glob
+    patterns over ``category.name`` that make an annotation a pedestrian (default
+    ``["human.pedestrian.*"]``; a Lyft Level-5 database: ``["pedestrian"]``). ``generate_workers`` is accepted for the
     shared presets; preparation runs in this process (the tables are loaded once).
     """
 
@@ -67,6 +70,7 @@ class NuScenesDataModule(CachedDataModule):
         keyframe_stride: int = 1,
         sweep_stride: int = 1,
         min_point_range: float = 1.0,
+        pedestrian_categories: Sequence[str] = PEDESTRIAN_CATEGORIES,
         cache_dir: str = ".cache",
         scene_stride: int = 4,
         occupancy_radius: float = 0.3,
@@ -104,6 +108,14 @@ class NuScenesDataModule(CachedDataModule):
         self.future_step = round(ratio)
         self.keyframe_stride, self.sweep_stride = int(keyframe_stride), int(sweep_stride)
         self.min_point_range = float(min_point_range)
+        if isinstance(pedestrian_categories, str) or not all(
+            isinstance(p, str) and p for p in pedestrian_categories
+        ):
+            raise ValueError(
+                f"data.pedestrian_categories = {pedestrian_categories!r}: must be a list of "
+                "category name patterns, e.g. ['human.pedestrian.*'] or ['pedestrian']"
+            )
+        self.pedestrian_categories = tuple(pedestrian_categories)
         self.data_root = resolve_data_root(root)
         self.version = str(version)
         folder = version_folder(self.data_root, self.version)
@@ -150,6 +162,7 @@ class NuScenesDataModule(CachedDataModule):
             "horizon": c.horizon,
             "dt": c.dt,
             "options": [self.keyframe_stride, self.sweep_stride, self.min_point_range],
+            "pedestrian_categories": list(self.pedestrian_categories),
             "root": str(self.data_root.resolve()),
             "version": self.version,
             "splits": self.splits,
@@ -168,7 +181,7 @@ class NuScenesDataModule(CachedDataModule):
         """The tables, read on first use."""
         if self._db is None:
             log.info("reading nuScenes %s tables from %s", self.version, self.data_root)
-            self._db = NuScenesDB(self.data_root, self.version)
+            self._db = NuScenesDB(self.data_root, self.version, self.pedestrian_categories)
         return self._db
 
     def map_expansion(self, location: str) -> MapExpansion | None:

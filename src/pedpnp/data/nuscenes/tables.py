@@ -14,6 +14,15 @@ co-install with this project's pandas 3 (mlflow). Everything used here is plain 
 float32 point file and map-expansion polygons, so this module reads them directly (tested on a
 database the test fixture writes) and needs no extra dependency.
 
+Real-world tables (e.g. a Lyft Level-5 database in nuScenes format, or a truncated copy). Which
+categories are pedestrians is :data:`PEDESTRIAN_CATEGORIES` unless ``data.pedestrian_categories``
+(glob patterns; a Lyft database: ``[pedestrian]``) says otherwise; a pattern that matches no
+category of ``category.json`` is named in one warning. A ``sample_annotation`` without
+``num_lidar_pts`` (or with -1) is counted from the t0 sweep (:func:`points_in_box`). A sweep chain
+whose ``prev`` names a sample_data that is not in ``sample_data.json`` ends there (see
+:meth:`NuScenesDB.sweep_chain`). Every other problem is a :class:`NuScenesError` (a
+:class:`~pedpnp.data.cache.DataFileError`) naming the file and the record.
+
 Splits. ``scene_splits`` maps each pedpnp split to a devkit split name or an explicit list of scene
 names. The devkit's scene lists (``nuscenes/utils/splits.py``: train 700, val 150, test 150,
 mini_train 8, mini_val 2) are reproduced below. For a ``*-mini`` version the names ``train`` /
@@ -23,20 +32,28 @@ default ``test`` split is ``val`` (``conf/data/nuscenes.yaml``), as the literatu
 
 from __future__ import annotations
 
+import fnmatch
 import json
+import logging
 import os
 import re
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from pedpnp.core.geometry import Rigid
+from pedpnp.data.cache import DataFileError
+
+log = logging.getLogger(__name__)
 
 KEYFRAME_DT = 0.5
 LIDAR_CHANNEL = "LIDAR_TOP"
-PEDESTRIAN_PREFIX = "human.pedestrian."
+#: Default ``data.pedestrian_categories``: glob patterns over ``category.name``.
+PEDESTRIAN_CATEGORIES: tuple[str, ...] = ("human.pedestrian.*",)
+#: ``num_lidar_pts`` of an annotation that has none (Lyft writes -1): counted by the reader.
+UNKNOWN_POINTS = -1
 
 #: The columns of each table this reader uses.
 TABLES: dict[str, tuple[str, ...]] = {
@@ -63,8 +80,7 @@ TABLES: dict[str, tuple[str, ...]] = {
         "translation",
         "size",
         "rotation",
-        "num_lidar_pts",
-    ),
+    ),  # num_lidar_pts is optional (UNKNOWN_POINTS when absent)
     "instance": ("token", "category_token"),
     "category": ("token", "name"),
 }
@@ -94,8 +110,8 @@ _DEVKIT_RANGES = {
 }
 
 
-class NuScenesError(ValueError):
-    """Malformed or missing nuScenes input; the message names the file."""
+class NuScenesError(DataFileError):
+    """Malformed or missing nuScenes input; the message names the file and the record (token)."""
 
 
 def _expand(ranges: str) -> list[str]:
@@ -143,30 +159,52 @@ def read_table(folder: Path, name: str) -> list[dict[str, Any]]:
         (i for i, r in enumerate(rows) if not isinstance(r, dict) or not need <= r.keys()), None
     )
     if bad is not None:
-        got = sorted(rows[bad]) if isinstance(rows[bad], dict) else type(rows[bad]).__name__
-        raise NuScenesError(f"{path}: record {bad} lacks columns of {sorted(need)} (has {got})")
+        row = rows[bad]
+        got = sorted(row) if isinstance(row, dict) else type(row).__name__
+        tok = f"token {row['token']!r}; " if isinstance(row, dict) and "token" in row else ""
+        raise NuScenesError(
+            f"{path}: record {bad} lacks columns of {sorted(need)} ({tok}has {got})"
+        )
     return rows
 
 
-def read_lidar(path: Path) -> np.ndarray:
+def read_lidar(path: Path, record: str = "") -> np.ndarray:
     """``(P, 5)`` float32 ``x, y, z, intensity, ring`` of a ``.pcd.bin`` (sensor frame, metres);
-    :class:`NuScenesError` naming the file when it is missing or truncated."""
+    :class:`NuScenesError` naming the file (and ``record``, e.g. ``sample_data <token>``) when it
+    is missing or truncated."""
     path = Path(path)
+    of = f" ({record})" if record else ""
     try:
         size = path.stat().st_size
     except OSError as e:
         raise NuScenesError(
-            f"{path}: LiDAR file missing (is this version's blob extracted?)"
+            f"{path}: LiDAR file missing{of} (is this version's blob extracted?)"
         ) from e
     if size % 20:
         raise NuScenesError(
             f"{path}: truncated LiDAR file: {size} bytes is not a whole number of points "
-            "(5 float32 = 20 bytes each)"
+            f"(5 float32 = 20 bytes each){of}"
         )
     pts = np.fromfile(path, np.float32).reshape(-1, 5)
     if not np.isfinite(pts[:, :3]).all():
-        raise NuScenesError(f"{path}: LiDAR file holds NaN or Inf coordinates")
+        raise NuScenesError(f"{path}: LiDAR file holds NaN or Inf coordinates{of}")
     return pts
+
+
+def points_in_box(xyz: np.ndarray, box: dict[str, Any]) -> int:
+    """How many points ``(P, 3)`` (global frame) lie in an annotation's 3D box (``translation``,
+    ``rotation``, ``size`` = w, l, h; faces included): the devkit's ``points_in_box`` rule, the
+    definition of ``num_lidar_pts``."""
+    local = _rigid(box).apply_inverse(np.asarray(xyz, np.float64))
+    w, length, h = (float(v) for v in box["size"])
+    half = np.array([length, w, h]) / 2
+    return int(np.all(np.abs(local) <= half, axis=1).sum())
+
+
+def category_matcher(patterns: Sequence[str]) -> Callable[[str], bool]:
+    """``name -> bool``: does a category name match any of the glob ``patterns``."""
+    pats = tuple(str(p) for p in patterns)
+    return lambda name: any(fnmatch.fnmatchcase(name, p) for p in pats)
 
 
 def _rigid(record: dict[str, Any]) -> Rigid:
@@ -179,7 +217,12 @@ class NuScenesDB:
     poses they use) are kept, which keeps trainval's tables to a fraction of their size in memory.
     """
 
-    def __init__(self, root: str | os.PathLike[str], version: str) -> None:
+    def __init__(
+        self,
+        root: str | os.PathLike[str],
+        version: str,
+        pedestrian_categories: Sequence[str] = PEDESTRIAN_CATEGORIES,
+    ) -> None:
         self.root = Path(root)
         self.folder = version_folder(self.root, version)
         self.version = version
@@ -202,11 +245,26 @@ class NuScenesDB:
         self.scene_samples = {
             k: sorted(v, key=lambda r: r["timestamp"]) for k, v in samples.items()
         }
-        cats = {r["token"]: r["name"] for r in t["category"]}
-        inst_cat = {r["token"]: cats.get(r["category_token"], "") for r in t["instance"]}
+        cats = {r["token"]: str(r["name"]) for r in t["category"]}
+        self.pedestrian_categories = tuple(str(p) for p in pedestrian_categories)
+        unmatched = [
+            p
+            for p in self.pedestrian_categories
+            if not any(fnmatch.fnmatchcase(n, p) for n in cats.values())
+        ]
+        if unmatched:
+            log.warning(
+                "%s: data.pedestrian_categories %s match no category (categories: %s)",
+                self.folder / "category.json",
+                ", ".join(repr(p) for p in unmatched),
+                ", ".join(sorted(set(cats.values()))) or "none",
+            )
+        is_ped = category_matcher(self.pedestrian_categories)
+        ped_cats = {tok for tok, name in cats.items() if is_ped(name)}
+        ped_inst = {r["token"] for r in t["instance"] if r["category_token"] in ped_cats}
         self.pedestrians: dict[str, list[dict[str, Any]]] = {}
         for r in t["sample_annotation"]:
-            if inst_cat.get(r["instance_token"], "").startswith(PEDESTRIAN_PREFIX):
+            if r["instance_token"] in ped_inst:
                 self.pedestrians.setdefault(r["sample_token"], []).append(r)
 
     def get(self, table: str, token: str, referrer: str) -> dict[str, Any]:
@@ -242,14 +300,28 @@ class NuScenesDB:
             )
         )
 
-    def sweep_chain(self, sd: dict[str, Any], num_sweeps: int, stride: int) -> list[dict[str, Any]]:
-        """``sd`` and up to ``num_sweeps - 1`` earlier LIDAR_TOP sample_data, ``stride`` apart."""
+    def sweep_chain(
+        self,
+        sd: dict[str, Any],
+        num_sweeps: int,
+        stride: int,
+        dangling: list[tuple[str, str]] | None = None,
+    ) -> list[dict[str, Any]]:
+        """``sd`` and up to ``num_sweeps - 1`` earlier LIDAR_TOP sample_data, ``stride`` apart.
+
+        A ``prev`` naming a sample_data that is not in the table (a truncated database) ends the
+        chain like a scene's start does; ``(token, missing prev)`` is appended to ``dangling``."""
         chain, cur = [sd], sd
         while len(chain) < num_sweeps:
             for _ in range(stride):
-                if not cur["prev"]:
+                prev = cur["prev"]
+                if not prev:
                     return chain
-                cur = self.get("sample_data", cur["prev"], f"prev of sample_data {cur['token']}")
+                if prev not in self.sample_data:
+                    if dangling is not None:
+                        dangling.append((str(cur["token"]), str(prev)))
+                    return chain
+                cur = self.sample_data[prev]
             chain.append(cur)
         return chain
 
