@@ -16,6 +16,8 @@ defaults:
   - callbacks: default
   - logger: mlflow
   - scale: cpu
+  # after scale: an actor grid that holds the dataset's horizon where the scale's does not
+  - optional data_grid: ${data}_${scale}
 
 seed: 0
 experiment_name: pedpnp

@@ -19,3 +19,6 @@ model_checkpoint:
   enable_version_counter: false  # last.ckpt is shared with ResumeCheckpoint: overwrite it
 figure_logger:  # validation figures and BEV panels into MLflow (metrics.figures_every_n_epochs, num_panels)
   _target_: pedpnp.training.callbacks.FigureLogger
+actor_grid_check:  # logs (and warns above max_share) the share of training targets off the actor grid
+  _target_: pedpnp.training.callbacks.ActorGridCheck
+  max_share: 0.01

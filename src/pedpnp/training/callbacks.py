@@ -36,6 +36,8 @@ import torch
 from lightning.fabric.plugins.io.torch_io import TorchCheckpointIO
 from lightning.fabric.utilities.apply_func import convert_tensors_to_scalars
 
+from pedpnp.core.geometry import BEVGrid, world_to_actor
+
 log = logging.getLogger(__name__)
 
 #: ``python -m pedpnp.train`` exit status after SIGTERM (128 + 15, the shell's convention): a
@@ -342,5 +344,77 @@ class FigureLogger(L.Callback):
         dt = pl_module.metric_cfg.get("dt")
         for name, fig in evaluation_figures(self.result(pl_module, "val"), dt=dt).items():
             path = f"figures/val/epoch{trainer.current_epoch:03d}/{name}.png"
-            loggers[0].experiment.log_figure(loggers[0].run_id, fig, path)
-            plt.close(fig)
+            try:
+                loggers[0].experiment.log_figure(loggers[0].run_id, fig, path)
+            except Exception as err:
+                log.warning("figure %s not logged: %s: %s", path, type(err).__name__, err)
+            finally:
+                plt.close(fig)
+
+
+def off_grid_share(
+    boxes: np.ndarray, future: np.ndarray, valid: np.ndarray, actor_grid: BEVGrid
+) -> tuple[float, float, int]:
+    """Share of valid (actor, step) future targets outside ``actor_grid``, all steps and the last.
+
+    ``boxes (N, 5)`` (x, y, heading, ...), ``future (N, T, 2)`` ego-frame centroids, ``valid
+    (N, T)``; the targets are taken into each actor's frame (``core.geometry.world_to_actor``) as
+    the head sees them. Returns ``(share, share at the last step, valid pairs)``; NaN without pairs.
+    """
+    if len(boxes) == 0 or not valid.any():
+        return float("nan"), float("nan"), 0
+    poses = torch.from_numpy(np.asarray(boxes[:, :3], np.float64))
+    loc = world_to_actor(poses, torch.from_numpy(np.asarray(future, np.float64))).numpy()
+    g = actor_grid
+    inside = (loc[..., 0] >= g.x_min) & (loc[..., 0] < g.x_max)
+    inside &= (loc[..., 1] >= g.y_min) & (loc[..., 1] < g.y_max)
+    off = ~inside & valid
+    last = valid[:, -1]
+    final = float(off[:, -1].sum() / last.sum()) if last.any() else float("nan")
+    return float(off.sum() / valid.sum()), final, int(valid.sum())
+
+
+class ActorGridCheck(L.Callback):
+    """At fit start: how many training targets the actor grid holds.
+
+    The motion head forecasts over ``actor_grid`` only; targets outside it are scored on its border
+    (docs/metrics.md), so a grid too small for the data's horizon makes every motion number say
+    less. Logs the share of the training split's (actor, step) targets off the grid, warns above
+    ``max_share``, and logs ``data/targets_off_actor_grid`` (+ ``_final``) to the run.
+    """
+
+    def __init__(self, max_share: float = 0.01) -> None:
+        self.max_share = max_share
+
+    def on_fit_start(self, trainer: L.Trainer, pl_module: Any) -> None:
+        data = getattr(trainer, "datamodule", None)
+        dataset = getattr(data, "datasets", {}).get("train") if data is not None else None
+        frames = getattr(dataset, "frames", None)
+        if not frames:
+            return
+        boxes = np.concatenate([f.gt_boxes for f in frames])
+        future = np.concatenate([f.gt_future for f in frames])
+        valid = np.concatenate([f.gt_future_valid for f in frames]).astype(bool)
+        share, final, pairs = off_grid_share(boxes, future, valid, pl_module.actor_grid)
+        if pairs == 0:
+            return
+        g = pl_module.actor_grid
+        text = (
+            f"actor grid x [{g.x_min:g}, {g.x_max:g}) y [{g.y_min:g}, {g.y_max:g}) m: "
+            f"{share:.2%} of {pairs} training (actor, step) targets lie off it ({final:.2%} at the "
+            "last step)"
+        )
+        if share > self.max_share:
+            log.warning(
+                "%s; more than %.0f%%: set actor_grid.height/width/resolution/offset_x so that it "
+                "holds the horizon",
+                text,
+                100 * self.max_share,
+            )
+        else:
+            log.info(text)
+        if trainer.logger is not None and trainer.is_global_zero:
+            trainer.logger.log_metrics(
+                {"data/targets_off_actor_grid": share, "data/targets_off_actor_grid_final": final},
+                step=0,
+            )

@@ -12,7 +12,8 @@ origin="lower", extent=(x_min, x_max, y_min, y_max))`` puts x (forward) right an
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import logging
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -28,6 +29,8 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Polygon
 
 from pedpnp.core.geometry import BEVGrid
+
+log = logging.getLogger(__name__)
 
 
 def _np(x: Any) -> np.ndarray:
@@ -203,18 +206,32 @@ def bev_panel(panel: dict[str, Any], dt: float | None = None) -> Figure:
 
 def evaluation_figures(result: dict[str, Any], dt: float | None = None) -> dict[str, Figure]:
     """All figures of one evaluation: ``{name: Figure}`` with names ``pr_scene``, ``pr_agg``,
-    ``reliability``, ``recall_vs_threshold``, ``bev_00``, ``bev_01``, ..."""
+    ``reliability``, ``recall_vs_threshold``, ``bev_00``, ``bev_01``, ...
+
+    A figure that fails to draw (odd values from a diverged model, a matplotlib limit) is left
+    out with one warning naming it: figures never fail a run."""
     s, c = result["scalars"], result["curves"]
-    figs = {
-        "pr_scene": pr_curves(c["scene"], f"scene occupancy PR (mAP {s['scene_avg_map']:.3f})", dt),
-        "pr_agg": pr_curves(
+    builders: dict[str, Callable[[], Figure]] = {
+        "pr_scene": lambda: pr_curves(
+            c["scene"], f"scene occupancy PR (mAP {s['scene_avg_map']:.3f})", dt
+        ),
+        "pr_agg": lambda: pr_curves(
             c["agg"], f"aggregated actor forecasts PR (mAP {s['agg_avg_map']:.3f})", dt
         ),
-        "reliability": reliability_diagram(c["calibration"], s["scene_ace"], s["scene_mce"]),
-        "recall_vs_threshold": recall_vs_threshold(c, dt),
+        "reliability": lambda: reliability_diagram(
+            c["calibration"], s["scene_ace"], s["scene_mce"]
+        ),
+        "recall_vs_threshold": lambda: recall_vs_threshold(c, dt),
     }
     for i, panel in enumerate(result.get("panels", [])):
-        figs[f"bev_{i:02d}"] = bev_panel(panel, dt)
+        builders[f"bev_{i:02d}"] = lambda panel=panel: bev_panel(panel, dt)
+    figs = {}
+    for name, build in builders.items():
+        try:
+            figs[name] = build()
+        except Exception as err:
+            plt.close("all")
+            log.warning("figure %s not drawn: %s: %s", name, type(err).__name__, err)
     return figs
 
 
@@ -225,7 +242,12 @@ def save_figures(figs: dict[str, Figure], out_dir: str | Path) -> list[Path]:
     paths = []
     for name, fig in figs.items():
         path = out / f"{name}.png"
-        fig.savefig(path)
-        plt.close(fig)
-        paths.append(path)
+        try:
+            fig.savefig(path)
+            paths.append(path)
+        except Exception as err:
+            path.unlink(missing_ok=True)
+            log.warning("figure %s not saved: %s: %s", name, type(err).__name__, err)
+        finally:
+            plt.close(fig)
     return paths

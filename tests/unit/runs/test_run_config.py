@@ -13,7 +13,7 @@ from tests.helpers.config import compose_config
 from pedpnp.cli.train import make_callbacks, make_logger
 from pedpnp.runs.logger import ResilientMLFlowLogger
 from pedpnp.runs.resume import config_hash
-from pedpnp.training.callbacks import FigureLogger, ResumeCheckpoint, StepSeeds
+from pedpnp.training.callbacks import ActorGridCheck, FigureLogger, ResumeCheckpoint, StepSeeds
 
 
 def composed(tmp_path: Path, *overrides: str, out: str = "run"):
@@ -23,15 +23,15 @@ def composed(tmp_path: Path, *overrides: str, out: str = "run"):
 
 def test_default_callbacks_resume_and_keep_the_best(tmp_path: Path) -> None:
     cfg = composed(tmp_path, "ckpt_every_n_steps=7", "seed=3")
-    seeds, periodic, best, figures = make_callbacks(cfg)
+    seeds, periodic, best, figures, grid = make_callbacks(cfg)
     assert isinstance(seeds, StepSeeds) and isinstance(periodic, ResumeCheckpoint)
     assert periodic.last_path == tmp_path / "run" / "checkpoints" / "last.ckpt"
     assert periodic.every_n_steps == 7
     assert isinstance(best, ModelCheckpoint) and best.monitor == cfg.optimized_metric
-    assert isinstance(figures, FigureLogger)
+    assert isinstance(figures, FigureLogger) and isinstance(grid, ActorGridCheck)
     assert best.mode == "max" and best.save_last and Path(best.dirpath) == periodic.dirpath
     assert make_callbacks(composed(tmp_path, "callbacks=none")) == []
-    assert len(make_callbacks(composed(tmp_path, "callbacks.step_seeds=null"))) == 3
+    assert len(make_callbacks(composed(tmp_path, "callbacks.step_seeds=null"))) == 4
 
 
 def test_loggers_are_their_yaml_targets(tmp_path: Path) -> None:

@@ -8,7 +8,7 @@ from pedpnp.metrics import OccupancyAP, OccupancyCalibration
 from pedpnp.viz.plots import evaluation_figures, save_figures
 
 
-def test_all_figures_render_to_png(tmp_path) -> None:
+def make_result() -> dict:
     g = torch.Generator().manual_seed(0)
     T = 3
     probs = torch.rand(1, T, 16, 16, generator=g)
@@ -51,7 +51,11 @@ def test_all_figures_render_to_png(tmp_path) -> None:
         },
         "panels": [panel],
     }
-    paths = save_figures(evaluation_figures(result, dt=0.5), tmp_path)
+    return result
+
+
+def test_all_figures_render_to_png(tmp_path) -> None:
+    paths = save_figures(evaluation_figures(make_result(), dt=0.5), tmp_path)
     names = sorted(p.name for p in paths)
     assert names == [
         "bev_00.png",
@@ -62,3 +66,24 @@ def test_all_figures_render_to_png(tmp_path) -> None:
     ]
     for p in paths:
         assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and p.stat().st_size > 5000
+
+
+def test_a_figure_that_fails_is_left_out_with_a_warning(tmp_path, monkeypatch, caplog) -> None:
+    """Figures never fail a run: one that raises while drawing or saving is named and skipped."""
+    from pedpnp.viz import plots
+
+    def broken(*args, **kwargs):
+        raise OverflowError("cannot convert float infinity to integer")
+
+    monkeypatch.setattr(plots, "bev_panel", broken)
+    figs = evaluation_figures(make_result(), dt=0.5)
+    assert "bev_00" not in figs and "pr_scene" in figs
+    assert "figure bev_00 not drawn: OverflowError" in caplog.text
+    monkeypatch.setattr(figs["pr_agg"], "savefig", broken)
+    paths = save_figures(figs, tmp_path)
+    assert sorted(p.name for p in paths) == [
+        "pr_scene.png",
+        "recall_vs_threshold.png",
+        "reliability.png",
+    ]
+    assert not (tmp_path / "pr_agg.png").exists() and "figure pr_agg not saved" in caplog.text
