@@ -18,7 +18,7 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 
 from pedpnp.core.geometry import BEVGrid, rasterize_discs
 from pedpnp.core.paths import REPO_ROOT as _REPO
-from pedpnp.data.cache import load_scene
+from pedpnp.data.cache import DataFileError, load_scene
 from pedpnp.data.spec import FrameSpec, frame_spec
 from pedpnp.data.types import Frame, RawFrame, collate
 from pedpnp.data.voxelize import Voxelizer
@@ -60,6 +60,9 @@ class FrameDataset(Dataset):
             gt_num_points=torch.from_numpy(raw.gt_num_points.astype(np.int64)),
             occupancy=torch.from_numpy(occupancy),
             meta=raw.meta,
+            gt_velocity=None
+            if raw.gt_velocity is None
+            else torch.from_numpy(raw.gt_velocity.astype(np.float32)),
         )
 
 
@@ -172,16 +175,47 @@ class CachedDataModule(L.LightningDataModule):
         """The cache files of ``split``, in order."""
         raise NotImplementedError
 
+    def split_key(self, split: str) -> str:
+        """The config key that selects ``split``'s data (named by the empty-split error)."""
+        return f"data.splits.{split}"
+
     def load(self, split: str) -> FrameDataset:
-        """The split's :class:`FrameDataset` (scenes read once, kept in memory)."""
+        """The split's :class:`FrameDataset` (scenes read once, kept in memory); a split with no
+        frames raises :class:`~pedpnp.data.cache.DataFileError` naming :meth:`split_key`."""
         if split not in self.datasets:
             frames: list[RawFrame] = []
             for path in self.scene_files(split):
                 frames.extend(load_scene(path))
+            if not frames:
+                raise DataFileError(
+                    f"{self.root / split}: the {split} split has no frames (check "
+                    f"{self.split_key(split)}: train, val and test must not be empty)"
+                )
             self.datasets[split] = FrameDataset(
                 frames, self.voxelizer, self.scene_grid, self.occupancy_radius
             )
         return self.datasets[split]
+
+    def reference_fit_data(self, split: str = "train") -> dict[str, torch.Tensor] | None:
+        """What the constant-velocity reference's sigma is fitted on (``fit_cv_sigma`` of
+        :mod:`pedpnp.metrics.reference`): the labelled pedestrians of ``split`` concatenated,
+        ``velocity (N, 2)`` (NaN: no past), ``start (N, 2)``, ``future (N, T, 2)``, ``valid (N,
+        T)``. None when the split is not configured or none of its frames carries a velocity."""
+        if split not in self.splits:
+            return None
+        frames = [f for f in self.load(split).frames if f.gt_velocity is not None]
+        if not frames:
+            return None
+
+        def cat(arrays: list[np.ndarray], dtype: type) -> torch.Tensor:
+            return torch.from_numpy(np.concatenate(arrays, 0).astype(dtype))
+
+        return {
+            "velocity": cat([f.gt_velocity for f in frames], np.float32),  # type: ignore[misc]
+            "start": cat([f.gt_boxes[:, :2] for f in frames], np.float32),
+            "future": cat([f.gt_future for f in frames], np.float32),
+            "valid": cat([f.gt_future_valid for f in frames], bool),
+        }
 
     def setup(self, stage: str | None = None) -> None:
         for split in self.splits:

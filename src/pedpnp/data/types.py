@@ -45,6 +45,9 @@ class RawFrame:
     heading, length, width; ``gt_future (N, T, 2)``; ``gt_future_valid (N, T)``;
     ``gt_num_points (N,)``. ``extras`` holds optional source-specific arrays that models never
     read (SimTown: per-actor ``behaviour (N,)`` bits and ``track_id (N,)``, ``occluders (K, 7)``).
+    ``gt_velocity (N, 2)`` (optional, m/s in the t0 ego frame): each pedestrian's labelled velocity
+    at t0 from its past annotation, NaN where it has none; None when the source has no past. An
+    oracle for the constant-velocity reference of the metrics, never a model input.
     """
 
     points: np.ndarray
@@ -55,6 +58,7 @@ class RawFrame:
     gt_num_points: np.ndarray
     meta: dict[str, Any] = field(default_factory=dict)
     extras: dict[str, np.ndarray] = field(default_factory=dict)
+    gt_velocity: np.ndarray | None = None
 
     def validate(self, source: str = "frame") -> None:
         """Raise ``ValueError`` naming ``source`` and the field when a shape or dtype is off."""
@@ -73,6 +77,8 @@ class RawFrame:
             ("gt_future_valid", self.gt_future_valid.shape == self.gt_future.shape[:2], "(N, T)"),
             ("gt_num_points", self.gt_num_points.shape == (n,), "(N,)"),
         ]
+        if self.gt_velocity is not None:
+            checks.append(("gt_velocity", self.gt_velocity.shape == (n, 2), "(N, 2)"))
         for name, ok, want in checks:
             if not ok:
                 got = getattr(self, name).shape
@@ -87,7 +93,7 @@ class Frame:
     """One model-ready example: tensors exactly as the data contract of docs/design.md, without the batch dim.
 
     ``lidar (Z*S, H, W)``, ``map (M, H, W)``, ``occupancy (T, Hs, Ws)``; actor fields as in
-    :class:`RawFrame`.
+    :class:`RawFrame` (``gt_velocity (N, 2)`` or None).
     """
 
     lidar: Tensor
@@ -98,13 +104,15 @@ class Frame:
     gt_num_points: Tensor
     occupancy: Tensor
     meta: dict[str, Any] = field(default_factory=dict)
+    gt_velocity: Tensor | None = None
 
 
 @dataclass
 class Batch:
     """A collated batch. ``lidar (B, Z*S, H, W)``, ``map (B, M, H, W)``, ``occupancy (B, T, Hs, Ws)``,
     ``gt_boxes (N, 5)``, ``gt_future (N, T, 2)``, ``gt_future_valid (N, T)``, ``gt_num_points (N,)``,
-    ``batch_idx (N,)``, ``meta`` a list of B dicts."""
+    ``batch_idx (N,)``, ``meta`` a list of B dicts; ``gt_velocity (N, 2)`` (NaN rows for the actors
+    without one) or None when no frame has it."""
 
     lidar: Tensor
     map: Tensor
@@ -115,6 +123,7 @@ class Batch:
     batch_idx: Tensor
     occupancy: Tensor
     meta: list[dict[str, Any]]
+    gt_velocity: Tensor | None = None
 
     @property
     def num_frames(self) -> int:
@@ -134,6 +143,16 @@ class Batch:
 def collate(frames: list[Frame]) -> Batch:
     """Stack dense fields and concatenate actors across frames with a ``batch_idx``."""
     counts = [f.gt_boxes.shape[0] for f in frames]
+    velocity = None
+    if any(f.gt_velocity is not None for f in frames):
+        velocity = torch.cat(
+            [
+                f.gt_velocity
+                if f.gt_velocity is not None
+                else torch.full((f.gt_boxes.shape[0], 2), float("nan"))
+                for f in frames
+            ]
+        )
     return Batch(
         lidar=torch.stack([f.lidar for f in frames]),
         map=torch.stack([f.map for f in frames]),
@@ -146,4 +165,5 @@ def collate(frames: list[Frame]) -> Batch:
         ),
         occupancy=torch.stack([f.occupancy for f in frames]),
         meta=[f.meta for f in frames],
+        gt_velocity=velocity,
     )

@@ -224,8 +224,9 @@ class MotionAtRecall(Metric):
       off the actor grid at a valid step; ``count_per_step`` / ``outside_per_step`` ``(T,)`` valid
       / off-grid pairs per step (one per actor); ``pairs`` / ``outside_pairs`` their totals, the
       pairs behind the means.
-    * ``reference_*``: the same means and counts for the reference forecast, over the pairs whose
-      batch gave one (all of them, or none: NaN means and zero counts).
+    * ``reference_*``: the same means and counts for the reference forecast, over the pairs of the
+      true positives that have one (``reference_ok``; none: NaN means and zero counts);
+      ``reference_excluded`` the true positives at or above ``tau`` without one.
     * ``threshold`` (``tau``), ``recall`` (achieved, >= the target), ``precision`` at ``tau``
       (over all detections kept), ``num_gt``.
 
@@ -275,6 +276,7 @@ class MotionAtRecall(Metric):
         num_gt: int | Tensor,
         nll: Tensor | None = None,
         reference: Tensor | None = None,
+        reference_ok: Tensor | None = None,
     ) -> None:
         """Add one batch.
 
@@ -291,6 +293,9 @@ class MotionAtRecall(Metric):
                 Off-grid targets are always scored on ``pmf`` (the border cell).
             reference: ``(D or P, T, h, w)`` a reference forecast (constant velocity) scored on
                 the same pairs; None: this batch has none.
+            reference_ok: ``(D or P,)`` bool, the rows that have a reference (the others, e.g. an
+                actor without a past velocity, are excluded from the reference means and counted
+                in ``reference_excluded``; their ``reference`` rows are not read); None: all.
         """
         D, T = int(scores.shape[0]), self.num_steps
         check_finite("MotionAtRecall scores", scores)
@@ -300,6 +305,7 @@ class MotionAtRecall(Metric):
             pmf, targets, valid = pmf[tp], targets[tp], valid[tp]
             nll = None if nll is None else nll[tp]
             reference = None if reference is None else reference[tp]
+            reference_ok = None if reference_ok is None else reference_ok.reshape(D)[tp]
         if pmf.shape[0] != P or pmf.shape[1] != T:
             raise ValueError(f"MotionAtRecall: pmf {tuple(pmf.shape)} for {P} TPs, {T} steps")
         if reference is not None and reference.shape != pmf.shape:
@@ -318,6 +324,12 @@ class MotionAtRecall(Metric):
                     f"MotionAtRecall: nll {tuple(nll.shape)} for pmf {tuple(pmf.shape)}"
                 )
             err["nll"] = torch.where(err["inside"], nll.to(err["nll"]), err["nll"])
+        ref_ok = torch.full((P,), reference is not None, dtype=torch.bool, device=pmf.device)
+        if reference is not None and reference_ok is not None:
+            if reference_ok.shape != (P,):
+                raise ValueError(f"MotionAtRecall: reference_ok {tuple(reference_ok.shape)}")
+            ref_ok = reference_ok.to(pmf.device).bool()
+            reference = torch.where(ref_ok[:, None, None, None], reference, 0.0)
         if reference is not None:
             check_finite("MotionAtRecall reference", reference)
             ref = motion_errors(reference, targets, self.actor_grid, self.top_m)
@@ -328,7 +340,7 @@ class MotionAtRecall(Metric):
             getattr(self, f"ref_{name}").append(ref[key].float().reshape(-1).to(dev))
         self.evaluable.append(valid.bool().float().reshape(-1).to(dev))
         self.outside.append((valid.bool() & ~err["inside"]).float().reshape(-1).to(dev))
-        self.ref_ok.append(torch.full((P,), float(reference is not None), device=dev))
+        self.ref_ok.append(ref_ok.float().to(dev))
         self.num_gt += int(num_gt)
 
     def _cat(self, name: str) -> Tensor:
@@ -378,6 +390,7 @@ class MotionAtRecall(Metric):
         for key, val in self._means("ref_", ok & ref_ok, off & ref_ok).items():
             out[f"reference_{key}"] = val
         out["reference_count"] = (keep & ref_ok[:, 0]).sum()
+        out["reference_excluded"] = (keep & ~ref_ok[:, 0]).sum()
         det_score, det_tp = self._cat("det_score").double(), self._cat("det_tp")
         kept = (
             det_score >= tau

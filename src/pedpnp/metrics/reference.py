@@ -1,9 +1,8 @@
 """The constant-velocity reference forecast (docs/design.md, Metrics): an oracle on the ground-truth
 velocity at t0, scored by the motion metrics on the same pairs as a model
-(:class:`~pedpnp.metrics.motion.MotionAtRecall`'s ``reference``).
-
-Not wired into the suite yet: the batches carry no past velocity (the datasets' frames would need a
-``gt_velocity (N, 2)`` field, see the issue), so ``metrics.json`` has no ``reference_cv_*`` keys.
+(:class:`~pedpnp.metrics.motion.MotionAtRecall`'s ``reference``). The suite
+(:class:`~pedpnp.metrics.suite.PnPMetrics`) scores it from the batches' ``gt_velocity`` with a sigma
+fitted on the training split, into the ``reference_cv_*`` keys (docs/metrics.md).
 """
 
 from __future__ import annotations
@@ -16,12 +15,19 @@ from pedpnp.models.motion.discretize import gaussian_pmf
 
 
 def constant_velocity_pmf(
-    velocity: Tensor, sigma: Tensor, dt: float, grid: BEVGrid, subsample: int = 5
+    velocity: Tensor,
+    sigma: Tensor,
+    dt: float,
+    grid: BEVGrid,
+    subsample: int = 5,
+    origin: Tensor | None = None,
 ) -> Tensor:
-    """``(N, T, h, w)`` cell masses of ``N(v t dt, sigma_t^2 I)`` on ``grid`` per step ``t = 1..T``.
+    """``(N, T, h, w)`` cell masses of ``N(x0 + v t dt, sigma_t^2 I)`` on ``grid`` per step
+    ``t = 1..T``.
 
     Args:
-        velocity: ``(N, 2)`` velocity at t0 in each actor's frame (m/s; the actor at the origin).
+        velocity: ``(N, 2)`` velocity at t0 in each actor's frame (m/s).
+        origin: ``(N, 2)`` start ``x0`` in each actor's frame (None: the actor at the origin).
         sigma: ``(T,)`` isotropic standard deviation per step (metres, > 0), e.g. from
             :func:`fit_cv_sigma`.
         dt: seconds per step.
@@ -30,6 +36,8 @@ def constant_velocity_pmf(
     """
     t = torch.arange(1, sigma.shape[0] + 1, device=velocity.device, dtype=velocity.dtype)
     mean = velocity[:, None, :] * (t * dt)[None, :, None]  # (N, T, 2)
+    if origin is not None:
+        mean = mean + origin.to(mean)[:, None, :]
     eye = torch.eye(2, device=velocity.device, dtype=velocity.dtype)
     cov = (sigma.to(velocity) ** 2)[:, None, None] * eye  # (T, 2, 2)
     return gaussian_pmf(mean, cov.expand(*mean.shape[:2], 2, 2), grid, subsample)

@@ -22,6 +22,7 @@ from pedpnp.metrics.matching import greedy_match
 from pedpnp.metrics.motion import MotionAtRecall, MotionNLL, cell_nll
 from pedpnp.metrics.occupancy import OccupancyAP
 from pedpnp.metrics.operating_point import OperatingPoint
+from pedpnp.metrics.reference import constant_velocity_pmf
 from pedpnp.metrics.undetected import UndetectedOccupancy
 from pedpnp.models.motion.categorical import HeadOutput
 
@@ -29,7 +30,8 @@ from pedpnp.models.motion.categorical import HeadOutput
 class BatchLike(Protocol):
     """The fields of :class:`pedpnp.data.types.Batch` the metrics read (``metrics`` may not
     import ``data``): ``gt_boxes (N, 5)``, ``gt_future (N, T, 2)``, ``gt_future_valid (N, T)``,
-    ``gt_num_points (N,)``, ``batch_idx (N,)``, ``occupancy (B, T, Hs, Ws)``."""
+    ``gt_num_points (N,)``, ``batch_idx (N,)``, ``occupancy (B, T, Hs, Ws)``; optionally
+    ``gt_velocity (N, 2)`` (read with ``getattr``: None or absent = no reference)."""
 
     @property
     def gt_boxes(self) -> Tensor: ...
@@ -106,6 +108,10 @@ class PnPMetrics(nn.Module):
         ap_bins: score histogram bins of the scene AP.
         min_rmse_top_m: M of ``min_rmse@M``.
         coverage_threshold: missed-pedestrian coverage counts a cell at this probability.
+
+    The constant-velocity reference (``reference_cv_*``) is scored once :meth:`set_reference`
+    gave it a sigma (fitted on the training split); until then, and on batches without
+    ``gt_velocity``, its means are NaN and its counts 0.
     """
 
     def __init__(
@@ -147,6 +153,16 @@ class PnPMetrics(nn.Module):
                 "frames": SumMetric(),
             }
         )
+        self.reference_sigma: Tensor | None = None
+        self.reference_dt = 0.0
+
+    def set_reference(self, sigma: Tensor | None, dt: float) -> None:
+        """The constant-velocity reference's per-step sigma ``(T,)`` (metres; None: no
+        reference) and the seconds per step."""
+        if sigma is not None and tuple(sigma.shape) != (self.num_steps,):
+            raise ValueError(f"set_reference: sigma {tuple(sigma.shape)}, {self.num_steps} steps")
+        self.reference_sigma = None if sigma is None else sigma.detach().double().cpu()
+        self.reference_dt = float(dt)
 
     @classmethod
     def from_config(
@@ -249,9 +265,40 @@ class PnPMetrics(nn.Module):
             nll, inside = nll[tp], inside[tp]
             border = cell_nll(pmf[tp], targets, self.actor_grid).to(nll)
             self["motion"].update(torch.where(inside, nll, border), valid, ~inside)
+        reference, reference_ok = self._reference(batch, poses[tp], truth)
         self["motion_at_recall"].update(
-            det.scores, gt_index, pmf[tp], targets, valid, num_pos, nll=nll
+            det.scores,
+            gt_index,
+            pmf[tp],
+            targets,
+            valid,
+            num_pos,
+            nll=nll,
+            reference=reference,
+            reference_ok=reference_ok,
         )
+
+    def _reference(
+        self, batch: BatchLike, poses: Tensor, truth: Tensor
+    ) -> tuple[Tensor | None, Tensor | None]:
+        """The constant-velocity forecast ``(P, T, h, w)`` of the truths ``truth (P,)`` in the
+        frames of the detections ``poses (P, 3)`` matched to them, started at the true t0
+        position, and ``(P,)`` which have a finite velocity; ``(None, None)`` without a sigma or
+        a batch velocity."""
+        velocity = getattr(batch, "gt_velocity", None)
+        if self.reference_sigma is None or velocity is None:
+            return None, None
+        v = velocity[truth].to(poses)
+        ok = torch.isfinite(v).all(-1)
+        v = torch.where(ok[:, None], v, 0.0)
+        start = batch.gt_boxes[truth, :2].to(poses)
+        origin = world_to_actor(poses, start[:, None])[:, 0]
+        v_actor = world_to_actor(poses, (start + v)[:, None])[:, 0] - origin
+        sigma = self.reference_sigma.to(poses)
+        pmf = constant_velocity_pmf(
+            v_actor, sigma, self.reference_dt, self.actor_grid, origin=origin
+        )
+        return pmf, ok
 
     def _update_missed(
         self, batch: BatchLike, det: DetectionsLike, scene: Tensor, agg: Tensor, pmf: Tensor
@@ -347,6 +394,7 @@ class PnPMetrics(nn.Module):
         v["motion_pairs_outside"] = float(mr["outside_pairs"])
         for key in ("threshold", "recall", "precision"):
             v[f"motion_{key}"] = float(mr[key])
+        self._reference_keys(v, mr)
         all_tp = self["motion"].compute()
         v["motion_nll_all_tp"] = float(all_tp["nll"])
         v["motion_count_all_tp"] = float(all_tp["count"])
@@ -358,6 +406,27 @@ class PnPMetrics(nn.Module):
         v["undetected_occupancy_final"] = float(und["value_final"])
         _per_step(v, "undetected_occupancy", und["per_step"])
         v["undetected_count"] = float(und["count"])
+
+    def _reference_keys(self, v: dict[str, float], mr: dict[str, Tensor]) -> None:
+        """``reference_cv_*``: the constant-velocity reference on the motion keys' pairs."""
+        p = "reference_cv"
+        for key, name in (
+            ("nll", "nll"),
+            ("expected_rmse", "expected_rmse"),
+            ("argmax_rmse", "argmax_rmse"),
+            ("min_rmse", f"min_rmse_{self.top_m}"),
+        ):
+            v[f"{p}_{name}"] = float(mr[f"reference_{key}"])
+            v[f"{p}_{name}_final"] = float(mr[f"reference_{key}_final"])
+            _per_step(v, f"{p}_{name}", mr[f"reference_{key}_per_step"])
+        v[f"{p}_count"] = float(mr["reference_count"])
+        v[f"{p}_outside"] = float(mr["reference_outside"])
+        for key in ("count", "outside"):
+            v[f"{p}_{key}_final"] = float(mr[f"reference_{key}_per_step"][-1])
+            _per_step(v, f"{p}_{key}", mr[f"reference_{key}_per_step"])
+        v[f"{p}_pairs"] = float(mr["reference_pairs"])
+        v[f"{p}_pairs_outside"] = float(mr["reference_outside_pairs"])
+        v[f"{p}_excluded"] = float(mr["reference_excluded"])
 
     def _missed(self, v: dict[str, float]) -> None:
         """Scene output and P_agg coverage of the missed pedestrians into ``v``."""

@@ -36,6 +36,7 @@ from pedpnp.core.amp import full_precision
 from pedpnp.core.geometry import BEVGrid
 from pedpnp.data.types import Batch
 from pedpnp.metrics import PnPMetrics
+from pedpnp.metrics.reference import fit_cv_sigma
 from pedpnp.metrics.suite import match_detections
 from pedpnp.models.detection import DetectionConfig, Detections, encode_targets
 from pedpnp.models.motion.categorical import CategoricalMotion, HeadOutput
@@ -176,6 +177,9 @@ class PnPModule(L.LightningModule):
             }
         )
         self.results: dict[str, dict[str, Any]] = {}
+        #: the constant-velocity reference's sigma (T,), fitted on the training split at the first
+        #: evaluation pass (:meth:`attach_reference`); not saved with the checkpoint
+        self.cv_sigma: Tensor | None = None
 
     # -- the network -------------------------------------------------------------------------
     @property
@@ -405,6 +409,37 @@ class PnPModule(L.LightningModule):
                 val_scalars["det_max_recall"],
                 self.net.detection.score_threshold,
             )
+
+    def attach_reference(self, datamodule: Any) -> Tensor | None:
+        """Fit the constant-velocity reference's sigma ``(T,)`` on ``datamodule``'s training split
+        (its ``reference_fit_data``) and give it to every stage's metrics; returns it (None: the
+        data has no velocity, the ``reference_cv_*`` keys stay NaN). Fitted once per module."""
+        if getattr(self, "cv_sigma", None) is not None:
+            return self.cv_sigma
+        fit = getattr(datamodule, "reference_fit_data", None)
+        data = fit("train") if fit is not None else None
+        if data is None:
+            return None
+        dt = float(datamodule.spec.dt)
+        self.cv_sigma = fit_cv_sigma(
+            data["velocity"], data["start"], data["future"], data["valid"], dt
+        )
+        for stage in self.metrics.values():
+            stage.set_reference(self.cv_sigma, dt)
+        log.info("constant-velocity reference: sigma per step %s m (train split)",
+                 [round(float(x), 3) for x in self.cv_sigma])  # fmt: skip
+        return self.cv_sigma
+
+    def _attach_from_trainer(self) -> None:
+        trainer = self._trainer
+        if trainer is not None and getattr(trainer, "datamodule", None) is not None:
+            self.attach_reference(trainer.datamodule)
+
+    def on_validation_start(self) -> None:
+        self._attach_from_trainer()
+
+    def on_test_start(self) -> None:
+        self._attach_from_trainer()
 
     def on_test_epoch_end(self) -> None:
         self._log_epoch("test")

@@ -1,5 +1,6 @@
 """Bad data files give one error naming the file (and the row), and nothing is overwritten: a
-truncated or corrupted cache shard, a file in the wrong format, an ETH/UCY file with a bad row."""
+truncated or corrupted cache shard, a file in the wrong format, a swapped file, a map of the wrong
+dtype, values or shape, an ETH/UCY file with a bad row."""
 
 from __future__ import annotations
 
@@ -129,3 +130,52 @@ def test_a_malformed_eth_ucy_row_is_named_before_anything_is_written(tmp_path):
     with pytest.raises(DataFileError, match=rf"{binary}: cannot read as an ETH/UCY text file"):
         write_track_split(cfg, root, "train", [binary], history=2, progress=False)
     assert not list(root.rglob("scene_*.npz"))  # nothing written for the good file either
+
+
+def _dm(cache_dir: Path) -> SimTownDataModule:
+    voxel = dict(z_min=0.0, z_max=1.2, z_res=0.4)
+    return SimTownDataModule(
+        spec=SPEC, sim=KNOBS, voxel=voxel, splits={"train": [0, 2]}, cache_dir=str(cache_dir)
+    )
+
+
+@pytest.mark.parametrize("how", ["float x 255", "uint8 x 255"])
+def test_a_map_that_is_not_0_1_is_refused_naming_the_file_and_field(tmp_path, how):
+    bad = frame(np.random.default_rng(0))
+    bad.map = (bad.map.astype(np.float32) + 1) * 255 if how.startswith("float") else bad.map + 255
+    path = tmp_path / "scene_000000.npz"
+    save_scene([bad], path)
+    want = "dtype float32, expected uint8" if how.startswith("float") else "values up to 255"
+    with pytest.raises(DataFileError, match=rf"{path} frame 0: field 'map' .*{want}.*delete"):
+        load_scene(path)
+
+
+def test_a_swapped_scene_file_is_refused_and_the_manifest_kept(tmp_path):
+    dm = _dm(tmp_path)
+    dm.prepare_data()
+    folder = dm.root / "train"
+    a, b = folder / "scene_000000.npz", folder / "scene_000001.npz"
+    a.write_bytes(b.read_bytes())
+    before = {p.name: p.read_bytes() for p in folder.iterdir()}
+    with pytest.raises(DataFileError, match=rf"{a}: sha256 \w+ does not match manifest\.json"):
+        _dm(tmp_path).prepare_data()
+    with pytest.raises(DataFileError, match=rf"{a}: sha256 .*delete it to regenerate"):
+        _dm(tmp_path).load("train")
+    assert {p.name: p.read_bytes() for p in folder.iterdir()} == before  # byte-identical
+
+
+def test_a_map_of_the_wrong_shape_is_named_on_load_not_in_collate(tmp_path):
+    dm = _dm(tmp_path)
+    dm.prepare_data()
+    assert len(dm.load("train")) == 2  # real SimTown scenes pass every check
+    folder = dm.root / "train"
+    manifest = (folder / "manifest.json").read_bytes()
+    wrong = folder / "scene_000001.npz"
+    save_scene([frame(np.random.default_rng(1))], wrong)  # a 32 x 32 map, the grid is 48 x 48
+    with pytest.raises(DataFileError, match="does not match"):  # the checksum catches it first
+        _dm(tmp_path).load("train")
+    assert (folder / "manifest.json").read_bytes() == manifest
+    (folder / "manifest.json").unlink()  # no checksum to catch it: the shape check does
+    with pytest.raises(DataFileError, match=rf"{wrong} frame 0: field 'map' has shape"):
+        _dm(tmp_path).prepare_data()  # a leftover without an entry is not adopted
+    assert not (folder / "manifest.json").exists()

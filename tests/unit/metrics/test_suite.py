@@ -221,3 +221,58 @@ def scalars_without_actor_0(batch: Batch, det: Detections, out: HeadOutput):
     suite = _suite()
     suite.update(sub, sub_det, sub_det, sub_out)
     return suite.compute(0.05, op_found=True, motion_at_op=True)
+
+
+def _cv_batch() -> tuple[Batch, Detections]:
+    """Exact constant-velocity futures (0.5 m per 0.5 s step along the heading) and detections
+    placed so that each truth sits at the cell centre (0.25, 0.25) of its detection's frame: every
+    extrapolated position is then a cell centre."""
+    batch = make_batch(seed=3)
+    boxes = batch.gt_boxes
+    c, s = torch.cos(boxes[:, 2]), torch.sin(boxes[:, 2])
+    shift = torch.stack([0.25 * c - 0.25 * s, 0.25 * s + 0.25 * c], -1)  # R(heading) (0.25, 0.25)
+    det_boxes = boxes.clone()
+    det_boxes[:, :2] -= shift
+    n = boxes.shape[0]
+    det = Detections(det_boxes, torch.linspace(0.95, 0.55, n), batch.batch_idx)
+    velocity = torch.stack([c, s], -1)  # m/s: the factories' 0.5 m steps of 0.5 s
+    return dataclasses.replace(batch, gt_velocity=velocity), det
+
+
+def test_reference_cv_is_exact_on_constant_velocity_futures():
+    batch, det = _cv_batch()
+    sigma = torch.tensor([0.3, 0.4], dtype=torch.float64)
+    suite = _suite()
+    suite.set_reference(sigma, 0.5)
+    suite.update(batch, det, det, _output(batch, det))
+    v, _ = suite.compute(0.05, op_found=True, motion_at_op=True)
+    n = batch.gt_boxes.shape[0]
+    assert v["reference_cv_count"] == v["motion_count"] == n
+    assert v["reference_cv_pairs"] == v["motion_pairs"] == n * T
+    assert v["reference_cv_excluded"] == 0
+    assert v["reference_cv_argmax_rmse"] == pytest.approx(0.0, abs=1e-5)
+    # the discretised Gaussian's mass of the cell centred on its mean: (2 Phi(res / 2 sigma) - 1)^2
+    half = 0.5 * ACTOR.resolution
+    for t in range(T):
+        one_d = math.erf(half / (float(sigma[t]) * math.sqrt(2)))
+        want = -2 * math.log(one_d)
+        assert v[f"reference_cv_nll_step{t + 1}"] == pytest.approx(want, abs=0.02)
+    assert v["reference_cv_nll_final"] == v[f"reference_cv_nll_step{T}"]
+
+
+def test_reference_cv_excludes_actors_without_a_velocity_and_is_nan_without_sigma():
+    batch, det = _cv_batch()
+    vel = batch.gt_velocity.clone()
+    vel[0] = float("nan")
+    batch = dataclasses.replace(batch, gt_velocity=vel)
+    suite = _suite()
+    suite.set_reference(torch.tensor([0.3, 0.4]), 0.5)
+    suite.update(batch, det, det, _output(batch, det))
+    v, _ = suite.compute(0.05, op_found=True, motion_at_op=True)
+    n = batch.gt_boxes.shape[0]
+    assert v["reference_cv_excluded"] == 1 and v["reference_cv_count"] == n - 1
+    assert v["reference_cv_pairs"] == (n - 1) * T and math.isfinite(v["reference_cv_nll"])
+    none = _suite()  # no sigma: the keys exist, NaN, zero counts
+    none.update(batch, det, det, _output(batch, det))
+    w, _ = none.compute(0.05, op_found=True, motion_at_op=True)
+    assert math.isnan(w["reference_cv_nll"]) and w["reference_cv_pairs"] == 0

@@ -19,7 +19,8 @@ from .agents import SIM_DT
 
 #: Bump when the generator's output changes for the same config (invalidates caches).
 #: v2: intersection with signals, moving cars, groups, jaywalkers, behaviour labels, 13 map channels.
-GENERATOR_VERSION = 2
+#: v3: scenes carry ``gt_velocity`` (the constant-velocity reference); frames otherwise identical.
+GENERATOR_VERSION = 3
 
 
 def sim_steps(name: str, value: float, allow_zero: bool = False) -> int:

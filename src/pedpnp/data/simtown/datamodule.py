@@ -19,7 +19,9 @@ class SimTownDataModule(CachedDataModule):
 
     ``spec`` holds the :class:`~pedpnp.data.spec.FrameSpec` fields (``data.spec``), ``sim`` the
     simulator's knobs (:class:`~pedpnp.data.simtown.SimKnobs` fields, ``data.sim``); together they
-    are :attr:`sim_cfg`, whose hash names the cache folder ``cache_dir/simtown/<hash>``.
+    are :attr:`sim_cfg`, whose hash names the cache folder ``cache_dir/simtown/<hash>``. An empty
+    train split (or a negative count) is refused here (ValueError naming ``data.splits.<split>``);
+    an empty val or test split only when loaded (``pedpnp.simulate`` may skip them).
     """
 
     map_channel_names = MAP_CHANNELS
@@ -49,6 +51,13 @@ class SimTownDataModule(CachedDataModule):
         )
         check_split_names(list(splits), "splits")
         self.splits = {k: (int(v[0]), int(v[1])) for k, v in splits.items()}
+        for split, (first, count) in self.splits.items():
+            if count < 0 or (count == 0 and split == "train"):
+                raise ValueError(
+                    f"data.splits.{split}=[{first}, {count}]: the {split} split would have no "
+                    "scenes; allowed: [first_seed, num_scenes] with num_scenes >= 1 (0 only for "
+                    "a val or test split that pedpnp.simulate skips)"
+                )
         self.root = Path(cache_dir) / "simtown" / sim_config_hash(self.sim_cfg)
 
     def seeds(self, split: str) -> list[int]:

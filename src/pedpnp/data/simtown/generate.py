@@ -12,7 +12,9 @@ scene (plus 10 m), buildings along the LiDAR's reach.
 
 Labels: every pedestrian alive at t0 whose centroid lies inside the input grid, seen or not;
 ``length = width = 2 * radius``; heading = walking direction (kept while standing). Future steps
-after a pedestrian despawned are invalid and repeat its last position.
+after a pedestrian despawned are invalid and repeat its last position. ``gt_velocity``: the
+displacement over the simulation step before t0 divided by ``SIM_DT``, rotated into the t0 ego
+frame (NaN for a pedestrian not alive one step before t0, or at the first simulated step).
 """
 
 from __future__ import annotations
@@ -145,6 +147,17 @@ def _occluders(sc: _Render, s0: int, e0: np.ndarray) -> np.ndarray:
     return occ[keep]
 
 
+def _velocity(peds: PedTracks, s0: int, lab: np.ndarray, e0: np.ndarray) -> np.ndarray:
+    """``(N, 2)`` float32 velocities (m/s) of pedestrians ``lab`` at step ``s0`` in the ego frame
+    of pose ``e0``: the last simulation step's displacement / ``SIM_DT``; NaN without a past."""
+    if s0 < 1:
+        return np.full((lab.size, 2), np.nan, np.float32)
+    now, before = world_to_ego(peds.xy[s0, lab], e0), world_to_ego(peds.xy[s0 - 1, lab], e0)
+    v = (now - before) / SIM_DT
+    v[~peds.alive[s0 - 1, lab]] = np.nan
+    return v.astype(np.float32).reshape(-1, 2)
+
+
 def _sim_frame(sc: _Render, f: int, scene_id: int) -> RawFrame:
     """Frame ``f`` of the scene (not yet validated)."""
     grid, peds, tl = sc.cfg.grid, sc.peds, sc.tl
@@ -158,6 +171,7 @@ def _sim_frame(sc: _Render, f: int, scene_id: int) -> RawFrame:
     fut = world_to_ego(peds.xy[tl.future[f]][:, lab], e0)  # (T, N, 2)
     valid = peds.alive[tl.future[f]][:, lab]
     return RawFrame(
+        gt_velocity=_velocity(peds, int(s0), lab, e0),
         points=_frame_points(sc, f, e0),
         map=rasterize_map(sc.world, grid, e0, t=float(s0) * SIM_DT),
         gt_boxes=gt_boxes.astype(np.float32).reshape(-1, 5),

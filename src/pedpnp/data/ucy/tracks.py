@@ -19,7 +19,9 @@ Labels: every track annotated at t0 whose centroid is inside the input grid; hea
 motion over the neighbouring annotations (0 if it never moves); ``gt_future[j]`` is the file's
 position at ``t0 + (j + 1) dt`` in the t0 ego frame, invalid where the track is not annotated.
 ``extras["behaviour"]`` carries bit 32 (``behind_parked``: the sensor-to-centroid segment crosses a
-static box), ``extras["track_id"]`` the file's pedestrian id.
+static box), ``extras["track_id"]`` the file's pedestrian id. ``gt_velocity``: the displacement
+from the previous annotation (``dt`` earlier) divided by ``dt``, rotated into the t0 ego frame; NaN
+where the track is not annotated there.
 
 Default splits (``conf/data/ucy.yaml``, by file, following the leave-Zara03-out habit): train
 ``crowds_zara01 + crowds_zara02 + students001``, val ``students003``, test ``crowds_zara03``.
@@ -43,20 +45,26 @@ from pedpnp.data.simtown.config import SimConfig
 from pedpnp.data.simtown.world import MAP_CHANNELS, segment_hits_boxes
 from pedpnp.data.types import B_BEHIND_PARKED, OCC_PARKED, RawFrame
 
-TRACKS_VERSION = 1
+#: Bump when the replay's output changes (invalidates caches); v2: frames carry ``gt_velocity``.
+TRACKS_VERSION = 2
 PED_RADIUS = 0.3
 
 
 _FIX = "; fix or remove that row (nothing was written to the cache)"
 
+#: Seconds per frame id of the ETH/UCY convention (25 fps video annotated every 10 frames = 0.4 s).
+SECONDS_PER_FRAME_ID = 0.04
+#: The annotation step (frame ids) assumed for a file with a single frame.
+DEFAULT_FRAME_STEP = 10.0
+#: Largest allowed coordinate magnitude (metres).
+MAX_COORD = 1e4
+#: Largest allowed span of a file in annotation steps, and of steps x pedestrians (dense arrays).
+MAX_STEPS = 10**6
+MAX_CELLS = 2 * 10**7
 
-def read_tracks(path: str | os.PathLike[str]) -> np.ndarray:
-    """Rows ``(R, 4)`` float64 ``frame_id, ped_id, x, y`` of an ETH/UCY file; blank lines skipped.
 
-    A malformed row (not 4 fields, not numbers, not finite) raises
-    :class:`~pedpnp.data.cache.DataFileError` naming the file and the 1-based line number;
-    it is raised before anything is written to the cache.
-    """
+def _read_rows(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray]:
+    """Rows ``(R, 4)`` of an ETH/UCY file and their 1-based line numbers ``(R,)``."""
     path = Path(path)
     try:
         text = path.read_text()
@@ -64,7 +72,7 @@ def read_tracks(path: str | os.PathLike[str]) -> np.ndarray:
         raise DataFileError(
             f"{path}: cannot read as an ETH/UCY text file ({type(e).__name__}: {e})"
         ) from e
-    rows = []
+    rows, lines = [], []
     for i, line in enumerate(text.splitlines(), 1):
         parts = line.split()
         if not parts:
@@ -80,29 +88,141 @@ def read_tracks(path: str | os.PathLike[str]) -> np.ndarray:
             raise DataFileError(f"{path}:{i}: not a number in {line!r}{_FIX}") from e
         if not np.isfinite(vals).all():
             raise DataFileError(f"{path}:{i}: non-finite value in {line!r}{_FIX}")
+        if max(abs(vals[2]), abs(vals[3])) > MAX_COORD:
+            raise DataFileError(
+                f"{path}:{i}: coordinate out of range in {line!r} (|x|, |y| <= {MAX_COORD:g} m "
+                f"allowed){_FIX}"
+            )
         rows.append(vals)
+        lines.append(i)
     if not rows:
         raise DataFileError(f"{path}: no observations")
-    return np.asarray(rows, np.float64)
+    return np.asarray(rows, np.float64), np.asarray(lines, np.int64)
+
+
+def read_tracks(path: str | os.PathLike[str]) -> np.ndarray:
+    """Rows ``(R, 4)`` float64 ``frame_id, ped_id, x, y`` of an ETH/UCY file; blank lines skipped.
+
+    A malformed row (not 4 fields, not numbers, not finite, a coordinate beyond
+    :data:`MAX_COORD` m) raises :class:`~pedpnp.data.cache.DataFileError` naming the file and the
+    1-based line number; it is raised before anything is written to the cache.
+    """
+    return _read_rows(path)[0]
+
+
+def _where(source: str, lines: np.ndarray | None, i: int) -> str:
+    """``source:line`` of row ``i`` (``source row i+1`` without line numbers)."""
+    return f"{source}:{int(lines[i])}" if lines is not None else f"{source} row {i + 1}"
+
+
+def track_step(rows: np.ndarray, source: str = "tracks", lines: np.ndarray | None = None) -> float:
+    """A file's annotation step in frame ids: the most common positive gap between a pedestrian's
+    consecutive rows (ties: the smallest). Duplicate ``(frame, pedestrian)`` rows raise
+    :class:`~pedpnp.data.cache.DataFileError` naming both lines."""
+    order = np.lexsort((rows[:, 0], rows[:, 1]))
+    fid, pid = rows[order, 0], rows[order, 1]
+    same = pid[1:] == pid[:-1]
+    gaps = np.diff(fid)
+    dup = np.flatnonzero(same & (gaps == 0))
+    if dup.size:
+        a, b = sorted((int(order[dup[0]]), int(order[dup[0] + 1])))
+        first = f"line {int(lines[a])}" if lines is not None else f"row {a + 1}"
+        raise DataFileError(
+            f"{_where(source, lines, b)}: pedestrian {rows[b, 1]:g} at frame {rows[b, 0]:g} "
+            f"is already on {first} (one row per frame and pedestrian allowed){_FIX}"
+        )
+    gaps = gaps[same]
+    if gaps.size == 0:  # nobody seen twice: the gaps between the file's frames
+        gaps = np.diff(np.unique(rows[:, 0]))
+    if gaps.size == 0:
+        return DEFAULT_FRAME_STEP
+    vals, counts = np.unique(np.round(gaps, 6), return_counts=True)
+    return float(vals[int(np.argmax(counts))])
 
 
 def dense_tracks(
-    rows: np.ndarray, source: str = "tracks"
+    rows: np.ndarray, source: str = "tracks", lines: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Rows ``(R, 4)`` -> positions ``(F, P, 2)``, valid ``(F, P)`` bool and pedestrian ids ``(P,)``
-    over the annotated frames ``F`` (frame ids spaced by their smallest gap, missing ones kept)."""
-    fids = np.unique(rows[:, 0])
-    step = np.diff(fids).min() if fids.size > 1 else 1.0
-    fi = np.round((rows[:, 0] - fids[0]) / step).astype(np.int64)
-    if not np.allclose(fids[0] + fi * step, rows[:, 0]):
-        raise ValueError(f"{source}: frame ids are not on a regular grid of step {step}")
+    over the annotated steps ``F`` (first frame id + k :func:`track_step`, missing ones kept).
+
+    A row off that lattice, a duplicate row, or a span beyond :data:`MAX_STEPS` steps (or
+    :data:`MAX_CELLS` steps x pedestrians) raises :class:`~pedpnp.data.cache.DataFileError`
+    naming ``source:line`` (``lines``: the rows' 1-based line numbers) before anything is
+    allocated."""
+    step = track_step(rows, source, lines)
+    first = float(rows[:, 0].min())
+    rel = (rows[:, 0] - first) / step
+    off = np.flatnonzero(np.abs(rel - np.round(rel)) > 1e-6)
+    if off.size:
+        i = int(off[0])
+        raise DataFileError(
+            f"{_where(source, lines, i)}: frame id {rows[i, 0]:g} is not on the file's step "
+            f"{step:g} (frame ids must be {first:g} + k*{step:g}, the most common gap between a "
+            f"pedestrian's consecutive rows){_FIX}"
+        )
+    fi = np.round(rel).astype(np.int64)
     pids, pi = np.unique(rows[:, 1], return_inverse=True)
     f = int(fi.max()) + 1
+    if f > MAX_STEPS or f * pids.size > MAX_CELLS:
+        i = int(np.argmax(fi))
+        raise DataFileError(
+            f"{_where(source, lines, i)}: frame id {rows[i, 0]:g} makes the file span {f} steps "
+            f"of {step:g} frame ids x {pids.size} pedestrians (at most {MAX_STEPS} steps and "
+            f"{MAX_CELLS} steps x pedestrians allowed){_FIX}"
+        )
     pos = np.zeros((f, pids.size, 2))
     valid = np.zeros((f, pids.size), bool)
     pos[fi, pi] = rows[:, 2:4]
     valid[fi, pi] = True
     return pos, valid, pids.astype(np.int64)
+
+
+@dataclass(frozen=True)
+class FileTracks:
+    """A parsed file: dense tracks, its annotation ``step`` (frame ids) and ``dt`` (seconds)."""
+
+    pos: np.ndarray
+    valid: np.ndarray
+    pids: np.ndarray
+    step: float
+
+    @property
+    def dt(self) -> float:
+        """Seconds per annotation step (:data:`SECONDS_PER_FRAME_ID` x ``step``)."""
+        return round(self.step * SECONDS_PER_FRAME_ID, 9)
+
+
+def load_tracks(path: str | os.PathLike[str]) -> FileTracks:
+    """:func:`read_tracks` + :func:`dense_tracks` of a file, errors naming ``file:line``."""
+    rows, lines = _read_rows(path)
+    source = str(path)
+    step = track_step(rows, source, lines)
+    pos, valid, pids = dense_tracks(rows, source, lines)
+    return FileTracks(pos, valid, pids, step)
+
+
+def check_timing(tracks: FileTracks, dt: float, source: str) -> None:
+    """ValueError unless the file's annotation step in seconds equals ``dt`` (``data.spec.dt``)."""
+    if abs(tracks.dt - dt) > 1e-6:
+        raise ValueError(
+            f"data.spec.dt={dt!r} must equal the annotation step of {source}: {tracks.step:g} "
+            f"frame ids x {SECONDS_PER_FRAME_ID} s = {tracks.dt:g} s"
+        )
+
+
+def check_history(history: Any) -> int:
+    """``history_steps`` as an int; ValueError naming ``data.history_steps`` unless >= 1."""
+    if isinstance(history, bool) or not isinstance(history, int | float) or history != int(history):
+        ok = False
+    else:
+        ok = int(history) >= 1
+    if not ok:
+        raise ValueError(
+            f"data.history_steps={history!r}: allowed an integer >= 1 (the annotated steps "
+            "observed up to and including t0)"
+        )
+    return int(history)
 
 
 def _interp(pos: np.ndarray, valid: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
@@ -120,6 +240,7 @@ def _interp(pos: np.ndarray, valid: np.ndarray, t: float) -> tuple[np.ndarray, n
 
 def scene_t0s(num_annotated: int, cfg: SimConfig, dt: float, history: int) -> np.ndarray:
     """``(S, F)`` annotated-step indices of each scene's t0s (scenes tile the file)."""
+    history = check_history(history)
     per = round(cfg.frame_stride / dt)
     steps = round(cfg.horizon / cfg.dt)
     first, last = history - 1, num_annotated - 1 - steps
@@ -305,6 +426,17 @@ def _track_labels(
     return lab, gt_boxes, fut, fv
 
 
+def _velocity(rp: _Replay, s0: int, lab: np.ndarray, e0: np.ndarray) -> np.ndarray:
+    """``(N, 2)`` float32 velocities (m/s) of tracks ``lab`` at annotated step ``s0`` in the ego
+    frame of pose ``e0``, from the previous annotation; NaN where there is none."""
+    if s0 < 1:
+        return np.full((lab.size, 2), np.nan, np.float32)
+    now, before = world_to_ego(rp.pos[s0, lab], e0), world_to_ego(rp.pos[s0 - 1, lab], e0)
+    v = (now - before) / rp.dt
+    v[~rp.valid[s0 - 1, lab]] = np.nan
+    return v.astype(np.float32).reshape(-1, 2)
+
+
 def _replay_frame(rp: _Replay, s0: int, scene_id: int, source: str) -> RawFrame:
     """The frame at annotated step ``s0`` (not yet validated)."""
     grid = rp.cfg.grid
@@ -315,6 +447,7 @@ def _replay_frame(rp: _Replay, s0: int, scene_id: int, source: str) -> RawFrame:
     occ = np.concatenate([rp.boxes, np.full((len(rp.boxes), 1), OCC_PARKED)], 1).reshape(-1, 7)
     occ[:, :6] = boxes_to_ego(occ[:, :6], e0)
     return RawFrame(
+        gt_velocity=_velocity(rp, s0, lab, e0),
         points=points,
         map=np.zeros((len(MAP_CHANNELS), *grid.shape), np.uint8),
         gt_boxes=gt_boxes.astype(np.float32),
@@ -382,7 +515,8 @@ def tracks_config_hash(cfg: SimConfig, files: dict[str, list[str]], digests: dic
 @functools.lru_cache(maxsize=4)
 def _file_tracks(path: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """:func:`dense_tracks` of a file, parsed once per process for its consecutive scenes."""
-    return dense_tracks(read_tracks(path), path)
+    tr = load_tracks(path)
+    return tr.pos, tr.valid, tr.pids
 
 
 def replay_file_scene(
@@ -411,12 +545,16 @@ def write_track_split(
     """Replay ``files`` into ``root/split/scene_XXXXXX.npz`` (scenes numbered across the files in
     order, at most ``max_scenes``) with a manifest (:func:`pedpnp.data.cache.write_split`: existing
     scene files are kept). Every file is parsed first, so a malformed row stops the run before
-    anything is written."""
+    anything is written; so does a file whose annotation step is not ``dt`` = ``cfg.dt`` seconds
+    (ValueError, :func:`check_timing`)."""
+    if abs(cfg.dt - dt) > 1e-9:
+        raise ValueError(f"data.spec.dt={cfg.dt!r} must equal the replay step dt={dt!r}")
     cfg_dict = asdict(cfg)
     jobs = []
     for fi, path in enumerate(files):
-        pos, _, _ = dense_tracks(read_tracks(path), str(path))
-        for si, t0s in enumerate(scene_t0s(pos.shape[0], cfg, dt, history)):
+        tracks = load_tracks(path)
+        check_timing(tracks, dt, str(path))
+        for si, t0s in enumerate(scene_t0s(tracks.pos.shape[0], cfg, dt, history)):
             num = len(jobs)
             args = (str(path), t0s, cfg_dict, dt, [fi, si, TRACKS_VERSION], num)
             jobs.append(SceneJob(f"scene_{num:06d}.npz", replay_file_scene, args))

@@ -46,5 +46,6 @@ def test_from_parts_joins_spec_and_knobs_into_the_flat_config():
 
 def test_cache_key_of_the_default_config_is_stable():
     """The default config is the cpu scale's SimTown data: its cache folder name (the hash of the
-    flat field set) must not change when code moves (``.cache/simtown/a27562797697``)."""
-    assert sim_config_hash(SimConfig()) == "a27562797697"
+    flat field set and GENERATOR_VERSION) must not change when code moves; a change of the
+    generator's output bumps the version and this value with it."""
+    assert sim_config_hash(SimConfig()) == "c798c8e1fe4c"
