@@ -24,7 +24,7 @@ ALLOWED: dict[str, set[str]] = {
     "metrics": {"core", "models.motion"},
     "viz": {"core", "data.types"},
     "training": {"core", "data.types", "models", "models.motion", "metrics", "viz"},
-    "runs": {"core", "data.spec"},
+    "runs": {"core", "data.spec", "metrics"},  # metrics: the keys optimized_metric may name
     "report": {"core", "viz"},
     "cli": {
         "core",

@@ -12,9 +12,10 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import difflib
 import inspect
 import typing
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 from hydra.utils import get_object
@@ -22,7 +23,14 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from pedpnp.runs.schema import BLOCKS, TOP_LEVEL, ConfigError, RunConfig, fail
 
-__all__ = ["ConfigError", "check_config", "check_dataclass", "check_target", "parameters"]
+__all__ = [
+    "ConfigError",
+    "check_config",
+    "check_dataclass",
+    "check_target",
+    "metric_keys",
+    "parameters",
+]
 
 
 def _fail(key: str, value: Any, allowed: str) -> None:
@@ -119,8 +127,11 @@ def check_dataclass(key: str, node: DictConfig, cls: type, prefix: str | None = 
             _fail(f"{prefix}{name}", value, f"expected {_describe(hints[name])}")
 
 
-def check_config(cfg: DictConfig) -> None:
-    """Raise :class:`ConfigError` for the first problem found in a composed config."""
+def check_config(cfg: DictConfig, choices: Mapping[str, Any] | None = None) -> None:
+    """Raise :class:`ConfigError` for the first problem found in a composed config.
+
+    ``choices``: the config group options picked (default: ``cfg.hydra.runtime.choices``, else
+    the running Hydra app's; none outside a Hydra run)."""
     _check_top_level(cfg)
     check_block("", cfg, RunConfig, only_fields=True)
     for key, cls in BLOCKS.items():
@@ -142,7 +153,130 @@ def check_config(cfg: DictConfig) -> None:
                 "unknown key; allowed: z_min, z_max, z_res",
             )
     _check_loss(cfg.loss)
+    _check_data(cfg.data)
+    _check_model(cfg.model, _choices(cfg) if choices is None else choices)
     _check_trainer(cfg.trainer)
+    _check_optimized_metric(cfg)
+
+
+def _choices(cfg: DictConfig) -> Mapping[str, Any]:
+    """The picked config group options: ``cfg.hydra.runtime.choices`` or the Hydra app's."""
+    node = OmegaConf.select(cfg, "hydra.runtime.choices", throw_on_resolution_failure=False)
+    if node is not None:
+        return OmegaConf.to_container(node, resolve=False)  # type: ignore[return-value]
+    from hydra.core.hydra_config import HydraConfig
+
+    if HydraConfig.initialized():
+        return dict(HydraConfig.get().runtime.choices)
+    return {}
+
+
+def _int_at_least(key: str, value: Any, low: int, allowed: str) -> None:
+    """``value`` must be an int >= ``low`` (``None`` passes: the class's default)."""
+    if value is None:
+        return
+    if not isinstance(value, int) or isinstance(value, bool) or value < low:
+        _fail(key, value, allowed)
+
+
+def _check_data(data: DictConfig) -> None:
+    """Loader sizes: the data modules would only fail on them once data is generated."""
+    _int_at_least("data.batch_size", data.get("batch_size"), 1, "expected an int >= 1")
+    _int_at_least(
+        "data.num_workers", data.get("num_workers"), 0, "expected an int >= 0 (0: main process)"
+    )
+    _int_at_least("data.generate_workers", data.get("generate_workers"), 1, "expected an int >= 1")
+
+
+#: The switches that define the SA-GNN ablations (``conf/model/{fcn,...,sagnn}.yaml``).
+SWITCHES = ("coordconv", "actor_actor", "actor_scene", "scene_actor")
+
+
+def _model_switches() -> dict[str, dict[str, Any]]:
+    """``{option: {switch: value}}`` of every ``conf/model`` option that sets the switches."""
+    from pedpnp.core.paths import CONF_DIR
+
+    out: dict[str, dict[str, Any]] = {}
+    for path in sorted((CONF_DIR / "model").glob("*.yaml")):
+        node = OmegaConf.load(path)
+        if isinstance(node, DictConfig) and any(k in node for k in SWITCHES):
+            out[path.stem] = {k: node[k] for k in SWITCHES if k in node}
+    return out
+
+
+def _check_model(model: DictConfig, choices: Mapping[str, Any]) -> None:
+    """Positive widths, and an ablation's defining switches as its option sets them (else the
+    run trains another model under the option's name)."""
+    for name in model:
+        value = model[name]
+        if str(name).endswith("_channels") and isinstance(value, int) and value < 1:
+            _fail(f"model.{name}", value, "must be >= 1")
+    option = choices.get("model")
+    known = _model_switches()
+    if option not in known:
+        return
+    for switch, want in known[option].items():
+        have = model.get(switch)
+        if have != want:
+            picked = {k: model.get(k) for k in SWITCHES}
+            match = [o for o, s in known.items() if all(picked.get(k) == v for k, v in s.items())]
+            hint = f"use model={match[0]}" if match else "no model option has these switches"
+            _fail(
+                f"model.{switch}",
+                have,
+                f"model={option} is defined by {switch}={want} (its runs are tagged {option}); "
+                f"{hint}",
+            )
+
+
+def _num_steps(cfg: DictConfig) -> int:
+    """Future steps T of the validation pass: the data spec's horizon / dt, else the grid's."""
+    spec = cfg.data.get("spec") or {}
+    src = spec if "horizon" in spec and "dt" in spec else cfg.grid
+    return max(1, round(float(src["horizon"]) / float(src["dt"])))
+
+
+def metric_keys(cfg: DictConfig) -> list[str]:
+    """The ``val/<key>`` names the validation pass logs for ``cfg``'s settings: an empty
+    :class:`~pedpnp.metrics.PnPMetrics` computed once (the keys do not depend on the data)."""
+    import warnings
+
+    from pedpnp.core.geometry import BEVGrid
+    from pedpnp.metrics import PnPMetrics
+
+    grid = BEVGrid(-1.0, 1.0, -1.0, 1.0, 0.5)
+    m = cfg.metrics
+    suite = PnPMetrics(
+        _num_steps(cfg),
+        grid,
+        grid,
+        match_radius=1.0,
+        min_points=1,
+        ap_thresholds=tuple(m.ap_thresholds),
+        ap_bins=2,
+        min_rmse_top_m=int(m.min_rmse_top_m),
+    )
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        values, _ = suite.compute(0.5, op_found=False, motion_at_op=True)
+    return sorted(f"val/{k}" for k in values)
+
+
+def _check_optimized_metric(cfg: DictConfig) -> None:
+    """``optimized_metric`` must be a key the validation pass logs (else ModelCheckpoint and the
+    sweep's return value fail after the first epoch)."""
+    name = cfg.optimized_metric
+    keys = metric_keys(cfg)
+    if name in keys:
+        return
+    near = difflib.get_close_matches(str(name), keys, n=1)
+    hint = f"did you mean {near[0]}? " if near else ""
+    _fail(
+        "optimized_metric",
+        name,
+        f"{hint}allowed: val/<key> for a key the validation pass logs (docs/metrics.md), e.g. "
+        "val/scene_avg_map, val/motion_nll, val/det_ap_0.5",
+    )
 
 
 # What the network may run in: the outputs are float32 either way (pedpnp.core.amp). Pure
@@ -162,12 +296,26 @@ def _check_trainer(t: DictConfig) -> None:
             "allowed: 32-true (default), bf16-mixed (autocast: measured in README, Performance), "
             "16-mixed (CUDA autocast, untested)",
         )
+    _int_at_least(
+        "trainer.max_epochs", t.get("max_epochs"), 1, "expected an int >= 1 (epochs to train)"
+    )
     strategy = t.get("strategy", "auto")
     name = str(strategy.get("_target_", "")) if isinstance(strategy, DictConfig) else str(strategy)
-    if "ddp" not in name.lower():
-        return
     devices, nodes = t.get("devices", 1), int(t.get("num_nodes", 1))
     count = len(devices) if isinstance(devices, ListConfig) else devices
+    if isinstance(count, int) and not isinstance(count, bool) and count != -1 and count < 1:
+        _fail("trainer.devices", devices, "expected an int >= 1, -1 (all), auto or a list")
+    if "ddp" not in name.lower():
+        if isinstance(count, int) and count * nodes > 1:
+            _fail(
+                "trainer.devices",
+                devices,
+                "more than one process needs a DDP trainer: trainer=ddp_spawn "
+                "trainer.accelerator=cpu (CPU processes) or trainer=ddp (CUDA GPUs); "
+                "trainer=default runs one",
+            )
+        _check_gpu_visible(t)
+        return
     if isinstance(count, int) and count > 0 and count * nodes < 2:
         _fail(
             "trainer.devices",
@@ -197,6 +345,21 @@ def _check_trainer(t: DictConfig) -> None:
             "trainer=ddp re-launches the command per rank, which a local multirun cannot do; "
             "use hydra/launcher=slurm_ddp (one SLURM task per device) or trainer=ddp_spawn",
         )
+    _check_gpu_visible(t)
+
+
+def _check_gpu_visible(t: DictConfig) -> None:
+    """``trainer.accelerator=gpu`` (or ``cuda``) needs a CUDA GPU this process can see."""
+    accelerator = str(t.get("accelerator", "auto"))
+    if accelerator in ("gpu", "cuda"):
+        import torch
+
+        if not torch.cuda.is_available():
+            _fail(
+                "trainer.accelerator",
+                accelerator,
+                "no GPU is visible (torch.cuda.is_available() is False); allowed here: cpu, auto",
+            )
 
 
 def _check_top_level(cfg: DictConfig) -> None:

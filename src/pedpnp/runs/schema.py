@@ -37,6 +37,11 @@ def _at_least_one(block: str, obj: Any, names: tuple[str, ...]) -> None:
             fail(f"{block}{name}", getattr(obj, name), "must be >= 1")
 
 
+#: The most BEV input cells a grid may have (4096 x 4096): the input tensors of a larger one do not
+#: fit in memory (a 6400 x 6400 grid at scale=smoke ran out of it after 161 s).
+MAX_GRID_CELLS = 4096 * 4096
+
+
 def _one_of(key: str, value: Any, allowed: dict[str, str]) -> None:
     if value not in allowed:
         fail(key, value, "allowed: " + ", ".join(f"{k}{allowed[k]}" for k in allowed))
@@ -97,6 +102,12 @@ class DetectionConfig:
             fail("detection.score_threshold", self.score_threshold, "must lie in [0, 1)")
         _positive("detection.", self, ("pos_radius", "nms_radius"), " metres")
         _at_least_one("detection.", self, ("max_detections", "pre_nms_top_k"))
+        if len(self.box_size) != 2 or any(v <= 0 for v in self.box_size):
+            fail(
+                "detection.box_size",
+                list(self.box_size),
+                "needs 2 values [length, width], each > 0 metres",
+            )
         _one_of(
             "detection.operating_point",
             self.operating_point,
@@ -135,6 +146,15 @@ class GridConfig:
                     f"must be a multiple of 8 cells of {self.resolution} m (the backbone "
                     "down-samples by 8 inside and 4 at its output)",
                 )
+        width = round((self.x_max - self.x_min) / self.resolution)
+        height = round((self.y_max - self.y_min) / self.resolution)
+        if width * height > MAX_GRID_CELLS:
+            fail(
+                "grid.resolution",
+                self.resolution,
+                f"gives {width} x {height} = {width * height:,} input cells; at most "
+                f"4096 x 4096 = {MAX_GRID_CELLS:,} are allowed (coarser cells or a smaller extent)",
+            )
         steps = self.horizon / self.dt
         if abs(steps - round(steps)) > 1e-6:
             fail("grid.horizon", self.horizon, f"must be a whole multiple of grid.dt = {self.dt}")
@@ -178,7 +198,11 @@ class MetricsConfig:
             fail("metrics.recall_point", self.recall_point, "must lie in (0, 1)")
         if any(t <= 0 for t in self.ap_thresholds):
             fail("metrics.ap_thresholds", self.ap_thresholds, "every threshold must be > 0 m")
-        _at_least_one("metrics.", self, ("calibration_bins", "ap_bins", "min_rmse_top_m"))
+        _at_least_one("metrics.", self, ("calibration_bins", "min_rmse_top_m"))
+        if self.ap_bins < 2:
+            fail(
+                "metrics.ap_bins", self.ap_bins, "must be >= 2 (scene-AP score bins; default 10000)"
+            )
 
 
 #: The typed blocks, by top-level key.

@@ -4,9 +4,12 @@ import subprocess
 import sys
 
 import pytest
+import torch
+from hydra import compose, initialize_config_dir
 from tests.helpers.config import compose_config
+from tests.helpers.paths import CONF
 
-from pedpnp.runs.config_check import ConfigError, check_config
+from pedpnp.runs.config_check import ConfigError, check_config, metric_keys
 from pedpnp.training.factory import build
 
 # (overrides, text the message must contain)
@@ -45,6 +48,37 @@ BAD = [
         "trainer.precision = 'bf17': allowed: 32-true (default), bf16-mixed",
     ),
     (["trainer.precision=bf16-true"], "trainer.precision = 'bf16-true': allowed:"),
+    # issue #21: each failed only after data generation or an epoch
+    (["metrics.ap_bins=1"], "metrics.ap_bins = 1: must be >= 2"),
+    (["detection.box_size=[0.6,0.6,0.6]"], "detection.box_size = [0.6, 0.6, 0.6]: needs 2 values"),
+    (["detection.box_size=[0.6,0]"], "detection.box_size = [0.6, 0]: needs 2 values"),
+    (["optimized_metric=val/nope"], "optimized_metric = 'val/nope': did you mean"),
+    (["optimized_metric=scene_avg_map"], "did you mean val/scene_avg_map?"),
+    (["optimized_metric=val/scene_ap_step9"], "optimized_metric = 'val/scene_ap_step9': "),
+    (["grid.resolution=0.004"], "grid.resolution = 0.004: gives 6400 x 6400 = 40,960,000 input"),
+    (
+        ["trainer.devices=3", "trainer.accelerator=cpu"],
+        "trainer.devices = 3: more than one process needs a DDP trainer",
+    ),
+    (["trainer.devices=0"], "trainer.devices = 0: expected an int >= 1"),
+    (["data.batch_size=0"], "data.batch_size = 0: expected an int >= 1"),
+    (["data.batch_size=-1"], "data.batch_size = -1: expected an int >= 1"),
+    (["data.num_workers=-1"], "data.num_workers = -1: expected an int >= 0"),
+    (["seed=abc"], "seed = 'abc': expected int"),
+    (["seed=1.5"], "seed = 1.5: expected int"),
+    (["model.state_channels=0"], "model.state_channels = 0: must be >= 1"),
+    (["trainer.max_epochs=0"], "trainer.max_epochs = 0: expected an int >= 1"),
+    (["trainer.max_epochs=-1"], "trainer.max_epochs = -1: expected an int >= 1"),
+]
+# The model option's defining switches (needs the picked options: cfg.hydra.runtime.choices).
+BAD_SWITCHES = [
+    (
+        ["model=sagnn_no_s2a", "model.scene_actor=true"],
+        "model.scene_actor = True: model=sagnn_no_s2a is defined by scene_actor=False "
+        "(its runs are tagged sagnn_no_s2a); use model=sagnn",
+    ),
+    (["model=fcn", "model.coordconv=true"], "use model=fcn_coordconv"),
+    (["model=sagnn", "model.actor_scene=false"], "no model option has these switches"),
 ]
 # Range errors the classes themselves raise when built (still one named message).
 BAD_AT_BUILD = [
@@ -60,10 +94,41 @@ def composed(overrides: list[str]):
     return compose_config("scale=smoke", *overrides)
 
 
+def composed_with_choices(overrides: list[str]):
+    """Like :func:`composed`, with the ``hydra`` node (``hydra.runtime.choices``)."""
+    with initialize_config_dir(version_base="1.3", config_dir=str(CONF)):
+        return compose("config", overrides=["scale=smoke", *overrides], return_hydra_config=True)
+
+
 def test_the_shipped_configs_pass():
     for model in ("fcn", "fcn_coordconv", "sagnn_no_scene", "sagnn_no_s2a", "sagnn"):
         for scale in ("smoke", "cpu", "paper"):
             check_config(compose_config(f"model={model}", f"scale={scale}"))
+            check_config(composed_with_choices([f"model={model}", f"scale={scale}"]))
+
+
+def test_every_validation_key_is_a_valid_optimized_metric():
+    cfg = composed([])
+    for key in metric_keys(cfg):
+        check_config(composed([f"optimized_metric={key}"]))
+        break  # one full check; the rest only against the key list
+    assert "val/scene_avg_map" in metric_keys(cfg)
+    assert "val/motion_min_rmse_25" in metric_keys(cfg)
+    assert "val/scene_ap_step4" in metric_keys(cfg)  # smoke: 2.0 s / 0.5 s = 4 steps
+
+
+@pytest.mark.parametrize(("overrides", "message"), BAD_SWITCHES)
+def test_an_ablation_switch_flipped_back_is_refused(overrides, message):
+    with pytest.raises(ConfigError) as err:
+        check_config(composed_with_choices(overrides))
+    assert message in str(err.value)
+    check_config(composed_with_choices(overrides), choices={})  # no option known: no rule
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has a GPU")
+def test_gpu_accelerator_without_a_gpu_is_refused():
+    with pytest.raises(ConfigError, match=r"trainer.accelerator = 'gpu': no GPU is visible"):
+        check_config(composed(["trainer.accelerator=gpu"]))
 
 
 @pytest.mark.parametrize(("overrides", "message"), BAD, ids=[" ".join(o) for o, _ in BAD])
@@ -87,7 +152,7 @@ def test_bad_values_are_refused_when_built(cfg_smoke, overrides, message):
 @pytest.mark.parametrize(
     ("override", "message"),
     [
-        ("model=nope", "Could not find 'model/nope'"),
+        ("model=nope", "model = 'nope': no such option of model; available: drfnet, fcn,"),
         ("+model.foo=1", "model.foo = 1: unknown key"),
         ("loss.weights.scene=-1", "scene must be >= 0"),
     ],
@@ -105,3 +170,44 @@ def test_cli_exits_2_with_one_message_and_no_traceback(tmp_path, override, messa
     assert message in out
     assert "Traceback" not in out
     assert not (tmp_path / ".cache").exists()  # refused before any data was written
+
+
+# One per path: composition (unknown option, mistyped key) and each kind of check_config rule.
+ONE_LINE = [
+    (["model=nope"], "config error: model = 'nope': no such option of model; available: drfnet"),
+    (
+        ["scale=huge"],
+        "config error: scale = 'huge': no such option of scale; available: cpu, paper",
+    ),
+    (
+        ["model.state_channel=3"],
+        "config error: model.state_channel = 3: unknown key; did you mean model.state_channels?",
+    ),
+    (["optimized_metric=val/nope"], "config error: optimized_metric = 'val/nope': "),
+    (["grid.resolution=0.004"], "config error: grid.resolution = 0.004: gives 6400 x 6400"),
+    (["trainer.devices=3", "trainer.accelerator=cpu"], "config error: trainer.devices = 3: "),
+    (["data.batch_size=0"], "config error: data.batch_size = 0: expected an int >= 1"),
+    (
+        ["model=sagnn_no_s2a", "model.scene_actor=true"],
+        "config error: model.scene_actor = True: model=sagnn_no_s2a is defined by",
+    ),
+]
+
+
+@pytest.mark.parametrize(("overrides", "message"), ONE_LINE, ids=[" ".join(o) for o, _ in ONE_LINE])
+def test_cli_exits_2_with_exactly_one_config_error_line_on_stderr(tmp_path, overrides, message):
+    proc = subprocess.run(
+        [sys.executable, "-m", "pedpnp.train", "scale=smoke", *overrides],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 2, (proc.stdout + proc.stderr)[-2000:]
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    errors = [line for line in lines if line.startswith("config error:")]
+    assert len(errors) == 1 and errors[0] == lines[-1], proc.stderr[-2000:]
+    assert errors[0].startswith(message)
+    assert "Traceback" not in proc.stdout + proc.stderr
+    assert not (tmp_path / ".cache").exists()  # refused before any data was written
+    assert not (tmp_path / "outputs").exists()  # and before Hydra started the run
