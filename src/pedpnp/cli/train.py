@@ -37,6 +37,7 @@ from hydra.errors import (
     MissingConfigException,
     OverrideParseException,
 )
+from hydra.types import RunMode
 from hydra.utils import get_object, instantiate
 from lightning.pytorch.loggers import MLFlowLogger
 from lightning.pytorch.utilities import rank_zero_only
@@ -191,7 +192,16 @@ def _fit(trainer: L.Trainer, module: PnPModule, datamodule: Any, ckpt_path: str 
         trainer.fit(module, datamodule=datamodule, ckpt_path=ckpt_path)
     except NonFiniteLossError as err:
         where = last.parent / f"nonfinite-step{err.global_step}.ckpt"
-        _exit(3, "%s; last good state: %s; fix the cause or set nan_policy=skip", err, where)
+        if err.weights_ok:
+            _exit(3, "%s; last good state: %s; fix the cause or set nan_policy=skip", err, where)
+        _exit(
+            3,
+            "%s; the state before that step is in %s (its weights already give NaN/Inf; %s holds "
+            "an earlier one if it exists); fix the cause (e.g. a lower optim.lr)",
+            err,
+            where,
+            last,
+        )
     except DataFileError as err:  # a truncated / corrupt cache file, a malformed source row
         exit_data_error(err)
     except SIGTERMException:
@@ -222,6 +232,36 @@ def run(cfg: DictConfig) -> float:
     run_id, out_dir = _resume(cfg, cfg_hash, Path(HydraConfig.get().runtime.output_dir))
     out_dir.mkdir(parents=True, exist_ok=True)
     logger = make_logger(cfg, out_dir, run_id, cfg_hash)
+    try:
+        return _run_logged(cfg, datamodule, module, logger, out_dir, cfg_hash, run_id)
+    except BaseException as err:  # every way out ends the run, then re-raised
+        _end_failed_run(logger, err)
+        raise
+
+
+def _end_failed_run(logger: Any, err: BaseException) -> None:
+    """Mark the logger's run ended by ``err``: ``KILLED`` for Ctrl-C, else ``FAILED`` (also for the
+    mapped exit statuses, SIGTERM included: ``resume=true`` sets it RUNNING again). A run Lightning
+    already ended is set again (idempotent); a failure to do so is a warning only."""
+    if logger is None or (isinstance(err, SystemExit) and err.code in (0, None)):
+        return
+    status = "KILLED" if isinstance(err, KeyboardInterrupt) else "failed"
+    try:
+        logger.finalize(status)
+    except Exception as fin:  # never hide the original error
+        log.warning("could not mark the run %s: %s: %s", status, type(fin).__name__, fin)
+
+
+def _run_logged(
+    cfg: DictConfig,
+    datamodule: L.LightningDataModule,
+    module: PnPModule,
+    logger: Any,
+    out_dir: Path,
+    cfg_hash: str,
+    run_id: str | None,
+) -> float:
+    """:func:`run` once the logger exists: record, fit, test, write the outputs."""
     _record(cfg, logger, out_dir, cfg_hash, resumed=run_id is not None)
     trainer = instantiate(
         cfg.trainer,
@@ -262,21 +302,101 @@ def main(cfg: DictConfig) -> float:
     except ConfigError as err:
         log.error("config error: %s", err)
         sys.exit(2)
-    return run(cfg)
+    try:
+        return run(cfg)
+    except Exception as err:  # unmapped failures: one paragraph, status 1
+        _exit_failed(err)
+
+
+def _log_file() -> Path | None:
+    """The run's log file (Hydra's ``<output dir>/<job name>.log``), else ``None``."""
+    for handler in logging.getLogger().handlers:
+        if isinstance(handler, logging.FileHandler):
+            return Path(handler.baseFilename)
+    try:
+        hc = HydraConfig.get()
+    except ValueError:  # not under Hydra
+        return None
+    return Path(hc.runtime.output_dir) / f"{hc.job.name}.log"
+
+
+def _exit_failed(err: Exception) -> NoReturn:
+    """``run failed: <type>: <message> (log: <file>)`` on stderr, one paragraph, and exit status 1
+    (the traceback goes to the log file only). In a multirun (``-m``) the error is re-raised
+    instead, so that a sweeper counts the job as failed and goes on."""
+    cause = err.__cause__ if isinstance(err, InstantiationException) and err.__cause__ else err
+    text = " ".join(str(cause).split())
+    where = _log_file()
+    line = f"run failed: {type(cause).__name__}: {text} (log: {where or 'none'})"
+    record = log.makeRecord(log.name, logging.ERROR, __file__, 0, line, (), sys.exc_info())
+    for handler in logging.getLogger().handlers:
+        if isinstance(handler, logging.FileHandler):
+            handler.handle(record)
+    print(line, file=sys.stderr, flush=True)
+    try:
+        multirun = HydraConfig.get().mode == RunMode.MULTIRUN
+    except ValueError:
+        multirun = False
+    if multirun:
+        raise err
+    sys.exit(1)
 
 
 def cli() -> None:
-    """Entry point: composition errors (unknown option, key or override) exit with status 2 and
-    one message, like every other config error; then Hydra runs as usual."""
+    """Entry point: composition errors (unknown option, key or override) and what
+    :func:`check_config` refuses exit with status 2 and one ``config error:`` line on stderr;
+    then Hydra runs as usual."""
     args = sys.argv[1:]
     if not any(a.startswith("-") for a in args):  # a single run (sweeps compose per job)
         try:
             with initialize_config_dir(version_base="1.3", config_dir=str(CONF_DIR)):
-                compose("config", overrides=args)
+                cfg = compose("config", overrides=args, return_hydra_config=True)
+            check_config(cfg)  # the same check main() runs: its one line goes to stderr here
         except (ConfigCompositionException, MissingConfigException, OverrideParseException) as err:
+            print(f"config error: {composition_message(err, args)}", file=sys.stderr)
+            sys.exit(2)
+        except ConfigError as err:
             print(f"config error: {err}", file=sys.stderr)
             sys.exit(2)
     main()
+
+
+def composition_message(err: Exception, args: list[str]) -> str:
+    """One line for a composition error: an unknown option with the group's options, a
+    mistyped key with the nearest valid key, else Hydra's message on one line."""
+    import difflib
+    import re
+
+    values = {a.split("=", 1)[0].lstrip("+~"): a.split("=", 1)[1] for a in args if "=" in a}
+    missing = getattr(err, "missing_cfg_file", None)
+    options = getattr(err, "options", None)
+    if isinstance(err, MissingConfigException) and missing and options is not None:
+        group, _, name = str(missing).rpartition("/")
+        shown = ", ".join(o for o in options if not o.startswith("_"))
+        key = next((k for k in values if k.lstrip("/") == group), group)
+        return f"{key} = {name!r}: no such option of {group}; available: {shown}"
+    found = re.match(r"Could not override '([^']+)'", str(err))
+    if found:
+        key = found.group(1)
+        near = difflib.get_close_matches(key, _valid_keys(args), n=1)
+        hint = f"did you mean {near[0]}?" if near else "no similar key (add a new one with +)"
+        return f"{key} = {values.get(key, '?')}: unknown key; {hint}"
+    return "; ".join(line.strip() for line in str(err).splitlines() if line.strip())
+
+
+def _valid_keys(args: list[str]) -> list[str]:
+    """Every dotted key of the config composed with ``args``'s group choices only."""
+    groups = [a for a in args if "=" in a and "." not in a.split("=", 1)[0]]
+    for overrides in (groups, []):
+        try:
+            with initialize_config_dir(version_base="1.3", config_dir=str(CONF_DIR)):
+                cfg = compose("config", overrides=overrides)
+            break
+        except Exception:
+            continue
+    else:
+        return []
+    return list(flatten(OmegaConf.to_container(cfg, resolve=False)))  # type: ignore[arg-type]
 
 
 if __name__ == "__main__":

@@ -7,8 +7,10 @@ send is in ``<run dir>/mlflow_offline.jsonl``, which :func:`import_offline` (the
 
 from __future__ import annotations
 
+import functools
 import logging
 import os
+import sqlite3
 from pathlib import Path
 from typing import Any
 
@@ -24,9 +26,27 @@ IMPORT_COMMAND = "pedpnp-mlflow-import"
 OFFLINE_LOG = "mlflow_offline.jsonl"
 
 
+@functools.cache
+def store_errors() -> tuple[type[BaseException], ...]:
+    """The exceptions that mean the tracking store is unreachable or locked: MLflow's own, SQLite's
+    and SQLAlchemy's, and ``OSError`` (connection, timeout, file system; ``requests``' errors
+    derive from it). Anything else (a bad figure, a bad value) is a bug and propagates."""
+    from mlflow.exceptions import MlflowException
+
+    errors: list[type[BaseException]] = [MlflowException, sqlite3.Error, OSError]
+    try:
+        from sqlalchemy.exc import SQLAlchemyError
+    except ImportError:  # pragma: no cover - MLflow's SQL store needs it
+        pass
+    else:
+        errors.append(SQLAlchemyError)
+    return tuple(errors)
+
+
 class _Client:
-    """The MLflow client seen through :class:`ResilientMLFlowLogger`: every call that fails
-    switches the logger offline and is written to the offline log instead."""
+    """The MLflow client seen through :class:`ResilientMLFlowLogger`: every call that fails with a
+    store error (:func:`store_errors`) switches the logger offline and is written to the offline
+    log instead; other errors propagate."""
 
     def __init__(self, logger: ResilientMLFlowLogger) -> None:
         self._logger = logger
@@ -40,7 +60,7 @@ class _Client:
                 for attempt in (0, 1):  # one retry: a SQLite lock is often brief
                     try:
                         return getattr(client, name)(*args, **kwargs)
-                    except Exception as err:
+                    except store_errors() as err:
                         if attempt:
                             logger.go_offline(f"MlflowClient.{name}", err)
                         else:
@@ -64,7 +84,7 @@ class ResilientMLFlowLogger(MLFlowLogger):
         self.offline = False
         try:
             super().__init__(*args, **kwargs)
-        except Exception as err:  # MLflow 3 opens the store here (its last statement)
+        except store_errors() as err:  # MLflow 3 opens the store here (its last statement)
             self._mlflow_client = None
             self.go_offline("connecting to the store", err)
 
@@ -78,7 +98,7 @@ class ResilientMLFlowLogger(MLFlowLogger):
         if not self.offline and not self._initialized:
             try:
                 MLFlowLogger.experiment.fget(self)  # opens the store, the experiment, the run
-            except Exception as err:
+            except store_errors() as err:
                 self.go_offline("opening the MLflow run", err)
         return _Client(self)
 
@@ -180,7 +200,7 @@ class ResilientMLFlowLogger(MLFlowLogger):
             return
         try:
             super().finalize(status)
-        except Exception as err:
+        except store_errors() as err:
             self.go_offline("finishing the run", err)
             self.finalize(status)
 

@@ -47,11 +47,14 @@ _STAGES = {"train": 0, "val": 1, "test": 2}
 
 
 class NonFiniteLossError(RuntimeError):
-    """A loss term was NaN or infinite under ``nan_policy=stop``; the message names term and step."""
+    """A loss term or network output was NaN or infinite (``nan_policy=stop``, or ``skip`` when
+    the weights cannot recover); the message names term and step. ``weights_ok`` is False when
+    the weights before that step already give NaN/Inf outputs (or are NaN/Inf themselves)."""
 
-    def __init__(self, message: str, global_step: int) -> None:
+    def __init__(self, message: str, global_step: int, weights_ok: bool = True) -> None:
         super().__init__(message)
         self.global_step = global_step
+        self.weights_ok = weights_ok
 
 
 def step_seed(seed: int, stage: str, epoch: int, batch_idx: int, rank: int = 0) -> int:
@@ -165,7 +168,10 @@ class ResumeCheckpoint(L.Callback):
             path = self.dirpath / f"nonfinite-step{exception.global_step}.ckpt"
             trainer.save_checkpoint(path)
             log.error(
-                "last good state (before global step %d) saved to %s", exception.global_step, path
+                "%s (before global step %d) saved to %s",
+                "last good state" if exception.weights_ok else "state",
+                exception.global_step,
+                path,
             )
 
 

@@ -55,6 +55,8 @@ from pedpnp.training.losses import (
 
 log = logging.getLogger(__name__)
 NAN_POLICIES = ("stop", "skip")
+#: ``nan_policy=skip`` stops after this many skipped steps in a row (the weights do not recover).
+MAX_CONSECUTIVE_SKIPS = 10
 
 METRIC_DEFAULTS: dict[str, Any] = {
     "ap_thresholds": (0.3, 0.5),  # detection AP centre distances (m)
@@ -99,10 +101,14 @@ class PnPModule(L.LightningModule):
         lr: Adam's learning rate.
         match_radius: centre distance for detection-to-truth matching (motion targets, metrics).
         metrics: the config's ``metrics`` block (see :data:`METRIC_DEFAULTS`).
-        nan_policy: what a NaN or infinite loss term does: ``stop`` raises
-            :class:`~pedpnp.training.callbacks.NonFiniteLossError` naming the term and the global
-            step (before any update, so the weights are the last good ones); ``skip`` drops that
-            step's update with a warning and counts it in ``train/skipped_steps``.
+        nan_policy: what a NaN or infinite loss term, or network output, does: ``stop`` raises
+            :class:`~pedpnp.training.callbacks.NonFiniteLossError` naming the term (or output)
+            and the global step (before any update, so the weights are those before that step;
+            outputs are checked before the losses, some of which refuse NaN); ``skip`` drops that
+            step's update with a warning and counts it in ``train/skipped_steps``, but stops as
+            ``stop`` does once the weights are the cause (NaN/Inf weights, NaN/Inf outputs of
+            finite inputs, or :data:`MAX_CONSECUTIVE_SKIPS` skips in a row): skipped steps leave
+            the weights as they are, so such a run never recovers.
         seed: the training seed (kept so that evaluation reseeds test batches as training did).
 
     Evaluation (val and test) logs the flat keys of :meth:`summary` under ``{stage}/`` and keeps
@@ -141,6 +147,7 @@ class PnPModule(L.LightningModule):
             )
         self.nan_policy = nan_policy
         self.skipped_steps = 0
+        self._skips_in_a_row = 0
         self.seed = int(seed)
         self.net = PnPNet(
             backbone=backbone,
@@ -266,6 +273,16 @@ class PnPModule(L.LightningModule):
         }
         boxes, frame_of, future, valid = self._training_boxes(batch, scores, offsets)
         out = net.head(context, boxes, frame_of)
+        bad_output = self._first_nonfinite_output(scores, offsets, out)
+        if bad_output is not None:
+            return self._nonfinite(
+                f"non-finite output: {bad_output} has NaN/Inf at global step {self.global_step} "
+                f"(epoch {self.current_epoch}, batch {batch_idx}); the weights give NaN/Inf "
+                "(learning rate too high?)",
+                b,
+                weights_ok=False,
+                inputs=(batch.lidar, batch.map),
+            )
         if isinstance(out.motion, CategoricalMotion):  # grid heads: off-grid -> border cell
             future, _ = grid_border_future(future, boxes[:, :3], out.motion.actor_grid)
         per_step, applies = out.motion.loss_world(future, boxes[:, :3])
@@ -277,20 +294,64 @@ class PnPModule(L.LightningModule):
         bad = self._first_nonfinite({**terms, "total": loss})
         if bad is not None:
             name, value = bad
-            where = (
+            return self._nonfinite(
                 f"non-finite loss: term {name!r} = {value} at global step {self.global_step} "
-                f"(epoch {self.current_epoch}, batch {batch_idx})"
+                f"(epoch {self.current_epoch}, batch {batch_idx})",
+                b,
             )
-            if self.nan_policy == "stop":
-                raise NonFiniteLossError(f"{where}; stopped (nan_policy=stop)", self.global_step)
-            self.skipped_steps += 1
-            log.warning("%s; update skipped (nan_policy=skip)", where)
-            self.log("train/skipped_steps", float(self.skipped_steps), batch_size=b)
-            return None
+        self._skips_in_a_row = 0
         self.log_dict({f"train/loss_{k}": v.detach() for k, v in terms.items()}, batch_size=b)
         self.log("train/loss", loss.detach(), prog_bar=True, batch_size=b)
         self.log("train/gt_share", self.curriculum.gt_share(self.global_step), batch_size=b)
         return loss
+
+    def _nonfinite(
+        self, where: str, b: int, weights_ok: bool = True, inputs: tuple[Tensor, ...] = ()
+    ) -> None:
+        """Stop (raise :class:`NonFiniteLossError`) or, under ``nan_policy=skip``, skip the step.
+        A skip stops too when the weights are the cause, since skipped steps leave them as they
+        are: NaN/Inf weights, NaN/Inf outputs of finite ``inputs``, or too many skips in a row."""
+        step = self.global_step
+        if self.nan_policy == "stop":
+            raise NonFiniteLossError(f"{where}; stopped (nan_policy=stop)", step, weights_ok)
+        if not all(bool(torch.isfinite(p).all()) for p in self.parameters()):
+            raise NonFiniteLossError(
+                f"{where}; the weights are NaN/Inf and cannot recover; stopped (nan_policy=skip)",
+                step,
+                weights_ok=False,
+            )
+        if inputs and all(bool(torch.isfinite(x).all()) for x in inputs):
+            raise NonFiniteLossError(
+                f"{where}; the inputs are finite, so the weights are the cause and skipping "
+                "cannot help; stopped (nan_policy=skip)",
+                step,
+                weights_ok=False,
+            )
+        self._skips_in_a_row += 1
+        if self._skips_in_a_row >= MAX_CONSECUTIVE_SKIPS:
+            raise NonFiniteLossError(
+                f"{where}; {self._skips_in_a_row} steps in a row skipped, the weights do not "
+                "recover; stopped (nan_policy=skip)",
+                step,
+                weights_ok=False,
+            )
+        self.skipped_steps += 1
+        log.warning("%s; update skipped (nan_policy=skip)", where)
+        self.log("train/skipped_steps", float(self.skipped_steps), batch_size=b)
+        return None
+
+    @staticmethod
+    def _first_nonfinite_output(scores: Tensor, offsets: Tensor, out: HeadOutput) -> str | None:
+        """The name of the first network output holding NaN/Inf (detector scores and offsets,
+        scene occupancy, the motion distribution's tensors), else ``None``; one device sync."""
+        outputs = {"detector scores": scores, "detector offsets": offsets, "scene": out.scene}
+        for key, value in getattr(out.motion, "__dict__", {}).items():
+            if isinstance(value, Tensor) and value.is_floating_point():
+                outputs[f"motion {key}"] = value
+        finite = torch.stack([torch.isfinite(v.detach()).all() for v in outputs.values()])
+        if bool(finite.all()):
+            return None
+        return next(repr(k) for k, ok in zip(outputs, finite.tolist(), strict=True) if not ok)
 
     @staticmethod
     def _first_nonfinite(terms: dict[str, Tensor]) -> tuple[str, float] | None:

@@ -1,0 +1,100 @@
+"""End to end: how `python -m pedpnp.train` fails (docs/reliability.md, exit codes): a diverging
+learning rate exits 3 with a checkpoint, an unexpected error exits 1 with one paragraph, and
+neither leaves its MLflow run RUNNING."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import mlflow
+import pytest
+
+
+def _env(root: Path) -> dict[str, str]:
+    return dict(
+        os.environ,
+        PEDPNP_CACHE=str(root / "cache"),
+        PEDPNP_MLFLOW_DIR=str(root),
+        OMP_NUM_THREADS="1",
+    )
+
+
+def _statuses(root: Path) -> list[str]:
+    client = mlflow.MlflowClient(tracking_uri=f"sqlite:///{root}/mlflow.db")
+    exp = client.get_experiment_by_name("pedpnp")
+    assert exp is not None
+    return [r.info.status for r in client.search_runs([exp.experiment_id])]
+
+
+@pytest.mark.parametrize("policy", ["stop", "skip"])
+def test_diverging_lr_exits_3_with_a_checkpoint_and_a_failed_run(tmp_path: Path, policy: str):
+    """``optim.lr=1e30``: the first update gives NaN/Inf outputs, which are caught before the
+    losses (some refuse them), under either nan policy."""
+    args = ["scale=smoke", "optim.lr=1e30", "trainer.max_epochs=1", f"nan_policy={policy}"]
+    args.append(f"hydra.run.dir={tmp_path}/run")
+    proc = subprocess.run(
+        [sys.executable, "-m", "pedpnp.train", *args],
+        cwd=tmp_path,
+        env=_env(tmp_path),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    out = proc.stdout + proc.stderr
+    assert proc.returncode == 3, out[-4000:]
+    assert "non-finite output" in out and "Traceback" not in out
+    assert list((tmp_path / "run" / "checkpoints").glob("nonfinite-step*.ckpt")), out[-4000:]
+    assert _statuses(tmp_path) == ["FAILED"]
+
+
+def test_unexpected_error_exits_1_with_one_paragraph_and_a_failed_run(tmp_path: Path):
+    """An error no exit status is mapped to, after the MLflow run was opened: status 1, one
+    paragraph naming the error and the log file (the traceback is in that file), run FAILED."""
+    code = (
+        "import sys\n"
+        "import pedpnp.cli.train as t\n"
+        "def boom(cfg):\n"
+        "    raise KeyError('injected\\nsecond line')\n"
+        "t.make_callbacks = boom\n"
+        "sys.argv = ['train', *sys.argv[1:]]\n"
+        "t.cli()\n"
+    )
+    args = ["scale=smoke", "trainer.max_epochs=1", f"hydra.run.dir={tmp_path}/run"]
+    proc = subprocess.run(
+        [sys.executable, "-c", code, *args],
+        cwd=tmp_path,
+        env=_env(tmp_path),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode == 1, proc.stderr[-4000:]
+    log = tmp_path / "run" / "train.log"
+    expected = f"run failed: KeyError: 'injected\\nsecond line' (log: {log})"
+    lines = [x for x in proc.stderr.splitlines() if x.startswith("run failed:")]
+    assert lines == [expected], proc.stderr[-4000:]
+    assert "Traceback" not in proc.stdout + proc.stderr
+    assert "Traceback" in log.read_text() and "boom" in log.read_text()
+    assert _statuses(tmp_path) == ["FAILED"]
+
+
+def test_a_non_store_error_is_raised_not_reported_as_mlflow_unreachable(tmp_path: Path, caplog):
+    """Only store errors (MLflow, SQLite, SQLAlchemy, OS/connection) switch the logger offline;
+    a bad argument (here: a figure MLflow cannot draw) propagates and the logger stays online."""
+    from pedpnp.runs.logger import ResilientMLFlowLogger
+
+    logger = ResilientMLFlowLogger(
+        experiment_name="pedpnp",
+        tracking_uri=f"sqlite:///{tmp_path}/mlflow.db",
+        fallback_dir=str(tmp_path / "out"),
+    )
+    with caplog.at_level("WARNING", logger="pedpnp.runs.logger"), pytest.raises(TypeError):
+        logger.experiment.log_figure(logger.run_id, object(), "figures/x.png")
+    assert not logger.offline
+    assert not [r for r in caplog.records if "MLflow unreachable" in r.message]
+    logger.log_metrics({"m": 1.0}, step=0)  # still logging to the store
+    logger.finalize("success")
+    assert _statuses(tmp_path) == ["FINISHED"]
