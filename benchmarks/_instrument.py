@@ -99,6 +99,27 @@ class FlopCounter:
             for m in module.modules()
             if isinstance(m, (nn.Conv1d, nn.Conv2d, nn.ConvTranspose2d, nn.Linear))
         ]
+        for m in module.modules():  # SA-GNN's split F_actor runs its first conv as F.conv2d
+            if hasattr(m, "shared_receiver") and hasattr(m, "_f_actor"):
+                m._f_actor = self._counted_f_actor(m, m._f_actor)
+
+    def _counted_f_actor(self, head: nn.Module, f_actor: Callable[..., Any]) -> Callable[..., Any]:
+        """``head._f_actor`` that also counts the split first conv (receiver half on the ``N``
+        nodes, sender half on the ``E`` edges), which no module hook sees."""
+
+        def counted(emb: torch.Tensor, warped: torch.Tensor, dst: torch.Tensor) -> torch.Tensor:
+            if self.enabled and head.shared_receiver:
+                conv = head.f_actor.net[0]
+                k, s, p = conv.kernel_size[0], conv.stride[0], conv.padding[0]
+                side = (emb.shape[-1] + 2 * p - k) // s + 1
+                per_row = 2 * emb.shape[1] * conv.out_channels * k * k * side * side
+                flops = per_row * (emb.shape[0] + warped.shape[0])
+                label = _STACK[-1] if _STACK else "other"
+                self.fwd[label] += flops
+                self.bwd[label] += flops * (2 if warped.requires_grad else 1)
+            return f_actor(emb, warped, dst)
+
+        return counted
 
     def reset(self) -> None:
         self.fwd.clear()

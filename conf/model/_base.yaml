@@ -10,3 +10,7 @@ rounds: 2             # K message-passing rounds: the paper does not give it
 neighbours: 6         # k nearest (paper)
 radius: 32.0          # m (paper)
 actor_layers: 2       # 3x3 layers of O_actor
+# F_actor's 1st conv split along its input channels: the receiver half F_emb(h_i) once per node,
+# gathered per edge; only the warped sender half per edge. Same parameters, state_dict and outputs;
+# false = the concatenated per-edge form (reference; benchmarks/sagnn_split.py compares the two).
+shared_receiver: true

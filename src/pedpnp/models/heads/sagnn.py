@@ -33,11 +33,21 @@ the same projection of C; F_actor's input is ``F_emb(h_i) || T(F_emb(h_j))`` wit
 each (paper D = 192 read as 2 x 96); the vector message of ``F_scene`` is brought back to the grid
 by its own ``F_deconv`` mirror; messages are vectors of ``message_channels`` (paper D' = 256).
 Every warp is one ``grid_sample`` over all edges or all actors; there is no Python loop over actors.
+
+Shared receiver (``shared_receiver=True``, the default): F_actor's first layer is a convolution over
+``F_emb(h_i) || T_{j->i}(F_emb(h_j))``, and a convolution over a channel concatenation is the sum of
+two: ``conv(a || b, W) = conv(a, W[:, :C]) + conv(b, W[:, C:])`` (bias once). The receiver half is
+the same for every edge into ``i``, so it runs once per node ``(N, ...)`` and is gathered per edge by
+``dst``; only the sender half runs per edge ``(E, ...)``. Both halves slice the one existing weight at
+forward time: the parameters, state_dict and checkpoints are those of the concatenated form, which
+``shared_receiver=False`` keeps (for benchmarking and as the reference). The sender half cannot be
+hoisted to the nodes as well: the warp ``T_{j->i}`` (a resampling) sits between ``F_emb`` and the conv.
 """
 
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from pedpnp.core.amp import upcast
@@ -90,6 +100,7 @@ class SAGNNHead(nn.Module):
         scene_actor: bool = True,
         actor_layers: int = 2,
         scene_floor: float = 1e-4,
+        shared_receiver: bool = True,
     ) -> None:
         super().__init__()
         if actor_grid.height != actor_grid.width:
@@ -101,6 +112,7 @@ class SAGNNHead(nn.Module):
         if not 0.0 < scene_floor < 0.5:
             raise ValueError(f"SAGNNHead: scene_floor must lie in (0, 0.5), got {scene_floor}")
         self.scene_floor = scene_floor
+        self.shared_receiver = shared_receiver
         self.scene_grid, self.actor_grid, self.num_steps = scene_grid, actor_grid, num_steps
         self.rounds, self.neighbours, self.radius = rounds, neighbours, radius
         self.coordconv, self.message_channels = coordconv, message_channels
@@ -136,11 +148,30 @@ class SAGNNHead(nn.Module):
         agg = h.new_zeros(h.shape[0], self.message_channels)
         if src.numel():
             warped = actor_to_actor(emb[src], poses[src], poses[dst], self.actor_grid)
-            msg = self.f_actor(torch.cat([emb[dst], warped], 1))  # (E, D')
+            msg = self._f_actor(emb, warped, dst)  # (E, D')
             agg = agg.scatter_reduce(
                 0, dst[:, None].expand_as(msg), msg, "amax", include_self=False
             )
         return self.u_actor(self.f_deconv(agg), h)
+
+    def _f_actor(self, emb: Tensor, warped: Tensor, dst: Tensor) -> Tensor:
+        """``F_actor(F_emb(h_i) || T_{j->i}(F_emb(h_j)))`` per edge.
+
+        ``emb (N, C, S, S)`` (``F_emb`` of every node), ``warped (E, C, S, S)`` (the senders'
+        embeddings in their receivers' frames), ``dst (E,)`` -> messages ``(E, D')``. With
+        ``shared_receiver`` the first conv is split along its input channels (receiver half once per
+        node, gathered by ``dst``; sender half per edge; bias once) -- the same function of the same
+        parameters as the concatenated form, up to float rounding.
+        """
+        if not self.shared_receiver:
+            return self.f_actor(torch.cat([emb.index_select(0, dst), warped], 1))
+        conv, rest = self.f_actor.net[0], self.f_actor.net[1:]
+        c = emb.shape[1]
+        w = conv.weight  # (D', 2C, k, k): [:, :C] sees the receiver, [:, C:] the warped sender
+        args = (conv.stride, conv.padding, conv.dilation, conv.groups)
+        receiver = F.conv2d(emb, w[:, :c], conv.bias, *args)  # (N, D', s, s)
+        sender = F.conv2d(warped, w[:, c:], None, *args)  # (E, D', s, s)
+        return rest(receiver.index_select(0, dst) + sender)  # ReLU and the later layers
 
     def _actor_to_scene(self, h: Tensor, poses: Tensor, batch_idx: Tensor, h_s: Tensor) -> Tensor:
         inst = self.f_instance(h)

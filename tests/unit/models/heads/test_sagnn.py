@@ -216,3 +216,102 @@ def test_frame_without_actors_gets_the_same_scene_alone_or_batched():
         net.rounds = 0
         skipped = net(context[:1], boxes[:0], torch.zeros(0, dtype=torch.long)).scene[0]
     assert (skipped - batched).abs().max() > 1e-3
+
+
+def _split_setup():
+    """Three frames; in-degrees 0 (a far actor, a lone actor), 1, 2 and 3 (neighbours=3, radius=6)."""
+    g = torch.Generator().manual_seed(5)
+    context = torch.randn(3, 6, *SCENE.shape, generator=g, dtype=torch.float64)
+    xy = [[-3, 0], [-1, 1], [0, -1], [2, 0], [5, 2], [12, 12], [0, 0], [3, 1], [4, -4]]
+    boxes = torch.zeros(len(xy), 5, dtype=torch.float64)
+    boxes[:, :2] = torch.tensor(xy, dtype=torch.float64)
+    boxes[:, 2] = torch.rand(len(xy), generator=g, dtype=torch.float64) * 6 - 3
+    boxes[:, 3:] = 0.6
+    return context, boxes, torch.tensor([0, 0, 0, 0, 0, 0, 1, 1, 2])
+
+
+def _run(model: SAGNNHead, context, boxes, batch_idx, weights):
+    model.zero_grad(set_to_none=True)
+    ctx = context.clone().requires_grad_(True)
+    out = model(ctx, boxes, batch_idx)
+    loss = (out.motion.logits * weights).sum() + out.scene.sum()
+    loss.backward()
+    grads = {k: p.grad.clone() for k, p in model.named_parameters() if p.grad is not None}
+    return out.motion.logits.detach(), out.scene.detach(), ctx.grad, grads
+
+
+def _p_agg_float64(pmf, actor_grid, poses, batch_idx, scene_grid, num_frames):
+    """Stand-in for ``aggregate_occupancy`` (which casts poses to float32): keeps dtype and gradient."""
+    per_frame = pmf.new_zeros(num_frames, pmf.shape[1]).index_add(0, batch_idx, pmf.mean((2, 3)))
+    return per_frame[..., None, None].expand(-1, -1, *scene_grid.shape).sigmoid()
+
+
+@pytest.mark.parametrize(("dtype", "atol"), [(torch.float64, 1e-10), (torch.float32, 1e-5)])
+@pytest.mark.parametrize("name", ["sagnn", "sagnn_no_scene"])
+def test_shared_receiver_split_is_the_concatenated_form(name, dtype, atol, monkeypatch):
+    """Receiver half of F_actor's 1st conv once per node + sender half per edge == the conv over the
+    per-edge concatenation: same outputs and the same gradient for every parameter and the input.
+
+    float64 runs the whole head but P_agg (a stand-in; the real one is float32 inside); float32 runs
+    the real head, its tolerance relative to each tensor's largest entry (gradients reach ~100)."""
+    import pedpnp.models.heads.sagnn as sagnn_module
+    from pedpnp.models.layers import knn_radius_graph
+
+    if dtype == torch.float64:
+        monkeypatch.setattr(sagnn_module, "aggregate_occupancy", _p_agg_float64)
+    model = head(name, neighbours=3, radius=6.0).train().to(dtype)
+    context, boxes, batch_idx = (
+        t.to(dtype) if t.is_floating_point() else t for t in _split_setup()
+    )
+    _, dst = knn_radius_graph(boxes[:, :2], batch_idx, 3, 6.0)
+    degree = torch.bincount(dst, minlength=len(boxes))
+    assert {0, 1, 2, 3} <= set(degree.tolist())  # varying in-degree, isolated receivers included
+    weights = torch.randn(len(boxes), 3, *ACTOR.shape, generator=torch.Generator().manual_seed(1))
+    weights = weights.to(dtype)
+
+    calls = []
+    hook = model.f_actor.net[0].register_forward_hook(lambda *_: calls.append(1))
+    assert model.shared_receiver  # the default
+    split = _run(model, context, boxes, batch_idx, weights)
+    assert not calls  # the split path does not call the concatenated conv
+    model.shared_receiver = False
+    concat = _run(model, context, boxes, batch_idx, weights)
+    assert calls  # ... and the reference does
+    hook.remove()
+
+    def close(a: torch.Tensor, b: torch.Tensor, what: str) -> None:
+        scale = 1.0 if dtype == torch.float64 else max(1.0, b.abs().max().item())
+        torch.testing.assert_close(a, b, rtol=0, atol=atol * scale, msg=what)
+
+    for a, b, what in zip(split[:3], concat[:3], ("logits", "scene", "context grad"), strict=True):
+        close(a, b, what)
+    assert split[3].keys() == concat[3].keys() == dict(model.named_parameters()).keys()
+    for k in split[3]:
+        close(split[3][k], concat[3][k], k)
+    assert split[3]["f_actor.net.0.weight"].abs().sum() > 0  # both halves are trained
+    c = model.f_emb[-1][0].out_channels
+    w_grad = split[3]["f_actor.net.0.weight"]
+    assert w_grad[:, :c].abs().sum() > 0 and w_grad[:, c:].abs().sum() > 0
+
+
+def test_shared_receiver_keeps_the_state_dict():
+    """Same keys and shapes either way: checkpoints of one form load into the other unchanged."""
+    split = head("sagnn", shared_receiver=True).state_dict()
+    concat_model = head("sagnn", seed=1, shared_receiver=False)
+    concat = concat_model.state_dict()
+    assert list(split) == list(concat)
+    assert all(split[k].shape == concat[k].shape for k in split)
+    concat_model.load_state_dict(split, strict=True)
+    assert all(torch.equal(concat_model.state_dict()[k], split[k]) for k in split)
+
+
+def test_shared_receiver_is_configured_on_by_default():
+    """conf/model/_base.yaml names the switch (every SA-GNN ablation config inherits it)."""
+    import inspect
+    from pathlib import Path
+
+    from omegaconf import OmegaConf
+
+    base = Path(__file__).resolve().parents[4] / "conf" / "model" / "_base.yaml"
+    assert OmegaConf.load(base).shared_receiver is True
+    assert inspect.signature(SAGNNHead).parameters["shared_receiver"].default is True
