@@ -45,6 +45,7 @@ from lightning.pytorch.utilities.exceptions import SIGTERMException
 from omegaconf import DictConfig, OmegaConf, open_dict
 
 from pedpnp.cli._errors import data_error, exit_data_error
+from pedpnp.core.io import atomic_write
 from pedpnp.core.paths import CONF_DIR
 from pedpnp.core.results import write_metrics
 from pedpnp.data.cache import DataFileError
@@ -94,9 +95,7 @@ def write_outputs(
 
     source = (checkpoint.best_model_path or checkpoint.last_model_path) if checkpoint else ""
     if source:
-        tmp = out_dir / "model.ckpt.tmp"
-        shutil.copyfile(source, tmp)
-        tmp.replace(out_dir / "model.ckpt")
+        atomic_write(out_dir / "model.ckpt", lambda tmp: shutil.copyfile(source, tmp))
     result = module.results.get("test")
     if result is not None:
         write_metrics(

@@ -37,6 +37,7 @@ from lightning.fabric.plugins.io.torch_io import TorchCheckpointIO
 from lightning.fabric.utilities.apply_func import convert_tensors_to_scalars
 
 from pedpnp.core.geometry import BEVGrid, world_to_actor
+from pedpnp.core.io import atomic_write
 
 log = logging.getLogger(__name__)
 
@@ -195,7 +196,8 @@ def _unlogged_step_metrics(trainer: L.Trainer) -> dict[str, Any] | None:
 
 
 class AtomicCheckpointIO(TorchCheckpointIO):
-    """``torch.save`` to ``.<name>.tmp-<pid>`` beside the target, fsync, then ``os.replace``: a kill
+    """``torch.save`` to a temporary file beside the target, fsync, then ``os.replace``
+    (:func:`pedpnp.core.io.atomic_write`): a kill
     leaves the previous checkpoint or the new one, never part of one. Remote paths (``s3://``...)
     fall back to Lightning's own writer."""
 
@@ -205,17 +207,14 @@ class AtomicCheckpointIO(TorchCheckpointIO):
         if "://" in str(path):
             super().save_checkpoint(checkpoint, path, storage_options)
             return
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-        try:
+
+        def write(tmp: Path) -> None:
             with open(tmp, "wb") as fh:
                 torch.save(checkpoint, fh)
                 fh.flush()
                 os.fsync(fh.fileno())
-            os.replace(tmp, path)
-        finally:
-            tmp.unlink(missing_ok=True)
+
+        atomic_write(path, write)
 
 
 def _panel_title(meta: dict[str, Any], frame: int) -> str:
@@ -371,10 +370,7 @@ def off_grid_share(
         return float("nan"), float("nan"), 0
     poses = torch.from_numpy(np.asarray(boxes[:, :3], np.float64))
     loc = world_to_actor(poses, torch.from_numpy(np.asarray(future, np.float64))).numpy()
-    g = actor_grid
-    inside = (loc[..., 0] >= g.x_min) & (loc[..., 0] < g.x_max)
-    inside &= (loc[..., 1] >= g.y_min) & (loc[..., 1] < g.y_max)
-    off = ~inside & valid
+    off = ~actor_grid.contains(loc) & valid
     last = valid[:, -1]
     final = float(off[:, -1].sum() / last.sum()) if last.any() else float("nan")
     return float(off.sum() / valid.sum()), final, int(valid.sum())
