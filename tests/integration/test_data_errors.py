@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 from collections.abc import Callable
@@ -13,12 +12,13 @@ from pathlib import Path
 import pytest
 from hydra.core.override_parser.overrides_parser import OverridesParser
 from tests.helpers.nuscenes_fixture import LYFT_QUIRKS, MISSING_BLOB, write_tiny_nuscenes
+from tests.helpers.runs import run_env
 
 from pedpnp.cli.evaluate import quote_ckpt_arg
 
 
 def _env(tmp_path: Path) -> dict[str, str]:
-    env = dict(os.environ, PEDPNP_CACHE=str(tmp_path / "cache"), PEDPNP_MLFLOW_DIR=str(tmp_path))
+    env = run_env(tmp_path)
     env.setdefault("OMP_NUM_THREADS", "1")
     return env
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import subprocess
 import sys
 import time
@@ -15,6 +14,7 @@ import mlflow
 import pytest
 from tests.helpers.config import compose_config
 from tests.helpers.paths import CONF
+from tests.helpers.runs import run_env
 from torch import nn
 
 from pedpnp.runs.config_check import ConfigError, check_config
@@ -34,7 +34,7 @@ DDP_ARGS = [
 
 
 def _env(root: Path) -> dict[str, str]:
-    return dict(os.environ, PEDPNP_CACHE=str(root / "cache"), PEDPNP_MLFLOW_DIR=str(root))
+    return run_env(root)
 
 
 @pytest.fixture(scope="module")

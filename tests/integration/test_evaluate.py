@@ -1,20 +1,20 @@
 """`python -m pedpnp.evaluate` on a scale=smoke checkpoint writes metrics.json and the PNGs."""
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
 
 import mlflow
 import pytest
+from tests.helpers.runs import run_env
 
 from pedpnp.core.results import SCHEMA
 
 
 @pytest.mark.slow
 def test_evaluate_smoke_checkpoint_by_run_id_and_path(tmp_path: Path) -> None:
-    env = dict(os.environ, PEDPNP_CACHE=str(tmp_path / "cache"), PEDPNP_MLFLOW_DIR=str(tmp_path))
+    env = run_env(tmp_path)
     common = ["scale=smoke", "trainer.enable_progress_bar=false"]
     train = subprocess.run(
         [sys.executable, "-m", "pedpnp.train", *common, f"hydra.run.dir={tmp_path}/train"],
@@ -57,7 +57,7 @@ def test_evaluate_smoke_checkpoint_by_run_id_and_path(tmp_path: Path) -> None:
 def test_evaluate_repeats_the_training_runs_own_test_for_a_sampling_head(tmp_path: Path) -> None:
     """STGAT draws samples at test time; with the training run's seed reseeding every test batch,
     two evaluations agree with each other and with the training run's own test metrics."""
-    env = dict(os.environ, PEDPNP_CACHE=str(tmp_path / "cache"), PEDPNP_MLFLOW_DIR=str(tmp_path))
+    env = run_env(tmp_path)
     # a low score threshold keeps many detections, so the samples shape every forecast metric;
     # evaluate is not given the seed: it must take it from the training config
     common = ["scale=smoke", "+experiment=stgat", "seed=3", "detection.score_threshold=0.01",

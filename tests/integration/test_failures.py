@@ -4,22 +4,17 @@ neither leaves its MLflow run RUNNING."""
 
 from __future__ import annotations
 
-import os
 import subprocess
 import sys
 from pathlib import Path
 
 import mlflow
 import pytest
+from tests.helpers.runs import run_env
 
 
 def _env(root: Path) -> dict[str, str]:
-    return dict(
-        os.environ,
-        PEDPNP_CACHE=str(root / "cache"),
-        PEDPNP_MLFLOW_DIR=str(root),
-        OMP_NUM_THREADS="1",
-    )
+    return run_env(root, OMP_NUM_THREADS="1")
 
 
 def _statuses(root: Path) -> list[str]:

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+from tests.helpers.runs import run_env
 
 pytestmark = pytest.mark.slow  # about 1 min: two one-epoch smoke trainings, a server, a browser
 
@@ -71,7 +72,7 @@ def _free_port() -> int:
 
 def _sweep(root: Path) -> None:
     """``python -m pedpnp.train -m <SWEEP>`` with the store in ``root`` (PEDPNP_MLFLOW_DIR)."""
-    env = dict(os.environ, PEDPNP_CACHE=str(root / "cache"), PEDPNP_MLFLOW_DIR=str(root), **QUIET)
+    env = run_env(root, **QUIET)
     proc = subprocess.run(
         [sys.executable, "-m", "pedpnp.train", "-m", *SWEEP],
         cwd=root,

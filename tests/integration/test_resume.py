@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import signal
 import subprocess
 import sys
@@ -16,6 +15,7 @@ from pathlib import Path
 import mlflow
 import pytest
 import torch
+from tests.helpers.runs import run_env
 
 from pedpnp.runs.resume import (
     CONFIG_HASH_TAG,
@@ -38,7 +38,7 @@ ARGS = [
 
 
 def _env(root: Path, cache: Path) -> dict[str, str]:
-    return dict(os.environ, PEDPNP_CACHE=str(cache), PEDPNP_MLFLOW_DIR=str(root))
+    return run_env(root, cache)
 
 
 def _train(

@@ -7,7 +7,6 @@ The plugins are required, not optional, here: a missing one fails with the insta
 from __future__ import annotations
 
 import importlib.util
-import os
 import subprocess
 import sys
 import time
@@ -18,6 +17,7 @@ import pytest
 import yaml
 from hydra import compose, initialize_config_dir
 from tests.helpers.paths import CONF
+from tests.helpers.runs import run_env
 
 PLUGINS = ("hydra_plugins.hydra_optuna_sweeper", "hydra_plugins.hydra_joblib_launcher")
 SMOKE = ["scale=smoke", "trainer.max_epochs=1", "trainer.enable_progress_bar=false"]
@@ -68,7 +68,7 @@ def test_slurm_ddp_launcher_runs_one_task_per_device():
 
 
 def _multirun(root: Path, *args: str) -> float:
-    env = dict(os.environ, PEDPNP_CACHE=str(root / "cache"), PEDPNP_MLFLOW_DIR=str(root))
+    env = run_env(root)
     t0 = time.perf_counter()
     proc = subprocess.run(
         [sys.executable, "-m", "pedpnp.train", "-m", *args, f"hydra.sweep.dir={root}/multirun"],

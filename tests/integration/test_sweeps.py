@@ -1,6 +1,5 @@
 """Hydra multirun: one MLflow parent run per sweep with a nested child run per job."""
 
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -9,6 +8,7 @@ import mlflow
 import pytest
 from hydra import compose, initialize_config_dir
 from tests.helpers.paths import CONF
+from tests.helpers.runs import run_env
 
 
 def test_sweep_configs_compose():
@@ -31,7 +31,7 @@ def test_sweep_configs_compose():
 
 def _multirun(tmp_path: Path, *overrides: str, timeout: float = 400) -> list:
     """``python -m pedpnp.train -m <overrides> scale=smoke``; returns the experiment's runs."""
-    env = dict(os.environ, PEDPNP_CACHE=str(tmp_path / "cache"), PEDPNP_MLFLOW_DIR=str(tmp_path))
+    env = run_env(tmp_path)
     proc = subprocess.run(
         [sys.executable, "-m", "pedpnp.train", "-m", *overrides, "scale=smoke"],
         cwd=tmp_path,

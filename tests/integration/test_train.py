@@ -1,6 +1,5 @@
 """End to end: `python -m pedpnp.train scale=smoke` leaves one complete MLflow run."""
 
-import os
 import subprocess
 import sys
 import time
@@ -8,12 +7,13 @@ from pathlib import Path
 
 import mlflow
 import pytest
+from tests.helpers.runs import run_env
 
 
 @pytest.fixture(scope="module")
 def smoke_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, float]:
     root = tmp_path_factory.mktemp("train")
-    env = dict(os.environ, PEDPNP_CACHE=str(root / "cache"), PEDPNP_MLFLOW_DIR=str(root))
+    env = run_env(root)
     t0 = time.perf_counter()
     proc = subprocess.run(
         [sys.executable, "-m", "pedpnp.train", "scale=smoke", "trainer.max_epochs=2"],
@@ -69,7 +69,7 @@ def test_smoke_training_logs_one_complete_mlflow_run(smoke_run):
 def test_training_without_mlflow(tmp_path: Path, logger: str) -> None:
     """``logger=csv`` (metrics as CSV in the run's folder) and ``~logger`` (none) train, test and
     write the run's outputs; no MLflow store is created."""
-    env = dict(os.environ, PEDPNP_CACHE=str(tmp_path / "cache"), PEDPNP_MLFLOW_DIR=str(tmp_path))
+    env = run_env(tmp_path)
     args = ["scale=smoke", "trainer.max_epochs=1", logger, f"hydra.run.dir={tmp_path}/run"]
     proc = subprocess.run(
         [sys.executable, "-m", "pedpnp.train", *args],

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import subprocess
 import sys
 import time
@@ -18,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from tests.helpers.runs import run_env
 
 from pedpnp.core.geometry import BEVGrid
 from pedpnp.data.nuscenes.datamodule import NuScenesDataModule
@@ -345,7 +345,7 @@ def test_hydra_config_sets_the_papers_nuscenes_grid(nuscenes_root, tmp_path):
 def test_train_end_to_end_on_the_fixture(nuscenes_root, tmp_path):
     import mlflow
 
-    env = dict(os.environ, PEDPNP_CACHE=str(tmp_path / "cache"), PEDPNP_MLFLOW_DIR=str(tmp_path))
+    env = run_env(tmp_path)
     cmd = [
         sys.executable,
         "-m",
@@ -370,7 +370,7 @@ def test_train_end_to_end_on_the_fixture(nuscenes_root, tmp_path):
 
 
 def test_train_without_root_is_one_config_error(tmp_path):
-    env = dict(os.environ, PEDPNP_CACHE=str(tmp_path / "cache"), PEDPNP_MLFLOW_DIR=str(tmp_path))
+    env = run_env(tmp_path)
     env.pop("PEDPNP_NUSCENES_ROOT", None)
     proc = subprocess.run(
         [sys.executable, "-m", "pedpnp.train", "data=nuscenes", "scale=smoke"],

@@ -1,10 +1,10 @@
 """End to end: `python -m pedpnp.train model=<baseline> scale=smoke` finishes for every baseline."""
 
-import os
 import subprocess
 import sys
 
 import pytest
+from tests.helpers.runs import run_env
 
 BASELINES = ["spagnn", "multipath", "drfnet", "stgat", "social_stgcnn"]
 
@@ -12,7 +12,7 @@ BASELINES = ["spagnn", "multipath", "drfnet", "stgat", "social_stgcnn"]
 @pytest.mark.slow
 @pytest.mark.parametrize("name", BASELINES)
 def test_smoke_training_runs(name, tmp_path):
-    env = dict(os.environ, PEDPNP_CACHE=str(tmp_path / "cache"), PEDPNP_MLFLOW_DIR=str(tmp_path))
+    env = run_env(tmp_path)
     proc = subprocess.run(
         [sys.executable, "-m", "pedpnp.train", f"model={name}", "scale=smoke"],
         cwd=tmp_path,
