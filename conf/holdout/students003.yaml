@@ -1,0 +1,6 @@
+# @package data.files
+# UCY leave-one-file-out (data=ucy): test on students003.txt, validate on uni_examples.txt (the
+# operating point and the best checkpoint), train on the other four.
+train: [crowds_zara01.txt, crowds_zara02.txt, crowds_zara03.txt, students001.txt]
+val: [uni_examples.txt]
+test: [students003.txt]
