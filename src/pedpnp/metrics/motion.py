@@ -151,9 +151,10 @@ def motion_errors(
     the truth; the normalisation is a no-op for a categorical head, whose pmf sums to 1),
     ``argmax_rmse`` (distance from the most probable cell's centre; ties: lowest flat index),
     ``min_rmse`` (smallest distance among the ``top_m`` most probable cells; ties in probability
-    broken by the lower flat index) and bool ``inside`` (truth on the grid). Where ``inside`` is
-    False the NLL is that of the border cell in the truth's direction (:func:`cell_nll`) and the
-    distances are to the true (off-grid) position.
+    broken by the lower flat index), ``mean_dist`` (distance from the pmf's mean position
+    ``sum_c p_c x_c / sum_c p_c``: the expected trajectory's displacement error) and bool
+    ``inside`` (truth on the grid). Where ``inside`` is False the NLL is that of the border cell in
+    the truth's direction (:func:`cell_nll`) and the distances are to the true (off-grid) position.
     """
     n, t, h, w = pmf.shape
     if targets.shape != (n, t, 2):
@@ -168,6 +169,8 @@ def motion_errors(
     nll = cell_nll(pmf, xy, actor_grid, eps)
     mass = p.sum(-1)
     expected = (p * dist).sum(-1) / mass.clamp_min(eps)
+    mean_xy = (p[..., None] * centres).sum(-2) / mass.clamp_min(eps)[..., None]
+    mean_dist = torch.linalg.vector_norm(mean_xy - xy, dim=-1)
     argmax = dist.gather(2, p.argmax(-1, keepdim=True))[..., 0]
     m = min(int(top_m), h * w)
     order = torch.sort(p, dim=-1, descending=True, stable=True).indices[..., :m]
@@ -177,6 +180,7 @@ def motion_errors(
         "expected_rmse": expected,
         "argmax_rmse": argmax,
         "min_rmse": min_rmse,
+        "mean_dist": mean_dist,
         "inside": inside,
     }
 
@@ -197,7 +201,15 @@ def recall_threshold(tp_scores: Tensor, num_gt: int, recall: float) -> float:
     return float(torch.sort(tp_scores.double(), descending=True).values[k - 1])
 
 
-_ERRORS = (("nll", "nll"), ("exp", "expected_rmse"), ("arg", "argmax_rmse"), ("mmin", "min_rmse"))
+_ERRORS = (
+    ("nll", "nll"),
+    ("exp", "expected_rmse"),
+    ("arg", "argmax_rmse"),
+    ("mmin", "min_rmse"),
+    ("mean", "mean_dist"),
+)
+#: The trajectories ADE / FDE are taken of: the per-step most probable cell and the pmf's mean.
+_TRAJECTORIES = (("argmax", "argmax_rmse"), ("mean", "mean_dist"))
 
 
 class MotionAtRecall(Metric):
@@ -219,7 +231,11 @@ class MotionAtRecall(Metric):
       step) pair, off-grid truths included (scored by :func:`motion_errors`: the border cell's NLL,
       distances to the true position); ``*_final`` at the last step; ``*_per_step`` ``(T,)``. The
       "RMSE"s are the paper's names for per-actor Euclidean errors (metres), averaged (not a root
-      of a mean square).
+      of a mean square). ``mean_dist``: the distance of the pmf's mean position.
+    * ``ade_argmax`` / ``ade_mean``: the trajectory-forecasting literature's average displacement
+      error of the argmax and of the expected (mean) trajectory, per actor the mean over its valid
+      steps, then the mean over actors; ``fde_argmax`` / ``fde_mean``: the displacement at the last
+      step, over the actors valid there (``argmax_rmse_final``, ``mean_dist_final``).
     * ``count`` true positives at or above ``tau``; ``outside`` how many of them had their truth
       off the actor grid at a valid step; ``count_per_step`` / ``outside_per_step`` ``(T,)`` valid
       / off-grid pairs per step (one per actor); ``pairs`` / ``outside_pairs`` their totals, the
@@ -352,14 +368,22 @@ class MotionAtRecall(Metric):
         T = self.num_steps
         n_step = ok.sum(0)
         out: dict[str, Tensor] = {}
+        masked: dict[str, Tensor] = {}
         for name, key in _ERRORS:
             v = self._cat(prefix + name).double().reshape(-1, T)
-            v = torch.where(ok, v, torch.zeros_like(v))
+            v = masked[key] = torch.where(ok, v, torch.zeros_like(v))
             per_step = torch.where(n_step > 0, v.sum(0) / n_step.clamp_min(1), math.nan)
             total = n_step.sum()
             out[key] = v.sum() / total if total > 0 else torch.tensor(math.nan, dtype=v.dtype)
             out[f"{key}_final"] = per_step[-1]
             out[f"{key}_per_step"] = per_step
+        n_actor = ok.sum(1)
+        has = n_actor > 0
+        for traj, key in _TRAJECTORIES:
+            per_actor = masked[key].sum(1) / n_actor.clamp_min(1)
+            nan = torch.tensor(math.nan, dtype=torch.float64)
+            out[f"ade_{traj}"] = per_actor[has].mean() if bool(has.any()) else nan
+            out[f"fde_{traj}"] = out[f"{key}_final"]
         out.update(
             count=ok.any(1).sum(),
             outside=off.any(1).sum(),

@@ -377,21 +377,7 @@ class PnPMetrics(nn.Module):
         motion_at_recall = self["motion_at_recall"]
         motion_at_recall.fixed_threshold = fixed_threshold
         mr = motion_at_recall.compute()
-        for key, name in (
-            ("nll", "nll"),
-            ("expected_rmse", "expected_rmse"),
-            ("argmax_rmse", "argmax_rmse"),
-            ("min_rmse", f"min_rmse_{self.top_m}"),
-        ):
-            v[f"motion_{name}"] = float(mr[key])
-            v[f"motion_{name}_final"] = float(mr[f"{key}_final"])
-            _per_step(v, f"motion_{name}", mr[f"{key}_per_step"])
-        for key in ("count", "outside"):  # true positives; per step: (actor, step) pairs
-            v[f"motion_{key}"] = float(mr[key])
-            v[f"motion_{key}_final"] = float(mr[f"{key}_per_step"][-1])
-            _per_step(v, f"motion_{key}", mr[f"{key}_per_step"])
-        v["motion_pairs"] = float(mr["pairs"])
-        v["motion_pairs_outside"] = float(mr["outside_pairs"])
+        self._motion_keys(v, mr, "", "motion")
         for key in ("threshold", "recall", "precision"):
             v[f"motion_{key}"] = float(mr[key])
         self._reference_keys(v, mr)
@@ -407,26 +393,31 @@ class PnPMetrics(nn.Module):
         _per_step(v, "undetected_occupancy", und["per_step"])
         v["undetected_count"] = float(und["count"])
 
-    def _reference_keys(self, v: dict[str, float], mr: dict[str, Tensor]) -> None:
-        """``reference_cv_*``: the constant-velocity reference on the motion keys' pairs."""
-        p = "reference_cv"
+    def _motion_keys(self, v: dict[str, float], mr: dict[str, Tensor], src: str, dst: str) -> None:
+        """The means, ADE / FDE and pair counts of :class:`MotionAtRecall`'s ``src`` results
+        (``""`` the model, ``"reference_"`` the reference) as ``dst_*`` keys into ``v``."""
         for key, name in (
             ("nll", "nll"),
             ("expected_rmse", "expected_rmse"),
             ("argmax_rmse", "argmax_rmse"),
             ("min_rmse", f"min_rmse_{self.top_m}"),
         ):
-            v[f"{p}_{name}"] = float(mr[f"reference_{key}"])
-            v[f"{p}_{name}_final"] = float(mr[f"reference_{key}_final"])
-            _per_step(v, f"{p}_{name}", mr[f"reference_{key}_per_step"])
-        v[f"{p}_count"] = float(mr["reference_count"])
-        v[f"{p}_outside"] = float(mr["reference_outside"])
-        for key in ("count", "outside"):
-            v[f"{p}_{key}_final"] = float(mr[f"reference_{key}_per_step"][-1])
-            _per_step(v, f"{p}_{key}", mr[f"reference_{key}_per_step"])
-        v[f"{p}_pairs"] = float(mr["reference_pairs"])
-        v[f"{p}_pairs_outside"] = float(mr["reference_outside_pairs"])
-        v[f"{p}_excluded"] = float(mr["reference_excluded"])
+            v[f"{dst}_{name}"] = float(mr[f"{src}{key}"])
+            v[f"{dst}_{name}_final"] = float(mr[f"{src}{key}_final"])
+            _per_step(v, f"{dst}_{name}", mr[f"{src}{key}_per_step"])
+        for key in ("ade_argmax", "fde_argmax", "ade_mean", "fde_mean"):
+            v[f"{dst}_{key}"] = float(mr[f"{src}{key}"])
+        for key in ("count", "outside"):  # true positives; per step: (actor, step) pairs
+            v[f"{dst}_{key}"] = float(mr[f"{src}{key}"])
+            v[f"{dst}_{key}_final"] = float(mr[f"{src}{key}_per_step"][-1])
+            _per_step(v, f"{dst}_{key}", mr[f"{src}{key}_per_step"])
+        v[f"{dst}_pairs"] = float(mr[f"{src}pairs"])
+        v[f"{dst}_pairs_outside"] = float(mr[f"{src}outside_pairs"])
+
+    def _reference_keys(self, v: dict[str, float], mr: dict[str, Tensor]) -> None:
+        """``reference_cv_*``: the constant-velocity reference on the motion keys' pairs."""
+        self._motion_keys(v, mr, "reference_", "reference_cv")
+        v["reference_cv_excluded"] = float(mr["reference_excluded"])
 
     def _missed(self, v: dict[str, float]) -> None:
         """Scene output and P_agg coverage of the missed pedestrians into ``v``."""

@@ -63,9 +63,12 @@ class Entry:
 
 
 def group_entries(group: str, found: dict[str, dict[int, Path]]) -> tuple[list[Entry], list[str]]:
-    """The evaluated variants of table ``group`` in its row order, and the rows not evaluated."""
+    """The evaluated variants of table ``group`` in its row order, and the rows not evaluated
+    (reference rows have no scene output of their own: left out)."""
     entries, missing = [], []
     for row in table(group).rows:
+        if row.motion_from is not None:
+            continue
         variant = next((v for v in row.experiments if v in found), None)
         if variant is None:
             missing.append(f"{row.label} ({'/'.join(row.experiments)})")

@@ -19,7 +19,9 @@ loss row's λ against its experiment's config). A row may name fallback experime
 a row filled by one says so in its table's footnote (:data:`FALLBACK_NOTES`).
 
 Motion columns are the final-step values (``motion_*_final``): the paper reports "the final time
-step predictions (7 s)". ACE and MCE are the steps-pooled ``scene_ace`` / ``scene_mce``.
+step predictions (7 s)". The main, ablation and scheduled-sampling tables end with
+:data:`CV_OURS`, the constant-velocity reference on SA-GNN's own pairs, tested against SA-GNN like
+every row. ACE and MCE are the steps-pooled ``scene_ace`` / ``scene_mce``.
 """
 
 from __future__ import annotations
@@ -42,13 +44,27 @@ class Column:
 
 @dataclass(frozen=True)
 class Row:
-    """One paper row: filled by the first of ``experiments`` found in ``eval/``."""
+    """One paper row: filled by the first of ``experiments`` found in ``eval/``.
+
+    ``motion_from`` (a reference row): the motion columns read ``<motion_from>_*`` instead of
+    ``motion_*`` from that experiment's ``metrics.json`` (``reference_cv``: the constant-velocity
+    reference, scored on that experiment's own true-positive pairs); its other columns are empty.
+    """
 
     label: str
     latex: str
     experiments: tuple[str, ...]
     paper_model: str | None  # None: the paper has no such row (its cells show "—")
     lambdas: tuple[float, float, float, float] | None = None
+    motion_from: str | None = None
+
+    def key(self, column: Column) -> str | None:
+        """The ``metrics.json`` key of ``column`` in this row (None: the row has no such cell)."""
+        if self.motion_from is None:
+            return column.key
+        if column.key.startswith("motion_"):
+            return self.motion_from + column.key.removeprefix("motion")
+        return None
 
 
 @dataclass(frozen=True)
@@ -136,6 +152,15 @@ MISSED_AGG_RECALL = _c(
 OP_RECALL = _c("op_recall", "det recall", r"det recall", "", 100.0, True)
 OP_PRECISION = _c("op_precision", "det precision", r"det precision", "", 100.0, True)
 OURS = Row("SA-GNN (Ours)", r"\textsc{SA-GNN} (Ours)", ("sagnn",), "sagnn")
+#: The constant-velocity reference (an oracle: the true t0 velocity) on Ours' true positives: the
+#: motion tables' sanity anchor (no paper counterpart).
+CV_OURS = Row(
+    "Const. velocity (oracle), SA-GNN's pairs",
+    r"Const.\ velocity (oracle), \textsc{SA-GNN}'s pairs",
+    ("sagnn",),
+    None,
+    motion_from="reference_cv",
+)
 
 
 def _lam(l1: float, l2: float, l3: float, l4: float, experiment: str) -> Row:
@@ -154,6 +179,7 @@ TABLES: tuple[TableSpec, ...] = (
             Row("MultiPath", "MultiPath", ("multipath",), "multipath"),
             Row("DRF-Net", "DRF-Net", ("drfnet",), "drfnet"),
             OURS,
+            CV_OURS,
         ),
         FULL,
         reference=5,
@@ -172,6 +198,7 @@ TABLES: tuple[TableSpec, ...] = (
             ),
             Row("SA-GNN w/o s2a", r"\textsc{SA-GNN} w/o s2a", ("sagnn_no_s2a",), "sagnn_no_s2a"),
             OURS,
+            CV_OURS,
         ),
         FULL,
         reference=4,
@@ -200,6 +227,7 @@ TABLES: tuple[TableSpec, ...] = (
                 "sagnn_without_ss",
             ),
             Row("SA-GNN with SS (Ours)", r"\textsc{SA-GNN} with SS (Ours)", ("sagnn",), "sagnn"),
+            CV_OURS,
         ),
         FULL,
         reference=1,
@@ -212,7 +240,7 @@ MECHANISM = TableSpec(
     "(no paper counterpart)",
     tuple(
         dataclasses.replace(r, paper_model=None)
-        for r in (*TABLES[0].rows[:-1], *TABLES[1].rows[:-1], OURS)
+        for r in (*TABLES[0].rows[:-2], *TABLES[1].rows[:-2], OURS)
     ),
     (
         SCENE_MAP,
@@ -235,11 +263,13 @@ MECHANISM = TableSpec(
 TABLES = (*TABLES, MECHANISM)
 
 _NUS_MAIN = TABLES[0]
+#: nuScenes frames carry no velocities, so no constant-velocity row there.
+_NUS_ROWS = tuple(r for r in _NUS_MAIN.rows if r.motion_from is None)
 NUSCENES_TABLES: tuple[TableSpec, ...] = (
     TableSpec(
         "main",
         "[nuScenes] Scene occupancy and motion forecasting evaluation (paper supplement)",
-        _NUS_MAIN.rows,
+        _NUS_ROWS,
         FULL,
         reference=_NUS_MAIN.reference,
         dataset="nuscenes",
@@ -252,7 +282,7 @@ NUSCENES_TABLES: tuple[TableSpec, ...] = (
         "[nuScenes] Detection AP at centre distances (paper supplement)",
         tuple(
             Row(r.label, r.latex, r.experiments, "paper_backbone_no_map" if r is OURS else None)
-            for r in _NUS_MAIN.rows
+            for r in _NUS_ROWS
         ),
         DET_NUSCENES,
         reference=_NUS_MAIN.reference,

@@ -22,7 +22,8 @@ output minus P_agg), paired over the row's seeds (``<a>-<b>_delta`` / ``_p`` in 
 flat metrics).
 
 ``metrics.json`` is flat: ``<table>/<variant>/<key>_mean``, ``_std``, ``_n``, ``_delta``, ``_p``
-and ``<table>/<variant>/n_seeds``, in the tables' units (AP in percent); undefined values (std of
+and ``<table>/<variant>/n_seeds`` (``<variant>_reference_cv`` for the constant-velocity row), in
+the tables' units (AP in percent); undefined values (std of
 one seed, p without a test) are left out. The CSV has the same numbers, one row per paper row.
 """
 
@@ -64,6 +65,14 @@ class RowResult:
     tests: dict[str, Comparison] | None = None
     #: ``{"<a>-<b>": column a against column b of this row, over its seeds}`` (``spec.pairs``)
     pair_tests: dict[str, Comparison] = field(default_factory=dict)
+
+    @property
+    def name(self) -> str | None:
+        """The row's id in the flat metrics: its variant, ``<variant>_<motion_from>`` for a
+        reference row (None: not evaluated)."""
+        if self.variant is None or self.row.motion_from is None:
+            return self.variant
+        return f"{self.variant}_{self.row.motion_from}"
 
     @property
     def n_seeds(self) -> int:
@@ -153,9 +162,12 @@ def build_table(
     for row in spec.rows:
         variant = next((v for v in row.experiments if v in found), None)
         seeds = found.get(variant, {}) if variant else {}
+        keys = {c.key: row.key(c) for c in spec.columns}
         values = {
-            c.key: {s: metric(metrics[d], c.key, d / "metrics.json") for s, d in seeds.items()}
-            for c in spec.columns
+            col: {s: metric(metrics[d], key, d / "metrics.json") for s, d in seeds.items()}
+            if key
+            else {}
+            for col, key in keys.items()
         }
         summaries = {k: summarize(v) for k, v in values.items()}
         rows.append(
@@ -165,7 +177,7 @@ def build_table(
     for i, r in enumerate(rows):
         if i != spec.reference:
             r.tests = {k: compare(v, ref.values[k]) for k, v in r.values.items()}
-        if r.variant is not None:
+        if r.variant is not None and r.row.motion_from is None:
             r.pair_tests = {
                 _pair_key(a, b): compare(r.values[a.key], r.values[b.key]) for a, b in spec.pairs
             }
@@ -418,7 +430,7 @@ def flat_metrics(results: Sequence[TableResult]) -> dict[str, float]:
         for r in res.rows:
             if r.variant is None:
                 continue
-            prefix = f"{res.spec.name}/{r.variant}"
+            prefix = f"{res.spec.name}/{r.name}"
             out[f"{prefix}/n_seeds"] = float(r.n_seeds)
             for k, v in _row_numbers(res, r).items():
                 if math.isfinite(v) and not k.endswith("_paper"):

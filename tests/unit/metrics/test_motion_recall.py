@@ -14,6 +14,7 @@ from pedpnp.metrics.motion import onto_grid
 
 GRID = BEVGrid.centred(6, 8, 0.5, offset_x=0.5)  # x in [-1.5, 2.5), y in [-1.5, 1.5)
 T = 3
+KEYS = ("nll", "expected_rmse", "argmax_rmse", "min_rmse", "mean_dist")
 
 
 def border_point(x: float, y: float) -> tuple[float, float]:
@@ -48,12 +49,19 @@ def ref_errors(p: np.ndarray, truth: tuple[float, float], top_m: int) -> dict[st
     r, c = int((y - GRID.y_min) // GRID.resolution), int((x - GRID.x_min) // GRID.resolution)
     nll = -math.log(max(p[r, c], 1e-30))
     mass = sum(q for q, _, _ in cells)
+    mx = sum(
+        p[r, c] * (GRID.x_min + (c + 0.5) * GRID.resolution) for r in range(h) for c in range(w)
+    )
+    my = sum(
+        p[r, c] * (GRID.y_min + (r + 0.5) * GRID.resolution) for r in range(h) for c in range(w)
+    )
     ranked = sorted(cells, key=lambda e: (-e[0], e[2]))
     return {
         "nll": nll,
         "expected_rmse": sum(q * d for q, d, _ in cells) / mass,
         "argmax_rmse": ranked[0][1],
         "min_rmse": min(d for _, d, _ in ranked[:top_m]),
+        "mean_dist": math.hypot(mx / mass - truth[0], my / mass - truth[1]),
         "inside": inside,
     }
 
@@ -78,7 +86,7 @@ def test_motion_errors_against_loop(top_m: int) -> None:
         for t in range(T):
             want = ref_errors(pmf[n, t].numpy(), tuple(targets[n, t].tolist()), top_m)
             assert bool(out["inside"][n, t]) == want["inside"]
-            for k in ("expected_rmse", "argmax_rmse", "min_rmse"):
+            for k in ("expected_rmse", "argmax_rmse", "min_rmse", "mean_dist"):
                 assert out[k][n, t].item() == pytest.approx(want[k], abs=1e-9), (k, n, t)
             # off the grid: the NLL of the border cell in the truth's direction
             assert out["nll"][n, t].item() == pytest.approx(want["nll"], abs=1e-9)
@@ -128,13 +136,16 @@ def brute_force(batches, recall: float, top_m: int) -> dict:
         return {"threshold": math.nan}
     tau = ranked[k - 1]
     out: dict = {"threshold": tau, "count": 0, "outside": 0, "pairs": 0, "outside_pairs": 0}
-    pairs = {
-        key: [[] for _ in range(T)] for key in ("nll", "expected_rmse", "argmax_rmse", "min_rmse")
-    }
+    pairs = {key: [[] for _ in range(T)] for key in KEYS}
+    ade: dict[str, list[float]] = {"argmax_rmse": [], "mean_dist": []}
     for s, steps in tps:
         if s < tau:
             continue
         out["count"] += 1
+        for key, per_actor in ade.items():  # ADE: per actor over its valid steps, then actors
+            mine = [e[key] for v, e in steps if v]
+            if mine:
+                per_actor.append(float(np.mean(mine)))
         off = False
         for t, (v, e) in enumerate(steps):
             if v and not e["inside"]:
@@ -148,6 +159,9 @@ def brute_force(batches, recall: float, top_m: int) -> dict:
     for key, per in pairs.items():
         out[key] = float(np.mean([x for p in per for x in p]))
         out[f"{key}_per_step"] = [float(np.mean(p)) if p else math.nan for p in per]
+    out["ade_argmax"], out["ade_mean"] = (float(np.mean(ade[k])) for k in ade)
+    out["fde_argmax"] = out["argmax_rmse_per_step"][-1]
+    out["fde_mean"] = out["mean_dist_per_step"][-1]
     return out
 
 
@@ -165,7 +179,11 @@ def test_metric_against_brute_force(recall: float) -> None:
     assert got["pairs"].item() == want["pairs"] == got["count_per_step"].sum().item()
     assert got["outside_pairs"].item() == want["outside_pairs"] > 0
     assert got["outside_pairs"].item() == got["outside_per_step"].sum().item()
-    for key in ("nll", "expected_rmse", "argmax_rmse", "min_rmse"):
+    for key in ("ade_argmax", "ade_mean", "fde_argmax", "fde_mean"):
+        assert got[key].item() == pytest.approx(want[key], rel=1e-5), key
+    # with invalid steps the per-actor ADE differs from the per-pair mean
+    assert got["ade_argmax"].item() != pytest.approx(got["argmax_rmse"].item(), rel=1e-6)
+    for key in KEYS:
         assert got[key].item() == pytest.approx(want[key], rel=1e-5), key
         np.testing.assert_allclose(got[f"{key}_per_step"].numpy(), want[f"{key}_per_step"],
                                    rtol=1e-5)  # fmt: skip

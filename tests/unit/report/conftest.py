@@ -51,6 +51,11 @@ BASE = {
     "motion_expected_rmse_final": 2.3,
     "motion_argmax_rmse_final": 1.7,
     "motion_min_rmse_25_final": 0.7,
+    # the constant-velocity reference on each row's pairs
+    "reference_cv_nll_final": 3.0,
+    "reference_cv_expected_rmse_final": 1.5,
+    "reference_cv_argmax_rmse_final": 1.2,
+    "reference_cv_min_rmse_25_final": 0.5,
     "det_ap_0.3": 0.70,
     "det_ap_0.5": 0.80,
     "det_ap_1": 0.82,  # the nuScenes detection table's distances
@@ -107,6 +112,7 @@ def metrics_for(variant: str, seed: int) -> dict[str, float | None]:
     out |= {k: v + 0.1 * seed + o + wobble for k, v in BASE.items()}
     for t in range(1, T + 1):
         out[f"scene_ap_step{t}"] = 0.1 * t + o
+    out["reference_cv_nll_final"] += 0.05 * seed**2  # its own seed-to-seed variation
     if variant == "drfnet" and seed == 0:
         out["motion_nll_final"] = None  # recall point never reached
     return out

@@ -15,7 +15,7 @@ from tests.helpers.paths import PAPER
 
 from pedpnp.cli import tables as tables_cli
 from pedpnp.report import tables
-from pedpnp.report.spec import TABLES
+from pedpnp.report.spec import TABLE_SETS, TABLES
 
 
 @pytest.fixture(scope="module")
@@ -217,7 +217,7 @@ def test_cli_writes_tables(shared_eval, tmp_path, capsys) -> None:
     metrics = tmp_path / "metrics" / "tables.json"
     assert tables_cli.main([*argv, "--metrics", str(metrics)]) == 0
     err = capsys.readouterr().err
-    assert "main: 4 of 6 rows evaluated" in err and "extra is in no table" in err
+    assert "main: 5 of 7 rows evaluated" in err and "extra is in no table" in err
     assert (out / "main.tex").is_file() and not (out / "metrics.json").exists()
     assert json.loads(metrics.read_text())["main/sagnn/n_seeds"] == 3
 
@@ -280,3 +280,30 @@ def test_mechanism_table_compares_scene_and_p_agg_within_each_row(built, shared_
     with (out / "mechanism.csv").open() as f:
         rows = {r["variant"]: r for r in csv.DictReader(f)}
     assert float(rows["sagnn"][f"{key.split('/')[-1]}_p"]) == pytest.approx(want.pvalue)
+
+
+def test_constant_velocity_row_reads_the_reference_on_ours_pairs(built, shared_eval) -> None:
+    out, res = built
+    from tests.unit.report.conftest import metrics_for
+
+    cv_label = "Const. velocity (oracle), SA-GNN's pairs"
+    for name in ("main", "ablation", "scheduled_sampling"):
+        rows = md_rows(out / f"{name}.md")
+        assert rows[cv_label][1] == "sagnn", name  # filled from SA-GNN's evaluations
+    main = md_rows(out / "main.md")
+    nll, avg = main["header"].index("NLL"), main["header"].index("Avg. mAP")
+    seeds = [metrics_for("sagnn", s)["reference_cv_nll_final"] for s in (0, 1, 2)]
+    assert main[cv_label][nll] == f"{statistics.mean(seeds):.2f} ± {statistics.stdev(seeds):.2f}"
+    assert main[cv_label][avg] == "—"  # no scene output of its own
+    # tested against SA-GNN's own motion, paired over the same seeds
+    flat = json.loads((out / "metrics.json").read_text())
+    ours = [metrics_for("sagnn", s)["motion_nll_final"] for s in (0, 1, 2)]
+    want = stats.ttest_rel(seeds, ours).pvalue
+    assert flat["main/sagnn_reference_cv/motion_nll_final_p"] == pytest.approx(want, rel=1e-12)
+    assert flat["main/sagnn_reference_cv/motion_nll_final_mean"] == pytest.approx(
+        statistics.mean(seeds)
+    )
+    assert "main/sagnn_reference_cv/scene_avg_map_mean" not in flat
+    assert flat["main/sagnn/motion_nll_final_mean"] == pytest.approx(statistics.mean(ours))
+    # nuScenes has no velocities: no such row there
+    assert all(r.motion_from is None for s in TABLE_SETS["nuscenes"] for r in s.rows)
