@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 from scipy import stats
 from tests.helpers.paths import PAPER
+from tests.unit.report.conftest import metrics_for
 
 from pedpnp.cli import tables as tables_cli
 from pedpnp.report import tables
@@ -282,9 +283,8 @@ def test_mechanism_table_compares_scene_and_p_agg_within_each_row(built, shared_
     assert float(rows["sagnn"][f"{key.split('/')[-1]}_p"]) == pytest.approx(want.pvalue)
 
 
-def test_constant_velocity_row_reads_the_reference_on_ours_pairs(built, shared_eval) -> None:
-    out, res = built
-    from tests.unit.report.conftest import metrics_for
+def test_constant_velocity_row_reads_the_reference_on_ours_pairs(built) -> None:
+    out, _ = built
 
     cv_label = "Const. velocity (oracle), SA-GNN's pairs"
     for name in ("main", "ablation", "scheduled_sampling"):
