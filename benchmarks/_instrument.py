@@ -86,6 +86,78 @@ def label_components(module: nn.Module) -> None:
             setattr(lm, fn, wrapped)
 
 
+#: SA-GNN's parts, named as in the paper (Algorithm 1): head submodule -> label.
+SAGNN_MODULES = {
+    "actor_init": "actor_init",
+    "f_emb": "F_emb",
+    "f_deconv": "F_deconv",
+    "u_actor": "U_actor",
+    "scene_init": "scene_init",
+    "f_instance": "F_instance",
+    "u_scene": "U_scene",
+    "f_scene": "F_scene",
+    "f_deconv_scene": "F_deconv_scene",
+    "o_actor": "O_actor",
+    "o_scene": "O_scene",
+}
+#: The warps and resamplings (module-level functions of ``pedpnp.models.heads.sagnn``) -> label.
+SAGNN_FUNCTIONS = {
+    "rotated_roi_align": "RoI",
+    "actor_to_actor": "warp_a2a",
+    "actor_to_scene": "warp_a2s",
+    "aggregate_occupancy": "P_agg",
+    "knn_radius_graph": "graph_build",
+}
+SAGNN_LABELS = (
+    *SAGNN_MODULES.values(),
+    "F_actor",
+    *SAGNN_FUNCTIONS.values(),
+)
+
+
+def label_sagnn(head: nn.Module) -> tuple[str, ...]:
+    """Label SA-GNN's components on ``head`` (this object's submodules and ``_f_actor``) and in
+    the head module's namespace (its warps; module globals, restored by nobody). Install after
+    :class:`FlopCounter` so that the counter's split-conv count sees the ``F_actor`` label.
+    Returns every label name, the component labels first."""
+    import pedpnp.models.heads.sagnn as sg
+
+    for attr, name in SAGNN_MODULES.items():
+        if hasattr(head, attr):
+            _label_module(getattr(head, attr), name)
+    head._f_actor = _wrap(head._f_actor, "F_actor")
+    for fn, name in SAGNN_FUNCTIONS.items():
+        if not getattr(getattr(sg, fn), "_labelled", False):
+            wrapped = _wrap(getattr(sg, fn), name)
+            wrapped._labelled = True  # type: ignore[attr-defined]
+            setattr(sg, fn, wrapped)
+    return (*SAGNN_LABELS, *LABELS)
+
+
+class SavedBytes:
+    """Bytes of the tensors autograd saves for backward, per innermost label: what a training
+    step holds between forward and backward (each storage counted once, at its first save)."""
+
+    def __init__(self) -> None:
+        self.bytes: Counter[str] = Counter()
+        self._seen: set[tuple[int, int]] = set()
+
+    def _pack(self, t: torch.Tensor) -> torch.Tensor:
+        key = (t.untyped_storage().data_ptr(), t.untyped_storage().nbytes())
+        if key not in self._seen:
+            self._seen.add(key)
+            self.bytes[_STACK[-1] if _STACK else "other"] += key[1]
+        return t
+
+    @contextlib.contextmanager
+    def recording(self) -> Iterator[None]:
+        """Count while active (one step's forward)."""
+        self.bytes.clear()
+        self._seen.clear()
+        with torch.autograd.graph.saved_tensors_hooks(self._pack, lambda t: t):
+            yield
+
+
 class FlopCounter:
     """Forward hooks on conv/linear layers: FLOPs per label and the conv calls per label."""
 
@@ -157,6 +229,27 @@ class FlopCounter:
             )
 
 
+def random_frame(module: nn.Module, actors: int, device: str, seed: int = 0) -> tuple:
+    """One random frame for ``module`` (a PnPModule): ``(lidar (1, C_l, H, W), raster (1, C_m,
+    H, W), boxes (actors, 5), batch_idx (actors,), target (actors, T, 2))``. LiDAR occupancy 5 %,
+    map 30 %, actors spread over the region 4 m from its edges, targets 0.5 m off each actor:
+    the benchmarks' timings do not depend on content."""
+    grid = module.input_grid
+    g = torch.Generator().manual_seed(seed)
+    c_lidar = module.net.backbone.lidar.blocks[0].body[0][0].in_channels
+    c_map = module.net.backbone.map.blocks[0].body[0][0].in_channels
+    lidar = (torch.rand(1, c_lidar, *grid.shape, generator=g) < 0.05).float().to(device)
+    raster = (torch.rand(1, c_map, *grid.shape, generator=g) < 0.3).float().to(device)
+    boxes = torch.zeros(actors, 5)
+    boxes[:, 0] = grid.x_min + 4 + torch.rand(actors, generator=g) * (grid.x_max - grid.x_min - 8)
+    boxes[:, 1] = grid.y_min + 4 + torch.rand(actors, generator=g) * (grid.y_max - grid.y_min - 8)
+    boxes[:, 2] = torch.rand(actors, generator=g) * 6.28 - 3.14
+    boxes = boxes.to(device)
+    batch_idx = torch.zeros(actors, dtype=torch.long, device=device)
+    target = boxes[:, None, :2].expand(-1, module.num_steps, -1) + 0.5
+    return lidar, raster, boxes, batch_idx, target
+
+
 def profiled(fn: Callable[[], Any]) -> tuple[Any, Any]:
     """Run ``fn`` under the CPU profiler; returns ``(result, prof)``."""
     with profile(activities=[ProfilerActivity.CPU]) as prof:
@@ -164,20 +257,21 @@ def profiled(fn: Callable[[], Any]) -> tuple[Any, Any]:
     return out, prof
 
 
-def _label_of(ev: Any) -> str | None:
+def _label_of(ev: Any, labels: tuple[str, ...] = LABELS) -> str | None:
     while ev is not None:
-        if ev.name in LABELS:
+        if ev.name in labels:
             return ev.name
         ev = ev.cpu_parent
     return None
 
 
-def attribute(prof: Any) -> dict[str, dict[str, float]]:
+def attribute(prof: Any, labels: tuple[str, ...] = LABELS) -> dict[str, dict[str, float]]:
     """Seconds per label, ``{"fwd": {...}, "bwd": {...}}``, from one profiled step.
 
     Forward: the self time of every op under a label range (innermost label). Backward: every
     top-level ``autograd::engine::evaluate_function`` node's inclusive time, charged to the label
-    of the forward op with its sequence number; unlabelled work is ``other``.
+    of the forward op with its sequence number; unlabelled work is ``other``. ``labels``: the
+    range names that count as labels (default :data:`LABELS`).
     """
     events = list(prof.events())
     seq_label: dict[int, str] = {}
@@ -186,7 +280,7 @@ def attribute(prof: Any) -> dict[str, dict[str, float]]:
     for ev in events:
         if ev.name.startswith("autograd::engine::evaluate_function"):
             continue
-        label = _label_of(ev)
+        label = _label_of(ev, labels)
         if ev.sequence_nr >= 0 and label is not None:
             # the outermost op with this sequence number decides (events are in start order)
             seq_label.setdefault(ev.sequence_nr, label)
@@ -197,7 +291,7 @@ def attribute(prof: Any) -> dict[str, dict[str, float]]:
             continue
         if _is_in_backward(ev):
             continue
-        fwd[_label_of(ev) or "other"] += ev.self_cpu_time_total / 1e6
+        fwd[_label_of(ev, labels) or "other"] += ev.self_cpu_time_total / 1e6
     return {"fwd": dict(fwd), "bwd": dict(bwd)}
 
 

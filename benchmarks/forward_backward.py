@@ -48,19 +48,7 @@ def run_case(
     ins.label_components(module)
     counter = ins.FlopCounter(module)
     module = module.to(device).train()
-    grid = module.input_grid
-    g = torch.Generator().manual_seed(0)
-    c_lidar = module.net.backbone.lidar.blocks[0].body[0][0].in_channels
-    c_map = module.net.backbone.map.blocks[0].body[0][0].in_channels
-    lidar = (torch.rand(1, c_lidar, *grid.shape, generator=g) < 0.05).float().to(device)
-    raster = (torch.rand(1, c_map, *grid.shape, generator=g) < 0.3).float().to(device)
-    boxes = torch.zeros(actors, 5)
-    boxes[:, 0] = grid.x_min + 4 + torch.rand(actors, generator=g) * (grid.x_max - grid.x_min - 8)
-    boxes[:, 1] = grid.y_min + 4 + torch.rand(actors, generator=g) * (grid.y_max - grid.y_min - 8)
-    boxes[:, 2] = torch.rand(actors, generator=g) * 6.28 - 3.14
-    boxes = boxes.to(device)
-    batch_idx = torch.zeros(actors, dtype=torch.long, device=device)
-    target = boxes[:, None, :2].expand(-1, module.num_steps, -1) + 0.5
+    lidar, raster, boxes, batch_idx, target = ins.random_frame(module, actors, device)
 
     def step() -> dict[str, float]:
         times = {}
