@@ -46,6 +46,8 @@ bench: $(STAMP)  # each writes JSON with machine info into benchmarks/results/
 	$(BIN)/python benchmarks/forward_backward.py --scale cpu --models fcn sagnn --actors 10 30
 	$(BIN)/python benchmarks/train_step.py --scale cpu --loader
 	$(BIN)/python benchmarks/train_step.py --scale cpu --models fcn sagnn --bf16 --tag bf16
+	$(BIN)/python benchmarks/train_step.py --scale cpu --models sagnn --concat-f-actor --eval-batches 0 --tag split
+	$(BIN)/python benchmarks/cost_model.py --scale cpu --actors 30 --warmup 1
 	$(BIN)/python benchmarks/scaling.py --scale cpu
 	$(BIN)/python benchmarks/collect.py
 

@@ -9,8 +9,9 @@ same module (same parameters, same inputs), the two forms alternating (``--round
 ``--warmup`` untimed steps of each; the order flips every round so neither always runs second). A
 step is the head's forward on a random context ``(1, C, H_s, W_s)`` and ``actors`` random boxes
 (spread over the region as in ``forward_backward.py``), the motion NLL + scene mean, and backward;
-the backbone is not run (it is the same for both forms). Reported per form: median step time, and on
-CUDA the median peak allocated memory of a step; ``max_abs_diff`` checks that the forms agree.
+the backbone is not run (it is the same for both forms). Reported per form: median step time, the
+bytes autograd saves for backward (``_instrument.SavedBytes``, the activation memory a step holds),
+and on CUDA the median peak allocated memory of a step; ``max_abs_diff`` checks that the forms agree.
 Writes JSON with machine info to ``benchmarks/results/`` and prints old ms, new ms, new / old.
 """
 
@@ -26,6 +27,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _instrument as ins
 from _machine import machine_info
 
 HERE = Path(__file__).resolve().parent
@@ -71,15 +73,20 @@ def run_case(scale: str, actors: int, rounds: int, warmup: int, device: str) -> 
     head, context, boxes, batch_idx, target = build_case(scale, actors, device)
     cuda = device.startswith("cuda")
 
+    saved = ins.SavedBytes()
+    saved_mb: dict[str, float] = {}
+
     def step(shared: bool) -> tuple[float, float | None, torch.Tensor]:
         head.shared_receiver = shared
         if cuda:
             torch.cuda.synchronize()
             torch.cuda.reset_peak_memory_stats()
         t0 = time.perf_counter()
-        out = head(context, boxes, batch_idx)
-        nll, _ = out.motion.nll_world(target, boxes[:, :3])
-        loss = nll.mean() + out.scene.mean()
+        with saved.recording():
+            out = head(context, boxes, batch_idx)
+            nll, _ = out.motion.nll_world(target, boxes[:, :3])
+            loss = nll.mean() + out.scene.mean()
+        saved_mb["split" if shared else "concat"] = sum(saved.bytes.values()) / 2**20
         loss.backward()
         if cuda:
             torch.cuda.synchronize()
@@ -115,6 +122,7 @@ def run_case(scale: str, actors: int, rounds: int, warmup: int, device: str) -> 
         "split_over_concat": new / old,
         "times_s": times,
         "max_abs_diff": (logits["split"] - logits["concat"]).abs().max().item(),
+        "saved_for_backward_mb": saved_mb,
     }
     if cuda:
         res["peak_cuda_mb"] = {n: statistics.median(v) for n, v in peaks.items()}
@@ -146,6 +154,8 @@ def main() -> None:
                 f"{scale:6s} {n:6d} {1e3 * res['concat_s']:10.1f} {1e3 * res['split_s']:10.1f} "
                 f"{res['split_over_concat']:8.3f}"
                 + (f"   peak MB {mem['concat']:.0f} -> {mem['split']:.0f}" if mem else "")
+                + f"   saved MB {res['saved_for_backward_mb']['concat']:.0f} -> "
+                f"{res['saved_for_backward_mb']['split']:.0f}"
                 + f"   |diff| {res['max_abs_diff']:.1e}",
                 flush=True,
             )
@@ -153,7 +163,8 @@ def main() -> None:
     stamp = datetime.now(timezone.utc).strftime("%Y-%m-%d")
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
-    tag = "-".join(args.scales) + ("-quick" if args.quick else "")
+    tag = "-".join(args.scales) + "-" + "-".join(map(str, args.actors))
+    tag += "-quick" if args.quick else ""
     path = out_dir / f"{stamp}-sagnn_split-{tag}-{platform.node() or 'host'}.json"
     path.write_text(json.dumps({"machine": machine_info(), "results": results}, indent=2))
     print(f"wrote {path}")

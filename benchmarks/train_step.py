@@ -22,9 +22,10 @@ Per model (one process, the same batches for every model, so ratios are within o
   the configured score threshold: the ratio for a trained model, evaluated on a copy taken
   before the timed training steps change the weights.
 
-Options ``--channels-last``, ``--bf16`` (CPU autocast, what ``trainer.precision=bf16-mixed`` does)
-and ``--compile`` (``torch.compile`` of the backbone) measure each variant against a fresh fp32
-model, stepped in alternation. ``--loader`` also times a pass of the training loader with the configured
+Options ``--channels-last``, ``--bf16`` (CPU autocast, what ``trainer.precision=bf16-mixed`` does),
+``--compile`` (``torch.compile`` of the backbone) and ``--concat-f-actor`` (SA-GNN's F_actor on the
+channel concatenation instead of the shared-receiver split, ``model.shared_receiver=false``; the
+same parameters) measure each variant against a fresh default model, stepped in alternation. ``--loader`` also times a pass of the training loader with the configured
 ``num_workers`` (and ``--loader-workers``). Writes JSON with machine info to ``benchmarks/results/``.
 """
 
@@ -88,11 +89,18 @@ class Stepper:
     """One model's training step (forward + backward + Adam) with optional variants."""
 
     def __init__(
-        self, module: Any, bf16: bool = False, channels_last: bool = False, compile_: bool = False
+        self,
+        module: Any,
+        bf16: bool = False,
+        channels_last: bool = False,
+        compile_: bool = False,
+        concat_f_actor: bool = False,
     ) -> None:
         import torch
 
         self.module, self.bf16, self.channels_last = module.train(), bf16, channels_last
+        if concat_f_actor:  # SA-GNN's F_actor on the concatenation (the form before the split)
+            module.net.head.shared_receiver = False
         if channels_last:
             module.to(memory_format=torch.channels_last)
         if compile_:
@@ -185,7 +193,10 @@ def run_model(
         ("channels_last", {"channels_last": True}),
         ("bf16", {"bf16": True}),
         ("compile", {"compile_": True}),
+        ("concat_f_actor", {"concat_f_actor": True}),
     ):
+        if name == "concat_f_actor" and not hasattr(module.net.head, "shared_receiver"):
+            continue  # only SA-GNN heads have the split
         if getattr(args, name):
             res.setdefault("variants", {})[name] = run_variant(scale, model, batches, args, kw)
     return res
@@ -300,6 +311,11 @@ def main() -> None:
     ap.add_argument("--channels-last", action="store_true")
     ap.add_argument("--bf16", action="store_true")
     ap.add_argument("--compile", action="store_true")
+    ap.add_argument(
+        "--concat-f-actor",
+        action="store_true",
+        help="SA-GNN models: also step F_actor's concatenated form against the default split",
+    )
     ap.add_argument("--loader", action="store_true")
     ap.add_argument("--loader-workers", nargs="*", type=int, default=[])
     ap.add_argument("--ckpt", help="trained weights (model.ckpt) of the one model in --models")
