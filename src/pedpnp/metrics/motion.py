@@ -152,7 +152,9 @@ def motion_errors(
     ``argmax_rmse`` (distance from the most probable cell's centre; ties: lowest flat index),
     ``min_rmse`` (smallest distance among the ``top_m`` most probable cells; ties in probability
     broken by the lower flat index), ``mean_dist`` (distance from the pmf's mean position
-    ``sum_c p_c x_c / sum_c p_c``: the expected trajectory's displacement error) and bool
+    ``sum_c p_c x_c / sum_c p_c``: the expected trajectory's displacement error),
+    ``stationary_dist`` (the truth's distance from the frame's origin: the error of a forecast that
+    holds the actor where it was detected, a floor any motion model should beat) and bool
     ``inside`` (truth on the grid). Where ``inside`` is False the NLL is that of the border cell in
     the truth's direction (:func:`cell_nll`) and the distances are to the true (off-grid) position.
     """
@@ -181,6 +183,7 @@ def motion_errors(
         "argmax_rmse": argmax,
         "min_rmse": min_rmse,
         "mean_dist": mean_dist,
+        "stationary_dist": torch.linalg.vector_norm(xy, dim=-1),
         "inside": inside,
     }
 
@@ -207,9 +210,15 @@ _ERRORS = (
     ("arg", "argmax_rmse"),
     ("mmin", "min_rmse"),
     ("mean", "mean_dist"),
+    ("stat", "stationary_dist"),
 )
-#: The trajectories ADE / FDE are taken of: the per-step most probable cell and the pmf's mean.
-_TRAJECTORIES = (("argmax", "argmax_rmse"), ("mean", "mean_dist"))
+#: The trajectories ADE / FDE are taken of: the per-step most probable cell, the pmf's mean and
+#: the detected position held (stationary).
+_TRAJECTORIES = (
+    ("argmax", "argmax_rmse"),
+    ("mean", "mean_dist"),
+    ("stationary", "stationary_dist"),
+)
 
 
 class MotionAtRecall(Metric):
@@ -235,7 +244,8 @@ class MotionAtRecall(Metric):
     * ``ade_argmax`` / ``ade_mean``: the trajectory-forecasting literature's average displacement
       error of the argmax and of the expected (mean) trajectory, per actor the mean over its valid
       steps, then the mean over actors; ``fde_argmax`` / ``fde_mean``: the displacement at the last
-      step, over the actors valid there (``argmax_rmse_final``, ``mean_dist_final``).
+      step, over the actors valid there (``argmax_rmse_final``, ``mean_dist_final``);
+      ``ade_stationary`` / ``fde_stationary`` the same for the actor held at its detected position.
     * ``count`` true positives at or above ``tau``; ``outside`` how many of them had their truth
       off the actor grid at a valid step; ``count_per_step`` / ``outside_per_step`` ``(T,)`` valid
       / off-grid pairs per step (one per actor); ``pairs`` / ``outside_pairs`` their totals, the

@@ -407,6 +407,9 @@ class PnPMetrics(nn.Module):
             _per_step(v, f"{dst}_{name}", mr[f"{src}{key}_per_step"])
         for key in ("ade_argmax", "fde_argmax", "ade_mean", "fde_mean"):
             v[f"{dst}_{key}"] = float(mr[f"{src}{key}"])
+        if not src:  # the stationary forecast needs no pmf: the reference's pairs add nothing
+            for key in ("ade_stationary", "fde_stationary"):
+                v[f"{dst}_{key}"] = float(mr[key])
         for key in ("count", "outside"):  # true positives; per step: (actor, step) pairs
             v[f"{dst}_{key}"] = float(mr[f"{src}{key}"])
             v[f"{dst}_{key}_final"] = float(mr[f"{src}{key}_per_step"][-1])

@@ -10,8 +10,10 @@ two-sided paired t-test over folds), ``<out>/holdout.csv`` (one line per fold an
 ``<out>/metrics.json`` (flat: ``<experiment>/<key>_mean`` over folds, ``_delta`` and ``_p``
 against the reference; ``<experiment>_reference_cv/<key>_mean``).
 
-Every model row has its own reference row: the reference is scored on that model's true
-positives, which differ between models (different detections pass the operating point).
+Every model row has its own reference rows, scored on that model's true positives (which differ
+between models: different detections pass the operating point): the constant-velocity oracle
+(``reference_cv_*``) and the stationary forecast (``motion_{ade,fde}_stationary``: the actor held
+at its detected position; it has no pmf, so only its displacement columns are filled).
 """
 
 from __future__ import annotations
@@ -55,6 +57,8 @@ COUNTS = (("count", "TPs"), ("pairs", "pairs"), ("pairs_outside", "off-grid pair
 ORDER = ("fcn", "sagnn", "multipath")
 LABELS = {"fcn": "FCN", "sagnn": "SA-GNN", "multipath": "MultiPath"}
 REFERENCE = "reference_cv"
+#: The rows of each model: (source, label pattern); ``model`` reads ``motion_*``.
+SOURCES = (("model", "{}"), ("cv", "CV on {}'s pairs"), ("stationary", "stationary on {}'s pairs"))
 
 
 def discover_holdout(eval_dir: Path) -> dict[str, dict[str, Path]]:
@@ -81,45 +85,50 @@ def _ordered(experiments: list[str]) -> list[str]:
     return known + sorted(e for e in experiments if e not in ORDER)
 
 
-def _values(m: dict[str, Any], prefix: str, path: Path) -> dict[str, float]:
+def _values(m: dict[str, Any], source: str, path: Path) -> dict[str, float]:
+    """The columns and counts of one source (see :data:`SOURCES`) from one ``metrics.json``."""
+    counts = {k: metric(m, f"motion_{k}", path) for k, _ in COUNTS}
+    if source == "stationary":  # one trajectory: argmax = mean = the detected position
+        ade, fde = (metric(m, f"motion_{k}_stationary", path) for k in ("ade", "fde"))
+        fixed = {"ade_argmax": ade, "fde_argmax": fde, "ade_mean": ade, "fde_mean": fde}
+        return {c.key: fixed.get(c.key, math.nan) for c in COLUMNS} | counts
+    prefix = "motion" if source == "model" else REFERENCE
     keys = [c.key for c in COLUMNS] + [k for k, _ in COUNTS]
     return {k: metric(m, f"{prefix}_{k}", path) for k in keys}
 
 
 @dataclass
 class Holdout:
-    """Per experiment and fold, the model's and its reference's values (``COLUMNS`` and
-    ``COUNTS`` keys)."""
+    """Per source (:data:`SOURCES`), experiment and fold: the ``COLUMNS`` and ``COUNTS`` values."""
 
     folds: list[str]
     experiments: list[str]
-    model: dict[str, dict[str, dict[str, float]]]
-    reference: dict[str, dict[str, dict[str, float]]]
+    values: dict[str, dict[str, dict[str, dict[str, float]]]]
 
-    def series(self, which: str, exp: str, key: str) -> dict[int, float]:
-        """``{fold index: value}`` of ``key`` for ``exp`` (``which``: model or reference)."""
-        table = self.model if which == "model" else self.reference
-        return {i: table[exp][f][key] for i, f in enumerate(self.folds) if f in table[exp]}
+    def series(self, source: str, exp: str, key: str) -> dict[int, float]:
+        """``{fold index: value}`` of ``key`` for ``exp`` from ``source``."""
+        per = self.values[source][exp]
+        return {i: per[f][key] for i, f in enumerate(self.folds) if f in per}
 
 
 def build_holdout(eval_dir: Path) -> Holdout:
     """Read every fold of every experiment under ``eval_dir``."""
     found = discover_holdout(eval_dir)
     folds = sorted({f for per in found.values() for f in per})
-    model: dict[str, dict[str, dict[str, float]]] = {}
-    reference: dict[str, dict[str, dict[str, float]]] = {}
+    values: dict[str, dict[str, dict[str, dict[str, float]]]] = {s: {} for s, _ in SOURCES}
     for exp, per in found.items():
-        model[exp], reference[exp] = {}, {}
+        for source, _ in SOURCES:
+            values[source][exp] = {}
         for fold, folder in per.items():
             path = folder / "metrics.json"
             m = load_metrics(path)
-            model[exp][fold] = _values(m, "motion", path)
-            reference[exp][fold] = _values(m, REFERENCE, path)
-    return Holdout(folds, _ordered(list(found)), model, reference)
+            for source, _ in SOURCES:
+                values[source][exp][fold] = _values(m, source, path)
+    return Holdout(folds, _ordered(list(found)), values)
 
 
 def _fmt(x: float, digits: int = 2) -> str:
-    return f"{x:.{digits}f}" if math.isfinite(x) else "n/a"
+    return f"{x:.{digits}f}" if math.isfinite(x) else "—"
 
 
 def _count(v: dict[str, float]) -> list[str]:
@@ -153,32 +162,30 @@ def render_markdown(h: Holdout) -> str:
     rows = []
     for fold in h.folds:
         for exp in h.experiments:
-            if fold not in h.model[exp]:
+            if fold not in h.values["model"][exp]:
                 continue
-            for which, label in (("model", _label(exp)), ("ref", f"CV on {_label(exp)}'s pairs")):
-                v = (h.model if which == "model" else h.reference)[exp][fold]
-                rows.append([fold, label, *(_fmt(v[c.key], c.digits) for c in COLUMNS), *_count(v)])
+            for source, pattern in SOURCES:
+                v = h.values[source][exp][fold]
+                cells = [_fmt(v[c.key], c.digits) for c in COLUMNS]
+                rows.append([fold, pattern.format(_label(exp)), *cells, *_count(v)])
     summary_head = ["row", "folds", *(c.header for c in COLUMNS)]
     summary, tests = [], []
     for exp in h.experiments:
-        n = len(h.model[exp])
-        for which, label in (("model", _label(exp)), ("ref", f"CV on {_label(exp)}'s pairs")):
-            cells = [_mean_sd(h.series(which, exp, c.key), c.digits) for c in COLUMNS]
-            summary.append([label, str(n), *cells])
-        tests.append(
-            [
-                f"{_label(exp)} − CV",
-                *(
-                    compare(h.series("model", exp, c.key), h.series("ref", exp, c.key)).format()
-                    for c in COLUMNS
-                ),
+        n = len(h.values["model"][exp])
+        for source, pattern in SOURCES:
+            cells = [_mean_sd(h.series(source, exp, c.key), c.digits) for c in COLUMNS]
+            summary.append([pattern.format(_label(exp)), str(n), *cells])
+        for source, name in (("cv", "CV"), ("stationary", "stationary")):
+            cells = [
+                compare(h.series("model", exp, c.key), h.series(source, exp, c.key)).format()
+                for c in COLUMNS
             ]
-        )
+            tests.append([f"{_label(exp)} − {name}", *cells])
     parts = [
         "## Leave-one-file-out motion forecasting on recorded tracks",
         "",
-        "Per held-out file (test split); every model row is followed by the constant-velocity "
-        "reference scored on that model's own true-positive pairs:",
+        "Per held-out file (test split); every model row is followed by two references scored on "
+        "that model's own true-positive pairs:",
         "",
         _md(head, rows),
         "",
@@ -186,7 +193,7 @@ def render_markdown(h: Holdout) -> str:
         "",
         _md(summary_head, summary),
         "",
-        "Model − its constant-velocity reference, two-sided paired t-test over the held-out files:",
+        "Model − reference, two-sided paired t-test over the held-out files:",
         "",
         _md(["row", *(c.header for c in COLUMNS)], tests),
         "",
@@ -196,9 +203,11 @@ def render_markdown(h: Holdout) -> str:
         "nearest of the 25 most probable cells at the last step. Off-grid truths are scored, "
         "never dropped (border-cell NLL, distances to the true position): their pairs are "
         "counted in the last column.",
-        "2. Constant velocity (CV): an oracle the models lack, the labelled t0 velocity "
+        "2. CV (constant velocity): an oracle the models lack, the labelled t0 velocity "
         "extrapolated as an isotropic Gaussian (per-step sigma fitted on the fold's training "
-        "files), discretised on the same actor grid and scored on the same pairs.",
+        "files), discretised on the same actor grid and scored on the same pairs. Stationary: "
+        "the actor held at its detected position (no pmf: displacement columns only, — "
+        "elsewhere).",
         f"3. (n.s.) = not significant at α={ALPHA:g}, uncorrected; one fold per held-out file "
         "(the folds, not seeds, are the replicates).",
         "",
@@ -207,40 +216,42 @@ def render_markdown(h: Holdout) -> str:
 
 
 def render_csv(h: Holdout) -> str:
-    """One line per fold and row (model or its reference)."""
+    """One line per fold, experiment and source (model or a reference)."""
     keys = [c.key for c in COLUMNS] + [k for k, _ in COUNTS]
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(["fold", "experiment", "row", *keys])
     for fold in h.folds:
         for exp in h.experiments:
-            if fold not in h.model[exp]:
+            if fold not in h.values["model"][exp]:
                 continue
-            for which in ("model", "reference"):
-                v = (h.model if which == "model" else h.reference)[exp][fold]
+            for source, _ in SOURCES:
+                v = h.values[source][exp][fold]
                 w.writerow(
-                    [fold, exp, which, *(repr(v[k]) if math.isfinite(v[k]) else "" for k in keys)]
+                    [fold, exp, source, *(repr(v[k]) if math.isfinite(v[k]) else "" for k in keys)]
                 )
     return buf.getvalue()
 
 
 def flat_metrics(h: Holdout) -> dict[str, float]:
-    """``<exp>/<key>_mean``, ``_delta``, ``_p`` (model − reference over folds) and
-    ``<exp>_reference_cv/<key>_mean``; finite values only."""
+    """``<exp>/<key>_mean`` over folds, ``<exp>_<source>/<key>_mean`` of each reference and
+    ``<exp>/<key>_delta_<source>`` / ``_p_<source>`` (model − reference, paired over folds);
+    finite values only."""
     out: dict[str, float] = {}
     for exp in h.experiments:
-        out[f"{exp}/n_folds"] = float(len(h.model[exp]))
+        out[f"{exp}/n_folds"] = float(len(h.values["model"][exp]))
         for c in COLUMNS:
-            mod, ref = h.series("model", exp, c.key), h.series("ref", exp, c.key)
-            t = compare(mod, ref)
-            for name, value in (
-                (f"{exp}/{c.key}_mean", _finite_mean(mod)),
-                (f"{exp}_{REFERENCE}/{c.key}_mean", _finite_mean(ref)),
-                (f"{exp}/{c.key}_delta", t.delta),
-                (f"{exp}/{c.key}_p", t.p),
-            ):
-                if math.isfinite(value):
-                    out[name] = value
+            mod = h.series("model", exp, c.key)
+            items = [(f"{exp}/{c.key}_mean", _finite_mean(mod))]
+            for source, _ in SOURCES[1:]:
+                ref = h.series(source, exp, c.key)
+                t = compare(mod, ref)
+                items += [
+                    (f"{exp}_{source}/{c.key}_mean", _finite_mean(ref)),
+                    (f"{exp}/{c.key}_delta_{source}", t.delta),
+                    (f"{exp}/{c.key}_p_{source}", t.p),
+                ]
+            out |= {k: v for k, v in items if math.isfinite(v)}
     return out
 
 

@@ -14,7 +14,7 @@ from pedpnp.metrics.motion import onto_grid
 
 GRID = BEVGrid.centred(6, 8, 0.5, offset_x=0.5)  # x in [-1.5, 2.5), y in [-1.5, 1.5)
 T = 3
-KEYS = ("nll", "expected_rmse", "argmax_rmse", "min_rmse", "mean_dist")
+KEYS = ("nll", "expected_rmse", "argmax_rmse", "min_rmse", "mean_dist", "stationary_dist")
 
 
 def border_point(x: float, y: float) -> tuple[float, float]:
@@ -62,6 +62,7 @@ def ref_errors(p: np.ndarray, truth: tuple[float, float], top_m: int) -> dict[st
         "argmax_rmse": ranked[0][1],
         "min_rmse": min(d for _, d, _ in ranked[:top_m]),
         "mean_dist": math.hypot(mx / mass - truth[0], my / mass - truth[1]),
+        "stationary_dist": math.hypot(*truth),
         "inside": inside,
     }
 
@@ -86,7 +87,7 @@ def test_motion_errors_against_loop(top_m: int) -> None:
         for t in range(T):
             want = ref_errors(pmf[n, t].numpy(), tuple(targets[n, t].tolist()), top_m)
             assert bool(out["inside"][n, t]) == want["inside"]
-            for k in ("expected_rmse", "argmax_rmse", "min_rmse", "mean_dist"):
+            for k in ("expected_rmse", "argmax_rmse", "min_rmse", "mean_dist", "stationary_dist"):
                 assert out[k][n, t].item() == pytest.approx(want[k], abs=1e-9), (k, n, t)
             # off the grid: the NLL of the border cell in the truth's direction
             assert out["nll"][n, t].item() == pytest.approx(want["nll"], abs=1e-9)
@@ -137,7 +138,7 @@ def brute_force(batches, recall: float, top_m: int) -> dict:
     tau = ranked[k - 1]
     out: dict = {"threshold": tau, "count": 0, "outside": 0, "pairs": 0, "outside_pairs": 0}
     pairs = {key: [[] for _ in range(T)] for key in KEYS}
-    ade: dict[str, list[float]] = {"argmax_rmse": [], "mean_dist": []}
+    ade: dict[str, list[float]] = {"argmax_rmse": [], "mean_dist": [], "stationary_dist": []}
     for s, steps in tps:
         if s < tau:
             continue
@@ -159,9 +160,12 @@ def brute_force(batches, recall: float, top_m: int) -> dict:
     for key, per in pairs.items():
         out[key] = float(np.mean([x for p in per for x in p]))
         out[f"{key}_per_step"] = [float(np.mean(p)) if p else math.nan for p in per]
-    out["ade_argmax"], out["ade_mean"] = (float(np.mean(ade[k])) for k in ade)
+    out["ade_argmax"], out["ade_mean"], out["ade_stationary"] = (
+        float(np.mean(ade[k])) for k in ade
+    )
     out["fde_argmax"] = out["argmax_rmse_per_step"][-1]
     out["fde_mean"] = out["mean_dist_per_step"][-1]
+    out["fde_stationary"] = out["stationary_dist_per_step"][-1]
     return out
 
 
@@ -179,7 +183,14 @@ def test_metric_against_brute_force(recall: float) -> None:
     assert got["pairs"].item() == want["pairs"] == got["count_per_step"].sum().item()
     assert got["outside_pairs"].item() == want["outside_pairs"] > 0
     assert got["outside_pairs"].item() == got["outside_per_step"].sum().item()
-    for key in ("ade_argmax", "ade_mean", "fde_argmax", "fde_mean"):
+    for key in (
+        "ade_argmax",
+        "ade_mean",
+        "ade_stationary",
+        "fde_argmax",
+        "fde_mean",
+        "fde_stationary",
+    ):
         assert got[key].item() == pytest.approx(want[key], rel=1e-5), key
     # with invalid steps the per-actor ADE differs from the per-pair mean
     assert got["ade_argmax"].item() != pytest.approx(got["argmax_rmse"].item(), rel=1e-6)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import pytest
@@ -22,6 +23,7 @@ def fake_metrics(exp: str, i: int) -> dict:
     for c in COLUMNS:
         out[f"motion_{c.key}"] = base + 0.5 * i
         out[f"reference_cv_{c.key}"] = 0.8 + 0.1 * i**2
+    out |= {"motion_ade_stationary": 3.0 + i, "motion_fde_stationary": 6.0 + i * i}
     out |= {"motion_count": 10.0 + i, "motion_pairs": 100.0 + i, "motion_pairs_outside": 5.0}
     out |= {"reference_cv_count": 9.0, "reference_cv_pairs": 90.0, "reference_cv_pairs_outside": 4}
     return out
@@ -41,9 +43,12 @@ def tree(tmp_path: Path) -> Path:
 def test_reads_every_fold_and_orders_models(tree: Path) -> None:
     h = build_holdout(tree)
     assert h.folds == sorted(FOLDS) and h.experiments == ["fcn", "sagnn"]
-    assert h.model["sagnn"]["students003"]["ade_argmax"] == 1.5
-    assert h.reference["fcn"]["uni_examples"]["fde_mean"] == pytest.approx(1.2)
-    assert {k for k, _ in COUNTS} <= set(h.model["fcn"]["crowds_zara01"])
+    assert h.values["model"]["sagnn"]["students003"]["ade_argmax"] == 1.5
+    assert h.values["cv"]["fcn"]["uni_examples"]["fde_mean"] == pytest.approx(1.2)
+    stationary = h.values["stationary"]["fcn"]["uni_examples"]
+    assert stationary["fde_argmax"] == stationary["fde_mean"] == 10.0  # 6 + 2**2
+    assert math.isnan(stationary["nll"])  # no pmf
+    assert {k for k, _ in COUNTS} <= set(h.values["model"]["fcn"]["crowds_zara01"])
 
 
 def test_tables_and_flat_metrics(tree: Path, tmp_path: Path) -> None:
@@ -53,16 +58,22 @@ def test_tables_and_flat_metrics(tree: Path, tmp_path: Path) -> None:
     # per fold: a model row then its reference row, with the pairs and off-grid share
     assert "| students003 | SA-GNN | 1.50 |" in md
     assert "| students003 | CV on SA-GNN's pairs | 0.90 |" in md
+    assert "| students003 | stationary on SA-GNN's pairs | — | — | 4.00 | 7.00 | 4.00 |" in md
     assert "| 11 | 101 | 5 (5.0 %) |" in md
     flat = json.loads((out / "metrics.json").read_text())
     model = [1.0 + 0.5 * i for i in range(3)]
     ref = [0.8 + 0.1 * i**2 for i in range(3)]
     assert flat["sagnn/ade_argmax_mean"] == pytest.approx(1.5)
-    assert flat["sagnn_reference_cv/ade_argmax_mean"] == pytest.approx(sum(ref) / 3)
-    assert flat["sagnn/ade_argmax_p"] == pytest.approx(stats.ttest_rel(model, ref).pvalue)
+    assert flat["sagnn_cv/ade_argmax_mean"] == pytest.approx(sum(ref) / 3)
+    assert flat["sagnn/ade_argmax_p_cv"] == pytest.approx(stats.ttest_rel(model, ref).pvalue)
+    still = [3.0 + i for i in range(3)]
+    assert flat["sagnn/ade_argmax_delta_stationary"] == pytest.approx(1.5 - 4.0)
+    want = stats.ttest_rel(model, still).pvalue
+    assert flat["sagnn/ade_argmax_p_stationary"] == pytest.approx(want)
+    assert flat["sagnn_stationary/ade_mean_mean"] == pytest.approx(sum(still) / 3)
     assert flat["fcn/n_folds"] == 3.0
     lines = (out / "holdout.csv").read_text().splitlines()
-    assert len(lines) == 1 + 3 * 2 * 2  # header, folds x experiments x (model, reference)
+    assert len(lines) == 1 + 3 * 2 * 3  # header, folds x experiments x (model, CV, stationary)
 
 
 def test_errors_name_the_file(tree: Path, tmp_path: Path, capsys) -> None:
