@@ -42,9 +42,11 @@ ALLOWED: dict[str, set[str]] = {
 #: ``(importer prefix, imported prefix)`` arrows outside the rules that are known and allowed for now:
 #: the UCY replay reuses SimTown's sensor, ego-motion and occluder knobs (``SimConfig``, the map
 #: channel names, the box-occlusion test), and the config check validates ``data.sim`` against them.
+#: The SimTown -> nuScenes export simulates SimTown scenes (its sweeps and tracks) to write them.
 EXCEPTIONS = {
     ("pedpnp.data.ucy", "pedpnp.data.simtown"),
     ("pedpnp.runs.config_check", "pedpnp.data.simtown"),
+    ("pedpnp.data.nuscenes.export", "pedpnp.data.simtown"),
 }
 
 
