@@ -11,8 +11,10 @@ Point ``data.root`` at a nuScenes copy and pick ``data.version`` (``v1.0-mini`` 
 
 Why no devkit: ``nuscenes-devkit`` 1.2.0 pins ``numpy<2`` and ``Shapely~=2.0.3``, which cannot
 co-install with this project's pandas 3 (mlflow). Everything used here is plain JSON tables, a
-float32 point file and map-expansion polygons, so this module reads them directly (tested on a
-database the test fixture writes) and needs no extra dependency.
+float32 point file and map-expansion polygons, so this module reads them directly and needs no
+extra dependency. The devkit serves as the tests' oracle only (installed without its
+requirements): ``tests/unit/data/nuscenes/test_devkit.py`` reads a SimTown export
+(:mod:`pedpnp.data.nuscenes.export`) with both and compares them.
 
 Real-world tables (e.g. a Lyft Level-5 database in nuScenes format, or a truncated copy). Which
 categories are pedestrians is :data:`PEDESTRIAN_CATEGORIES` unless ``data.pedestrian_categories``
