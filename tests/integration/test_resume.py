@@ -1,6 +1,8 @@
 """A killed or pre-empted run continues from its last checkpoint, in the same MLflow run, and ends
 exactly where an uninterrupted run ends (CPU, same seed): weights, optimiser state, global step,
-test metrics, and the per-step training losses (which include scheduled sampling's draws)."""
+test metrics, and the per-step training losses (which include scheduled sampling's draws). Also
+when MLflow was unreachable from the start (resumed from the folder, imported later); a second
+live process is kept out of a run's folder; resuming a finished run changes nothing."""
 
 from __future__ import annotations
 
@@ -17,9 +19,11 @@ import pytest
 import torch
 from tests.helpers.runs import run_env
 
+from pedpnp.runs.logger import OFFLINE_LOG
 from pedpnp.runs.resume import (
     CONFIG_HASH_TAG,
     OUT_DIR_TAG,
+    RUN_LOCK,
     RUN_RECORD,
     ResumeError,
     find_resume,
@@ -200,16 +204,21 @@ def test_sigterm_saves_exits_143_and_resumes(tmp_path, cache, reference):
 
 
 def test_resume_without_an_earlier_run_is_refused(tmp_path):
+    out = tmp_path / "run"  # its siblings (other runs of the config) are this test's own
+    out.mkdir()
     with pytest.raises(
         ResumeError, match=r"no run of this config \(hash abc\).*without resume=true"
     ):
-        find_resume("abc", tmp_path, f"sqlite:///{tmp_path}/mlflow.db", "pedpnp")
+        find_resume("abc", out, f"sqlite:///{tmp_path}/mlflow.db", "pedpnp")
     # a fixed output folder recording another config is not resumed either
-    (tmp_path / RUN_RECORD).write_text(json.dumps({"run_id": "r1", "config_hash": "other"}))
+    (out / RUN_RECORD).write_text(json.dumps({"run_id": "r1", "config_hash": "other"}))
     with pytest.raises(ResumeError):
-        find_resume("abc", tmp_path, f"sqlite:///{tmp_path}/mlflow.db", "pedpnp")
-    (tmp_path / RUN_RECORD).write_text(json.dumps({"run_id": "r1", "config_hash": "abc"}))
-    assert find_resume("abc", tmp_path, "sqlite:////nonexistent/x.db", "pedpnp") == ("r1", tmp_path)
+        find_resume("abc", out, f"sqlite:///{tmp_path}/mlflow.db", "pedpnp")
+    (out / RUN_RECORD).write_text(json.dumps({"run_id": "r1", "config_hash": "abc"}))
+    assert find_resume("abc", out, "sqlite:////nonexistent/x.db", "pedpnp") == ("r1", out)
+    # a run that started while MLflow was unreachable has no run id: its folder is enough
+    (out / RUN_RECORD).write_text(json.dumps({"run_id": None, "config_hash": "abc"}))
+    assert find_resume("abc", out, "sqlite:////nonexistent/x.db", "pedpnp") == (None, out)
 
 
 def test_resume_finds_the_newest_run_of_the_config_in_mlflow(tmp_path):
@@ -234,3 +243,177 @@ def test_two_runs_with_the_same_seed_give_identical_metrics(tmp_path_factory, ca
         root / "run" / "checkpoints" / "last.ckpt", reference / "checkpoints" / "last.ckpt"
     )
     assert _assert_same_metrics(root / "run" / "metrics.json", reference / "metrics.json") == 0.0
+
+
+def _rows(uri: str) -> dict[str, dict[str, int]]:
+    """``{run id: {metric: values logged}}`` of the experiment."""
+    client = mlflow.MlflowClient(tracking_uri=uri)
+    exp = client.get_experiment_by_name("pedpnp")
+    runs = client.search_runs([exp.experiment_id]) if exp is not None else []
+    return {
+        r.info.run_id: {k: len(client.get_metric_history(r.info.run_id, k)) for k in r.data.metrics}
+        for r in runs
+    }
+
+
+def _step(ckpt: Path) -> int:
+    try:
+        return int(torch.load(ckpt, map_location="cpu", weights_only=False)["global_step"])
+    except (OSError, RuntimeError, EOFError):  # not there yet
+        return -1
+
+
+def _wait_for_step(ckpt: Path, step: int, proc: subprocess.Popen, timeout: float = 240) -> int:
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        if (now := _step(ckpt)) >= step:
+            return now
+        if proc.poll() is not None:
+            raise AssertionError(f"run ended (rc {proc.returncode}) before step {step}")
+        time.sleep(0.05)
+    raise AssertionError(f"{ckpt} not at step {step} after {timeout} s")
+
+
+@pytest.mark.slow  # about 90 s on a loaded 2-core machine: three partial runs, imports, evaluate
+def test_mlflow_down_from_the_start_kill_resume_from_the_folder_then_import(
+    tmp_path, cache, reference
+):
+    """The review's m04: a run started while MLflow is unreachable, SIGKILLed, is resumed from its
+    folder (while MLflow is still down, and again once it is back: it goes on with its offline
+    log), ends exactly as an uninterrupted run, and the import brings the whole run into one
+    MLflow run, checkpoints included, that ``evaluate ckpt=<run id>`` can use; twice changes
+    nothing."""
+    ml = tmp_path / "ml"
+    ml.write_text("")  # the store's folder is a file: MLflow cannot open it
+    env = {**_env(tmp_path, cache), "PEDPNP_MLFLOW_DIR": str(ml)}
+
+    def start(*extra: str, log: str) -> subprocess.Popen:
+        with open(tmp_path / log, "w") as fh:
+            return subprocess.Popen(
+                [sys.executable, "-m", "pedpnp.train", *ARGS, *extra],
+                cwd=tmp_path, env=env, stdout=fh, stderr=subprocess.STDOUT,
+            )  # fmt: skip
+
+    first = start(log="first.log")
+    last = _wait_for("outputs/*/checkpoints/last.ckpt", tmp_path, first)
+    first.kill()
+    first.wait(timeout=30)
+    out_dir = last.parents[1]
+    assert "MLflow unreachable" in (tmp_path / "first.log").read_text()
+    record = json.loads((out_dir / RUN_RECORD).read_text())
+    assert record["run_id"] is None and record["checkpoint"] == str(last.resolve())
+    assert record["config_hash"] and record["out_dir"] == str(out_dir.resolve())
+    assert (out_dir / RUN_LOCK).exists()  # a SIGKILL leaves its lock: taken over below
+    killed_at = _step(last)
+    assert 1 <= killed_at < 6
+
+    # resume while MLflow is still down, without naming the folder: found beside the new one
+    second = start("resume=true", log="second.log")
+    _wait_for_step(last, killed_at + 2, second)
+    second.kill()
+    second.wait(timeout=30)
+    text = (tmp_path / "second.log").read_text()
+    assert f"resuming the run in {out_dir} from its folder" in text, text[-3000:]
+    assert "taking over the stale lock" in text
+
+    ml.unlink()  # MLflow is back; the run still has no MLflow run: it stays offline
+    ml.mkdir()
+    third = _run_cmd(tmp_path, env, "-m", "pedpnp.train", *ARGS, f"hydra.run.dir={out_dir}",
+                     "resume=true")  # fmt: skip
+    assert third.returncode == 0, third.stdout[-4000:]
+    assert "has no MLflow run yet" in third.stdout
+    assert not any(_rows(f"sqlite:///{ml}/mlflow.db").values())  # nothing logged online
+    _assert_same_state(
+        out_dir / "checkpoints" / "last.ckpt", reference / "checkpoints" / "last.ckpt"
+    )
+    _assert_same_metrics(out_dir / "metrics.json", reference / "metrics.json")
+    assert not (out_dir / RUN_LOCK).exists()
+    assert json.loads((out_dir / RUN_RECORD).read_text())["status"] == "finished"
+    assert (out_dir / OFFLINE_LOG).is_file()
+
+    imported = _run_cmd(tmp_path, env, "-m", "pedpnp.cli.mlflow_import", str(out_dir))
+    assert imported.returncode == 0, imported.stdout
+    run_id, history = _losses(ml)  # one run, FINISHED, seed logged
+    _, ref_history = _losses(reference.parent)
+    assert sorted(history) == list(range(8))
+    for step, values in history.items():
+        assert values == ref_history[step], step
+    assert json.loads((out_dir / RUN_RECORD).read_text())["run_id"] == run_id
+    rows = _rows(f"sqlite:///{ml}/mlflow.db")
+    again = _run_cmd(tmp_path, env, "-m", "pedpnp.cli.mlflow_import", str(out_dir))
+    assert again.returncode == 0 and "0 metric values" in again.stdout, again.stdout
+    assert _rows(f"sqlite:///{ml}/mlflow.db") == rows  # the same run, nothing doubled
+
+    evaluated = _run_cmd(tmp_path, env, "-m", "pedpnp.evaluate", "scale=smoke",
+                         f"ckpt={run_id}", "log_mlflow=false", f"hydra.run.dir={tmp_path}/eval")  # fmt: skip
+    assert evaluated.returncode == 0, evaluated.stdout[-4000:]
+    assert (tmp_path / "eval" / "metrics.json").is_file()
+
+
+def _run_cmd(root: Path, env: dict[str, str], *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, *args], cwd=root, env=env, stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT, text=True, timeout=300,
+    )  # fmt: skip
+
+
+def test_a_second_live_process_in_the_run_folder_is_refused(tmp_path, cache):
+    """The review's k09: ``resume=true`` while the run is still training used to train a second
+    time into the same folder and MLflow run. Now: exit 2, one line on stderr naming the folder
+    and the PID, and nothing touched; the first run goes on (here: stopped by SIGTERM)."""
+    out = tmp_path / "run"
+    args = [a for a in ARGS if not a.startswith("trainer.max_epochs")]
+    args += ["trainer.max_epochs=50", f"hydra.run.dir={out}"]  # still training when asked
+    with open(tmp_path / "first.log", "w") as log:
+        first = subprocess.Popen(
+            [sys.executable, "-m", "pedpnp.train", *args], cwd=tmp_path,
+            env=_env(tmp_path, cache), stdout=log, stderr=subprocess.STDOUT,
+        )  # fmt: skip
+    try:
+        _wait_for("run/checkpoints/last.ckpt", tmp_path, first)
+        record = (out / RUN_RECORD).read_text()
+        before = _rows(f"sqlite:///{tmp_path}/mlflow.db")
+        second = subprocess.run(
+            [sys.executable, "-m", "pedpnp.train", *args, "resume=true"], cwd=tmp_path,
+            env=_env(tmp_path, cache), capture_output=True, text=True, timeout=300,
+        )  # fmt: skip
+        assert first.poll() is None, "the first run ended before the second was refused"
+        assert second.returncode == 2, second.stdout[-3000:] + second.stderr[-3000:]
+        lines = [x for x in second.stderr.splitlines() if x.strip()]
+        assert len(lines) == 1, second.stderr
+        assert str(out) in lines[0] and f"PID {first.pid}" in lines[0], lines[0]
+        assert (out / RUN_RECORD).read_text() == record  # the record is the first run's
+        (run_id,) = before
+        after = _rows(f"sqlite:///{tmp_path}/mlflow.db")
+        assert list(after) == [run_id]  # no second run
+        client = mlflow.MlflowClient(tracking_uri=f"sqlite:///{tmp_path}/mlflow.db")
+        assert client.get_run(run_id).info.status == "RUNNING"
+    finally:
+        first.send_signal(signal.SIGTERM)
+        first.wait(timeout=120)
+    assert first.returncode == 143
+    assert not (out / RUN_LOCK).exists()  # released on the way out
+
+
+def test_resuming_a_finished_run_says_so_and_changes_nothing(cache, reference):
+    """The review's k10: ``resume=true`` of a finished run used to re-test it and log every test
+    metric a second time. Now: one line naming the metrics, exit 0, nothing tested or logged."""
+    root = reference.parent
+    uri = f"sqlite:///{root}/mlflow.db"
+    before = _rows(uri)
+    files = {p.name: p.read_bytes() for p in (reference / "metrics.json", reference / "model.ckpt")}
+    record = (reference / RUN_RECORD).read_text()
+    t0 = time.monotonic()
+    proc = _train(root, cache, f"hydra.run.dir={reference}", "resume=true")
+    assert proc.returncode == 0, proc.stdout[-4000:]
+    said = [x for x in proc.stdout.splitlines() if "is finished" in x]
+    assert len(said) == 1 and str(reference / "metrics.json") in said[0], proc.stdout[-3000:]
+    assert "Testing" not in proc.stdout and "resuming" not in proc.stdout
+    assert _rows(uri) == before  # no metric logged again, no run added
+    client = mlflow.MlflowClient(tracking_uri=uri)
+    (run_id,) = before
+    assert client.get_run(run_id).info.status == "FINISHED"
+    assert {n: (reference / n).read_bytes() for n in files} == files
+    assert (reference / RUN_RECORD).read_text() == record
+    assert not (reference / RUN_LOCK).exists()
+    print(f"finished-run resume took {time.monotonic() - t0:.1f} s")
