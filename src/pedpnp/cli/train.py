@@ -11,19 +11,28 @@ Reliability (README, "Failure and recovery"): ``resume=true`` continues the newe
 same config (:func:`pedpnp.runs.resume.config_hash`) from its ``checkpoints/last.ckpt`` in the same
 MLflow run, with the same data order and per-step random draws (:mod:`pedpnp.training.callbacks`), so
 on CPU it ends with the metrics of an uninterrupted run. ``last.ckpt`` is written atomically every
-``ckpt_every_n_steps`` optimiser steps and after every validation. Exit status: 0 done, 2 config
-error (or nothing to resume), 3 non-finite loss under ``nan_policy=stop``, 4 a bad data file
-(named, left in place), 143 (``SIGTERM_EXIT``) stopped by SIGTERM after saving a checkpoint.
+``ckpt_every_n_steps`` optimiser steps and after every validation. The run folder's
+``pedpnp_run.json`` (written first, MLflow or not) names the config hash, the checkpoint and the
+MLflow run id, so a run that started while MLflow was unreachable resumes from its folder; the
+folder is locked while a process trains in it (``pedpnp_run.lock``); ``resume=true`` of a finished
+run says so and exits 0. Exit status: 0 done (or already finished), 2 config error (or nothing to
+resume, or the folder in use by another live process), 3 non-finite loss under
+``nan_policy=stop``, 4 a bad data file (named, left in place), 143 (``SIGTERM_EXIT``) stopped by
+SIGTERM after saving a checkpoint.
 """
 
 from __future__ import annotations
 
-import json
+import contextlib
 import logging
 import math
+import os
 import shutil
 import sys
+import time
 import warnings
+from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NoReturn
 
@@ -50,14 +59,22 @@ from pedpnp.core.paths import CONF_DIR
 from pedpnp.core.results import write_metrics
 from pedpnp.data.cache import DataFileError
 from pedpnp.runs.config_check import ConfigError, check_config, parameters
+from pedpnp.runs.logger import OFFLINE_LOG
 from pedpnp.runs.resume import (
     CONFIG_HASH_TAG,
+    FINISHED,
     OUT_DIR_TAG,
-    RUN_RECORD,
     ResumeError,
+    RunLock,
+    RunLockedError,
     config_hash,
     find_resume,
+    is_finished,
+    read_record,
+    update_record,
+    write_record,
 )
+from pedpnp.runs.sweep import sweep_job
 from pedpnp.runs.tags import run_name, run_tags
 from pedpnp.training.callbacks import (
     SIGTERM_EXIT,
@@ -103,10 +120,13 @@ def write_outputs(
         )
 
 
-def make_logger(cfg: DictConfig, out_dir: Path, run_id: str | None, cfg_hash: str) -> Any:
+def make_logger(
+    cfg: DictConfig, out_dir: Path, run_id: str | None, cfg_hash: str, offline: bool = False
+) -> Any:
     """The configured logger (``None`` without one: ``~logger``). Those that take them get the run's
     tags and name; an MLflow logger (``conf/logger/mlflow.yaml``: ResilientMLFlowLogger, training
-    goes on when MLflow is down) also its output folder and, when resuming, ``run_id``."""
+    goes on when MLflow is down) also its output folder and, when resuming, ``run_id``, or
+    ``offline=True`` for a run that has only an offline log so far."""
     if cfg.get("logger") is None:
         return None
     tags = {**run_tags(cfg), CONFIG_HASH_TAG: cfg_hash, OUT_DIR_TAG: str(out_dir.resolve())}
@@ -116,6 +136,8 @@ def make_logger(cfg: DictConfig, out_dir: Path, run_id: str | None, cfg_hash: st
         "run_id": run_id,
         "fallback_dir": str(out_dir),
     }
+    if offline:
+        extra["offline"] = True
     takes = set(parameters(get_object(cfg.logger._target_))[0])
     return instantiate(cfg.logger, **{k: v for k, v in extra.items() if k in takes})
 
@@ -143,24 +165,99 @@ def _build(cfg: DictConfig) -> tuple[L.LightningDataModule, PnPModule]:
         _exit(2, "config error: %s%s", f"{where}: " if where else "", cause)
 
 
-def _resume(cfg: DictConfig, cfg_hash: str, out_dir: Path) -> tuple[str | None, Path]:
-    """``(run_id, out_dir)`` of the run to continue under ``resume=true``, else ``(None, out_dir)``;
-    ``paths.output_dir`` is pointed at the resumed run's folder."""
+@dataclass
+class _Resumed:
+    """The run ``resume=true`` continues: its MLflow run id (``None``: it never reached MLflow),
+    folder and run record."""
+
+    run_id: str | None
+    out_dir: Path
+    record: dict[str, Any] | None
+
+
+def _resume(cfg: DictConfig, cfg_hash: str, out_dir: Path) -> _Resumed | None:
+    """The run to continue under ``resume=true`` (:func:`pedpnp.runs.resume.find_resume`), else
+    ``None``; nothing to resume exits with status 2."""
     if not cfg.get("resume", False):
-        return None, out_dir
+        return None
     uri = (cfg.get("logger") or {}).get("tracking_uri", "")
     try:
         run_id, out_dir = find_resume(cfg_hash, out_dir, uri, cfg.experiment_name)
     except ResumeError as err:
         _exit(2, "%s", err)
-    with open_dict(cfg):
-        cfg.paths.output_dir = str(out_dir)
-    log.info("resuming MLflow run %s in %s", run_id, out_dir)
-    return run_id, out_dir
+    return _Resumed(run_id, out_dir, read_record(out_dir))
 
 
-def _record(cfg: DictConfig, logger: Any, out_dir: Path, cfg_hash: str, resumed: bool) -> None:
-    """Params to the logger; on rank 0 the run record and the resolved ``config.yaml``."""
+def _say(line: str, stream: Any = sys.stdout) -> None:
+    """``line`` as it is on ``stream`` and into the run's log file."""
+    record = log.makeRecord(log.name, logging.INFO, __file__, 0, line, (), None)
+    for handler in logging.getLogger().handlers:
+        if isinstance(handler, logging.FileHandler):
+            handler.handle(record)
+    print(line, file=stream, flush=True)
+
+
+@contextlib.contextmanager
+def _locked(out_dir: Path) -> Iterator[None]:
+    """Hold ``out_dir``'s lock (:class:`pedpnp.runs.resume.RunLock`) on rank 0 (DDP ranks > 0
+    share their rank 0's folder). A live holder: one line on stderr naming the folder and its
+    PID, exit status 2."""
+    if rank_zero_only.rank != 0:
+        yield
+        return
+    lock = RunLock(out_dir)
+    try:
+        lock.acquire()
+    except RunLockedError as err:
+        _say(str(err), sys.stderr)
+        sys.exit(2)
+    try:
+        yield
+    finally:
+        lock.release()
+
+
+def _start_record(
+    cfg: DictConfig, out_dir: Path, cfg_hash: str, resumed: _Resumed | None, checkpoint: Path
+) -> None:
+    """The run record (:data:`pedpnp.runs.resume.RUN_RECORD`), written before anything else of the
+    run: config hash, folder, resume checkpoint, MLflow run id (``null`` until known), status."""
+    if rank_zero_only.rank != 0:
+        return
+    before = resumed.record if resumed is not None else None
+    logger = cfg.get("logger") or {}
+    write_record(
+        out_dir,
+        {
+            "config_hash": cfg_hash,
+            "out_dir": str(out_dir.resolve()),
+            "checkpoint": str(checkpoint.resolve()),
+            "run_id": resumed.run_id if resumed is not None else None,
+            "status": "running",
+            "tracking_uri": logger.get("tracking_uri"),
+            "experiment": cfg.get("experiment_name"),
+            "started": (before or {}).get("started") or time.time(),
+            "updated": time.time(),
+            "pid": os.getpid(),
+        },
+    )
+
+
+def _rotate_offline_log(out_dir: Path) -> None:
+    """A new run in a folder that holds an earlier run's offline log: that log is renamed, so
+    that an import never mixes two runs (import it with ``pedpnp-mlflow-import <that file>``)."""
+    old = out_dir / OFFLINE_LOG
+    if rank_zero_only.rank != 0 or not old.is_file():
+        return
+    stamp = time.strftime("%Y%m%d-%H%M%S", time.localtime(old.stat().st_mtime))
+    new = old.with_name(f"{old.stem}.{stamp}{old.suffix}")
+    old.rename(new)
+    log.warning("%s held an earlier run's offline MLflow log: renamed to %s", old, new)
+
+
+def _record(cfg: DictConfig, logger: Any, out_dir: Path, resumed: bool) -> None:
+    """Params to the logger; on rank 0 the run id into the run record and the resolved
+    ``config.yaml``."""
     mlflow = isinstance(logger, MLFlowLogger)
     if resumed and mlflow:
         logger.experiment.update_run(logger.run_id, status="RUNNING")
@@ -170,8 +267,9 @@ def _record(cfg: DictConfig, logger: Any, out_dir: Path, cfg_hash: str, resumed:
         logger.log_hyperparams(flatten(params))
     if rank_zero_only.rank != 0:  # DDP ranks > 0 (re-launched, or SLURM tasks) write nothing
         return
-    record = {"run_id": _run_id(logger), "config_hash": cfg_hash, "out_dir": str(out_dir.resolve())}
-    (out_dir / RUN_RECORD).write_text(json.dumps(record, indent=1) + "\n")
+    update_record(
+        out_dir, run_id=_run_id(logger), mlflow_offline=bool(getattr(logger, "offline", False))
+    )
     config_path = out_dir / "config.yaml"
     config_path.write_text(OmegaConf.to_yaml(cfg, resolve=True))
     if mlflow:
@@ -223,19 +321,79 @@ def _last_checkpoint(trainer: L.Trainer) -> Path:
     return Path(folder) / "last.ckpt"
 
 
+def _checkpoint_path(cfg: DictConfig, out_dir: Path) -> Path:
+    """Where the run's resume checkpoint ``last.ckpt`` goes: ResumeCheckpoint's folder, else
+    ModelCheckpoint's, else ``<out_dir>/checkpoints`` (as :func:`_last_checkpoint` finds it)."""
+    node = cfg.get("callbacks") or {}
+    for suffix in ("ResumeCheckpoint", "ModelCheckpoint"):
+        for c in node.values():
+            if c is not None and str(c.get("_target_", "")).endswith(suffix) and c.get("dirpath"):
+                return Path(str(c.dirpath)) / "last.ckpt"
+    return out_dir / "checkpoints" / "last.ckpt"
+
+
 def run(cfg: DictConfig) -> float:
-    """Fit, validate and test as ``cfg`` says; returns the best ``cfg.optimized_metric``."""
-    L.seed_everything(cfg.seed, workers=True)
-    datamodule, module = _build(cfg)
+    """Fit, validate and test as ``cfg`` says; returns the best ``cfg.optimized_metric``. The
+    output folder is locked while the run is in it; ``resume=true`` of a finished run says so and
+    returns its best value without training or testing."""
     cfg_hash = config_hash(cfg)
-    run_id, out_dir = _resume(cfg, cfg_hash, Path(HydraConfig.get().runtime.output_dir))
+    out_dir = Path(HydraConfig.get().runtime.output_dir)
+    resumed = _resume(cfg, cfg_hash, out_dir)
+    if resumed is not None:
+        out_dir = resumed.out_dir
     out_dir.mkdir(parents=True, exist_ok=True)
-    logger = make_logger(cfg, out_dir, run_id, cfg_hash)
+    with _locked(out_dir):
+        L.seed_everything(cfg.seed, workers=True)
+        if resumed is not None:
+            with open_dict(cfg):
+                cfg.paths.output_dir = str(out_dir)
+            resumed.record = read_record(out_dir)  # read again: the lock is ours now
+            if is_finished(out_dir, resumed.record):
+                return _finished(resumed)
+            if resumed.run_id is not None:
+                log.info("resuming MLflow run %s in %s", resumed.run_id, out_dir)
+            else:
+                log.info("resuming the run in %s from its folder (it has no MLflow run)", out_dir)
+        datamodule, module = _build(cfg)
+        if resumed is None:
+            _rotate_offline_log(out_dir)
+        _start_record(cfg, out_dir, cfg_hash, resumed, _checkpoint_path(cfg, out_dir))
+        run_id = resumed.run_id if resumed is not None else None
+        offline = resumed is not None and run_id is None and (out_dir / OFFLINE_LOG).is_file()
+        logger = make_logger(cfg, out_dir, run_id, cfg_hash, offline=offline)
+        try:
+            return _run_logged(cfg, datamodule, module, logger, out_dir, resumed is not None)
+        except BaseException as err:  # every way out ends the run, then re-raised
+            _end_failed_run(logger, err)
+            _mark_ended(out_dir, err)
+            raise
+
+
+def _finished(resumed: _Resumed) -> float:
+    """``resume=true`` of a finished run: one line saying so and where its metrics are; returns
+    its best ``optimized_metric`` (NaN when the record lacks it)."""
+    out, record = resumed.out_dir, resumed.record or {}
+    run_id = record.get("run_id") or resumed.run_id
+    which = f" (MLflow run {run_id})" if run_id and record.get("tracking_uri") else ""
+    _say(
+        f"resume=true: the run in {out}{which} is finished, nothing to resume; its test metrics "
+        f"are in {out / 'metrics.json'}, its tested checkpoint is {out / 'model.ckpt'}"
+    )
+    best = record.get("best")
+    return float(best) if isinstance(best, int | float) else float("nan")
+
+
+def _mark_ended(out_dir: Path, err: BaseException) -> None:
+    """The run record's status after ``err`` (``failed``; ``killed`` for Ctrl-C); a clean
+    ``sys.exit(0)`` leaves it."""
+    if rank_zero_only.rank != 0 or (isinstance(err, SystemExit) and err.code in (0, None)):
+        return
+    status = "killed" if isinstance(err, KeyboardInterrupt) else "failed"
+    code = err.code if isinstance(err, SystemExit) else None
     try:
-        return _run_logged(cfg, datamodule, module, logger, out_dir, cfg_hash, run_id)
-    except BaseException as err:  # every way out ends the run, then re-raised
-        _end_failed_run(logger, err)
-        raise
+        update_record(out_dir, status=status, exit_status=code, error=type(err).__name__)
+    except OSError as fail:  # never hide the original error
+        log.warning("could not update the run record: %s", fail)
 
 
 def _end_failed_run(logger: Any, err: BaseException) -> None:
@@ -257,11 +415,10 @@ def _run_logged(
     module: PnPModule,
     logger: Any,
     out_dir: Path,
-    cfg_hash: str,
-    run_id: str | None,
+    resumed: bool,
 ) -> float:
     """:func:`run` once the logger exists: record, fit, test, write the outputs."""
-    _record(cfg, logger, out_dir, cfg_hash, resumed=run_id is not None)
+    _record(cfg, logger, out_dir, resumed)
     trainer = instantiate(
         cfg.trainer,
         logger=logger if logger is not None else False,
@@ -269,7 +426,7 @@ def _run_logged(
         plugins=[AtomicCheckpointIO()],
     )
     ckpt_path, last = None, _last_checkpoint(trainer)
-    if run_id is not None:
+    if resumed:
         if last.is_file():
             ckpt_path = str(last)
         else:
@@ -285,16 +442,19 @@ def _run_logged(
     except SIGTERMException:
         log.warning("SIGTERM during test; rerun with resume=true to test again")
         sys.exit(SIGTERM_EXIT)
-    if trainer.is_global_zero:
-        write_outputs(out_dir, checkpoint, module, _run_id(logger))
     value = float(best) if best is not None else float("nan")
     if math.isnan(value):
         value = float(trainer.callback_metrics.get(cfg.optimized_metric, float("nan")))
+    if trainer.is_global_zero:
+        write_outputs(out_dir, checkpoint, module, _run_id(logger))
+        best_value = None if math.isnan(value) else value
+        update_record(out_dir, status=FINISHED, best=best_value, exit_status=0, error=None)
     log.info("%s = %.4f (run %s)", cfg.optimized_metric, value, _run_id(logger))
     return value
 
 
 @hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="config")
+@sweep_job  # under -m: a failing job is recorded, the sweep goes on (pedpnp.runs.sweep)
 def main(cfg: DictConfig) -> float:
     try:
         check_config(cfg)
@@ -357,7 +517,32 @@ def cli() -> None:
         except ConfigError as err:
             print(f"config error: {err}", file=sys.stderr)
             sys.exit(2)
+    elif all(a in ("-m", "--multirun") for a in args if a.startswith("-")):
+        check_multirun([a for a in args if not a.startswith("-")])
     main()
+
+
+def check_multirun(args: list[str]) -> None:
+    """A multirun's composition errors exit 2 with one ``config error:`` line before its parent
+    run or any job exists: the command line without its swept values (what Hydra composes
+    first), then each swept value on top of it. (A swept value that composes but fails in its
+    job is that job's failure: recorded, and the sweep goes on; :mod:`pedpnp.runs.sweep`.)"""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    try:
+        parsed = OverridesParser.create().parse_overrides(args)
+        fixed = [o.input_line for o in parsed if not o.is_sweep_override()]
+        points: list[list[str]] = [[]]
+        for o in parsed:  # Optuna's interval() sweeps are not enumerable; hydra.* is not swept
+            if o.is_hydra_override() or not (o.is_choice_sweep() or o.is_range_sweep()):
+                continue
+            points += [[f"{o.get_key_element()}={v}"] for v in o.sweep_string_iterator()]
+        for point in points:
+            with initialize_config_dir(version_base="1.3", config_dir=str(CONF_DIR)):
+                compose("config", overrides=fixed + point, return_hydra_config=True)
+    except (ConfigCompositionException, MissingConfigException, OverrideParseException) as err:
+        print(f"config error: {composition_message(err, args)}", file=sys.stderr)
+        sys.exit(2)
 
 
 def composition_message(err: Exception, args: list[str]) -> str:

@@ -52,9 +52,10 @@ def test_every_named_experiment_exists(where: str, names: list[str]) -> None:
 def test_table_sweeps_are_their_tables_rows() -> None:
     swept = _swept()
     for name in ("ablation", "lambdas", "scheduled_sampling"):
-        rows = [r.experiments[0] for r in spec.table(name).rows]
+        rows = [r.experiments[0] for r in spec.table(name).rows if r.motion_from is None]
         assert sorted(swept[name]) == sorted(rows), name
-    assert sorted(swept["baselines"]) == sorted(r.experiments[0] for r in spec.table("main").rows)
+    main = spec.table("main").rows
+    assert sorted(swept["baselines"]) == sorted(r.experiments[0] for r in main if not r.motion_from)
 
 
 def test_experiments_compose_distinct_and_match_their_rows() -> None:
