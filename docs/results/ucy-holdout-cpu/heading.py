@@ -1,9 +1,10 @@
 """Heading error of the detections a motion head sees: is the actor frame aligned with the motion?
 
-    python docs/results/ucy-holdout-cpu/heading.py <sweep folder>...
+    python docs/results/ucy-holdout-cpu/heading.py <sweep or run folder>...
 
-For every finished job of a ``+sweep=ucy_holdout`` folder, the checkpoint's detections at its
-operating point on its held-out file, matched to the truth as the metrics match them; per true
+For every finished run (a folder with ``model.ckpt`` and ``.hydra/overrides.yaml``: a sweep's
+jobs, or one run's folder), the checkpoint's detections at its operating point on the test split
+its own overrides compose (UCY: its held-out file), matched to the truth as the metrics match them; per true
 positive whose pedestrian moves (labelled speed >= 0.5 m/s) the absolute heading error
 ``|wrap(detected - true heading)|`` (the true heading is the direction of motion). Prints one
 line per job: median error, share within 30 degrees, share beyond 150 (flipped), and n; a heading
@@ -12,7 +13,6 @@ that carries no direction has median 90 and 1/6 within 30.
 
 from __future__ import annotations
 
-import math
 import sys
 from pathlib import Path
 
@@ -28,12 +28,13 @@ from pedpnp.training.module import PnPModule
 
 
 def heading_errors(job: Path) -> tuple[str, str, torch.Tensor]:
-    """``(experiment, held-out file, errors in degrees)`` of one sweep job."""
+    """``(experiment or model, held-out file or data, errors in degrees)`` of one run folder."""
     overrides = yaml.safe_load((job / ".hydra" / "overrides.yaml").read_text())
-    opts = dict(o.lstrip("+").split("=", 1) for o in overrides if o.startswith("+"))
+    task = [o for o in overrides if not o.lstrip("+").startswith(("hydra.", "sweep="))]
+    opts = dict(o.lstrip("+").split("=", 1) for o in task)
     module = PnPModule.load_from_checkpoint(job / "model.ckpt", map_location="cpu").eval()
     with initialize_config_dir(version_base="1.3", config_dir=str(CONF_DIR)):
-        cfg = compose("config", overrides=["data=ucy", "scale=cpu", f"+holdout={opts['holdout']}"])
+        cfg = compose("config", overrides=task)
     dm = instantiate(cfg.data)
     dm.prepare_data()
     dm.setup("test")
@@ -47,7 +48,8 @@ def heading_errors(job: Path) -> tuple[str, str, torch.Tensor]:
             moving = speed >= 0.5
             err = wrap_angle(det.boxes[tp, 2] - batch.gt_boxes[gt[tp], 2]).abs()
             errs.append(torch.rad2deg(err[moving]))
-    return opts["experiment"], opts["holdout"], torch.cat(errs)
+    name = opts.get("experiment", opts.get("model", "sagnn"))
+    return name, opts.get("holdout", opts.get("data", "simtown")), torch.cat(errs)
 
 
 def main() -> None:
@@ -56,7 +58,9 @@ def main() -> None:
     )
     print("|---|---|---|---|---|---|")
     for folder in sys.argv[1:]:
-        for job in sorted(p for p in Path(folder).iterdir() if (p / "model.ckpt").is_file()):
+        root = Path(folder)
+        jobs = [root] if (root / "model.ckpt").is_file() else sorted(root.iterdir())
+        for job in (j for j in jobs if (j / "model.ckpt").is_file()):
             exp, fold, e = heading_errors(job)
             if not e.numel():
                 print(f"| {exp} | {fold} | 0 | n/a | n/a | n/a |")

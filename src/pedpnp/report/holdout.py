@@ -149,7 +149,7 @@ def _label(exp: str) -> str:
 def _mean_sd(values: dict[int, float], digits: int = 2) -> str:
     finite = [v for v in values.values() if math.isfinite(v)]
     if not finite:
-        return "n/a"
+        return "—"
     text = _fmt(statistics.mean(finite), digits)
     if len(finite) > 1:
         text += f" ± {_fmt(statistics.stdev(finite), digits)}"
@@ -176,10 +176,11 @@ def render_markdown(h: Holdout) -> str:
             cells = [_mean_sd(h.series(source, exp, c.key), c.digits) for c in COLUMNS]
             summary.append([pattern.format(_label(exp)), str(n), *cells])
         for source, name in (("cv", "CV"), ("stationary", "stationary")):
-            cells = [
-                compare(h.series("model", exp, c.key), h.series(source, exp, c.key)).format()
-                for c in COLUMNS
-            ]
+            cells = []
+            for c in COLUMNS:
+                ref = h.series(source, exp, c.key)
+                has = any(math.isfinite(v) for v in ref.values())
+                cells.append(compare(h.series("model", exp, c.key), ref).format() if has else "—")
             tests.append([f"{_label(exp)} − {name}", *cells])
     parts = [
         "## Leave-one-file-out motion forecasting on recorded tracks",
