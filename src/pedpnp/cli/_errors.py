@@ -1,4 +1,5 @@
-"""Exit statuses shared by the CLIs: a bad data file exits with :data:`DATA_ERROR_EXIT` and one line.
+"""Exit statuses shared by the CLIs: a bad data file exits with :data:`DATA_ERROR_EXIT` and one line,
+a bad config value with :data:`CONFIG_ERROR_EXIT` and one line.
 
 ``train``, ``simulate`` and ``evaluate`` turn a :class:`~pedpnp.data.cache.DataFileError` (a
 truncated cache file, a malformed source row, any nuScenes reader error), raised directly or by a
@@ -9,10 +10,13 @@ traceback; the message names the file and the record) and exit status 4.
 from __future__ import annotations
 
 import logging
+import re
 import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
-from typing import NoReturn
+from typing import Any, NoReturn
+
+from omegaconf import DictConfig, OmegaConf
 
 from pedpnp.data.cache import DataFileError
 
@@ -20,6 +24,8 @@ log = logging.getLogger(__name__)
 
 #: Exit status of a bad data file (README, "Failure and recovery").
 DATA_ERROR_EXIT = 4
+#: Exit status of a bad config value (docs/reliability.md).
+CONFIG_ERROR_EXIT = 2
 
 
 def data_error(err: BaseException) -> DataFileError | None:
@@ -54,3 +60,69 @@ def data_errors_exit() -> Iterator[None]:
         if found is None:
             raise
         exit_data_error(found)
+
+
+def _to_log_file(line: str, level: int = logging.ERROR) -> None:
+    """``line`` into the run's log file(s) only (Hydra's console handler writes to stdout)."""
+    record = log.makeRecord(log.name, level, __file__, 0, line, (), None)
+    for handler in logging.getLogger().handlers:
+        if isinstance(handler, logging.FileHandler):
+            handler.handle(record)
+
+
+def exit_config_error(message: str) -> NoReturn:
+    """``config error: <message>`` as one line on stderr (and into the run's log file), exit
+    status :data:`CONFIG_ERROR_EXIT`."""
+    line = "config error: " + " ".join(str(message).split())
+    _to_log_file(line)
+    print(line, file=sys.stderr, flush=True)
+    sys.exit(CONFIG_ERROR_EXIT)
+
+
+_DOTTED = re.compile(r"^[A-Za-z_]\w*(\.\w+)+\b")
+_CLASS_FIELD = re.compile(r"^(\w+): (\w+)\b")
+
+
+def _find_target_key(node: Any, cls: str, field: str, prefix: str = "") -> str | None:
+    """The dotted key of ``field`` in the first node of ``node`` whose ``_target_`` is class
+    ``cls`` (depth first), else None."""
+    if not isinstance(node, DictConfig):
+        return None
+    target = node.get("_target_") if "_target_" in node else None
+    if isinstance(target, str) and target.rsplit(".", 1)[-1] == cls and field in node:
+        return f"{prefix}{field}"
+    for key in node:
+        if str(key) == "hydra":
+            continue
+        child = OmegaConf.select(node, str(key), throw_on_resolution_failure=False)
+        found = _find_target_key(child, cls, field, f"{prefix}{key}.")
+        if found:
+            return found
+    return None
+
+
+def constructor_error_message(err: BaseException, cfg: DictConfig, overrides: list[str]) -> str:
+    """One line for a value a constructor refused (``ValueError``), naming the config key and its
+    value: the message itself when it starts with a dotted key (``data.history_steps=-3: ...``);
+    else the key of a ``<Class>: <field> ...`` message (the node whose ``_target_`` is that
+    class), else the command-line override whose last part the message names as a word."""
+    text = " ".join(str(err).split())
+    if _DOTTED.match(text):
+        return text
+    key = None
+    found = _CLASS_FIELD.match(text)
+    if found:
+        key = _find_target_key(cfg, found.group(1), found.group(2))
+    if key is None:
+        for arg in overrides:
+            name = arg.split("=", 1)[0].lstrip("+~")
+            usable = "=" in arg and "." in name and not name.startswith("hydra.")
+            if usable and re.search(rf"\b{re.escape(name.rsplit('.', 1)[-1])}\b", text):
+                key = name
+                break
+    if key is None:
+        return text
+    value = OmegaConf.select(cfg, key, throw_on_resolution_failure=False)
+    if OmegaConf.is_config(value):
+        value = OmegaConf.to_container(value, resolve=True)
+    return f"{key} = {value!r}: {text}"

@@ -54,15 +54,22 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
-from pedpnp.cli._errors import data_errors_exit
+from pedpnp.cli._errors import data_errors_exit, exit_config_error
 from pedpnp.core.paths import CONF_DIR
 from pedpnp.core.results import write_curves, write_metrics
+from pedpnp.data.cache import DataFileError
 from pedpnp.training.callbacks import FigureLogger, StepSeeds
 from pedpnp.training.checkpoint import HPARAMS_KEY, is_legacy, upgrade_state
 from pedpnp.training.module import PnPModule, metrics_meta
 from pedpnp.viz.plots import evaluation_figures, save_figures
 
 log = logging.getLogger(__name__)
+
+
+class EvaluateConfigError(ValueError):
+    """A ``ckpt=`` that names no checkpoint, or a checkpoint that does not fit the configured
+    data: exit status 2 and one ``config error:`` line."""
+
 
 #: ``detection`` keys that are architecture: always the checkpoint's
 ARCHITECTURE_DETECTION_KEYS = ("header_width",)
@@ -91,21 +98,26 @@ def resolve_checkpoint(cfg: DictConfig, work: Path) -> tuple[Path, str | None, P
         found = [d / "config.yaml" for d in (here, here.parent) if (d / "config.yaml").is_file()]
         return path, None, found[0] if found else None
     if path.suffix == ".ckpt" or "/" in ckpt:
-        raise FileNotFoundError(f"evaluate: checkpoint {ckpt!r} does not exist")
+        raise EvaluateConfigError(
+            f"ckpt = {ckpt!r}: no such file; allowed: a checkpoint file or an MLflow run id"
+        )
     import mlflow
 
     client = _client(cfg)
     try:
         client.get_run(ckpt)
     except Exception as err:  # MLflow raises its own exception types
-        raise ValueError(
-            f"evaluate: {ckpt!r} is neither a checkpoint file nor a run id in "
-            f"{cfg.logger.tracking_uri}"
+        raise EvaluateConfigError(
+            f"ckpt = {ckpt!r}: neither a checkpoint file nor a run id in "
+            f"{cfg.logger.tracking_uri}; allowed: a checkpoint file or an MLflow run id"
         ) from err
     files = _walk(client, ckpt)
     ckpts = sorted(f for f in files if f.endswith(".ckpt"))
     if not ckpts:
-        raise FileNotFoundError(f"evaluate: run {ckpt} has no .ckpt artifact")
+        raise EvaluateConfigError(
+            f"ckpt = {ckpt!r}: MLflow run {ckpt} has no .ckpt artifact; pass the checkpoint "
+            "file of its output folder (e.g. <out>/model.ckpt) instead"
+        )
     last = [f for f in ckpts if Path(f).name == "last.ckpt"]
     best = [f for f in ckpts if Path(f).name != "last.ckpt"]
     chosen = (last or best)[0] if cfg.ckpt_select == "last" else (best or last)[-1]
@@ -130,7 +142,16 @@ def current_checkpoint(
     """``(path, hyper-parameters)`` of ``ckpt_path``, or for a legacy checkpoint of its upgrade
     (written into ``work``) made with the training run's ``train_cfg`` (see
     :mod:`pedpnp.training.checkpoint`)."""
-    checkpoint = torch.load(ckpt_path, map_location="cpu", weights_only=False)  # our own file
+    try:
+        checkpoint = torch.load(ckpt_path, map_location="cpu", weights_only=False)  # our own file
+    except Exception as err:  # truncated, not a torch file, a pickle of something else
+        text = " ".join(str(err).split())[:300]
+        raise DataFileError(
+            f"{ckpt_path}: not a readable checkpoint ({type(err).__name__}: {text}); pass a "
+            "checkpoint written by pedpnp.train (<out>/model.ckpt or <out>/checkpoints/*.ckpt)"
+        ) from err
+    if not isinstance(checkpoint, dict) or "state_dict" not in checkpoint:
+        raise DataFileError(f"{ckpt_path}: not a Lightning checkpoint (no state_dict)")
     if not is_legacy(checkpoint):
         return ckpt_path, checkpoint[HPARAMS_KEY]
     if train_cfg is None:
@@ -177,7 +198,7 @@ def check_fits(module: PnPModule, datamodule: Any) -> None:
     }
     bad = [f"{name}: checkpoint {a}, data {b}" for name, (a, b) in pairs.items() if a != b]
     if bad:
-        raise ValueError(
+        raise EvaluateConfigError(
             "evaluate: the checkpoint does not fit the configured data ("
             + "; ".join(bad)
             + "); pass the training run's data overrides (e.g. scale=smoke)"
@@ -283,8 +304,20 @@ def quote_ckpt_arg(argv: list[str]) -> list[str]:
 
 @hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="evaluate")
 def _main(cfg: DictConfig) -> None:
-    with data_errors_exit():
-        evaluate(cfg)
+    """Exit statuses: 2 a config error (no ``ckpt=``, one that names no checkpoint, a checkpoint
+    that does not fit the data), 4 a bad data or checkpoint file, 1 anything else (one
+    paragraph; the traceback in the log file)."""
+    from pedpnp.cli.train import _exit_failed
+
+    if OmegaConf.is_missing(cfg, "ckpt"):
+        exit_config_error("ckpt = ???: missing; allowed: ckpt=<checkpoint file or MLflow run id>")
+    try:
+        with data_errors_exit():
+            evaluate(cfg)
+    except EvaluateConfigError as err:
+        exit_config_error(str(err))
+    except Exception as err:  # unmapped failures: one paragraph, status 1
+        _exit_failed(err)
 
 
 def main() -> None:

@@ -14,7 +14,9 @@ Extra keys (no ``+`` needed; they are not part of the training config):
 * ``workers=N``: generation worker processes.
 
 A bad data file (a truncated cache file, a malformed source row, any nuScenes reader error) exits
-with status 4 and one line on stderr naming the file (:mod:`pedpnp.cli._errors`).
+with status 4 and one line on stderr naming the file (:mod:`pedpnp.cli._errors`). A bad config
+(what ``pedpnp.train`` refuses, a value a constructor refuses, ``workers`` not an int >= 1) exits
+with status 2 and one ``config error:`` line on stderr, before anything is generated.
 
 Examples::
 
@@ -29,11 +31,24 @@ import sys
 from pathlib import Path
 
 import hydra
+from hydra import compose, initialize_config_dir
 from hydra.core.hydra_config import HydraConfig
+from hydra.errors import (
+    ConfigCompositionException,
+    InstantiationException,
+    MissingConfigException,
+    OverrideParseException,
+)
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
-from pedpnp.cli._errors import data_errors_exit
+from pedpnp.cli._errors import (
+    constructor_error_message,
+    data_error,
+    data_errors_exit,
+    exit_config_error,
+    exit_data_error,
+)
 from pedpnp.core.paths import CONF_DIR
 
 _EXTRA = ("report", "png", "workers")
@@ -73,10 +88,43 @@ def run(cfg: DictConfig) -> dict:
 def _main(cfg: DictConfig) -> None:
     OmegaConf.set_struct(cfg, False)
     with data_errors_exit():
-        run(cfg)
+        try:
+            run(cfg)
+        except (ValueError, InstantiationException) as err:  # a constructor refused a value
+            if (bad := data_error(err)) is not None:
+                exit_data_error(bad)
+            cause = err.__cause__ if isinstance(err, InstantiationException) else err
+            overrides = list(HydraConfig.get().overrides.task)
+            exit_config_error(constructor_error_message(cause or err, cfg, overrides))
+
+
+def check_args(args: list[str]) -> None:
+    """The checks ``pedpnp.train`` runs before anything starts (composition and
+    :func:`pedpnp.runs.config_check.check_config`), and ``workers``: exit status 2 with one
+    ``config error:`` line on stderr. Multiruns are left to Hydra."""
+    from pedpnp.cli.train import composition_message
+    from pedpnp.runs.config_check import ConfigError, check_config
+
+    if any(a.startswith("-") for a in args):
+        return
+    extras = {a.split("=", 1)[0].lstrip("+"): a.split("=", 1)[1] for a in args if "=" in a}
+    extras = {k: v for k, v in extras.items() if k in _EXTRA}
+    rest = [a for a in args if a.split("=", 1)[0].lstrip("+") not in _EXTRA]
+    try:
+        with initialize_config_dir(version_base="1.3", config_dir=str(CONF_DIR)):
+            cfg = compose("config", overrides=rest, return_hydra_config=True)
+        check_config(cfg)
+    except (ConfigCompositionException, MissingConfigException, OverrideParseException) as err:
+        exit_config_error(composition_message(err, rest))
+    except ConfigError as err:
+        exit_config_error(str(err))
+    workers = extras.get("workers")
+    if workers is not None and not (workers.isdigit() and int(workers) >= 1):
+        exit_config_error(f"workers = {workers!r}: expected an int >= 1 (generation processes)")
 
 
 def main() -> None:
+    check_args(sys.argv[1:])
     sys.argv = [sys.argv[0], *_plus_extras(sys.argv[1:])]
     _main()
 

@@ -53,7 +53,12 @@ from lightning.pytorch.utilities import rank_zero_only
 from lightning.pytorch.utilities.exceptions import SIGTERMException
 from omegaconf import DictConfig, OmegaConf, open_dict
 
-from pedpnp.cli._errors import data_error, exit_data_error
+from pedpnp.cli._errors import (
+    constructor_error_message,
+    data_error,
+    exit_config_error,
+    exit_data_error,
+)
 from pedpnp.core.io import atomic_write
 from pedpnp.core.paths import CONF_DIR
 from pedpnp.core.results import write_metrics
@@ -154,15 +159,24 @@ def _exit(status: int, msg: str, *args: Any) -> NoReturn:
 
 
 def _build(cfg: DictConfig) -> tuple[L.LightningDataModule, PnPModule]:
-    """:func:`pedpnp.training.factory.build`; a value a constructor refuses exits with status 2."""
+    """:func:`pedpnp.training.factory.build`; a value a constructor refuses exits with status 2
+    and one ``config error:`` line on stderr naming the config key, its value and what is
+    allowed (:func:`pedpnp.cli._errors.constructor_error_message`)."""
     try:
         return build(cfg)
     except (ValueError, InstantiationException) as err:  # constructors validate their ranges
         if (bad := data_error(err)) is not None:  # a data file the constructor read: status 4
             exit_data_error(bad)
         cause = err.__cause__ if isinstance(err, InstantiationException) and err.__cause__ else err
+        try:
+            overrides = list(HydraConfig.get().overrides.task)
+        except ValueError:  # not under Hydra
+            overrides = []
+        message = constructor_error_message(cause, cfg, overrides)
         where = getattr(err, "full_key", None)
-        _exit(2, "config error: %s%s", f"{where}: " if where else "", cause)
+        if where and message == " ".join(str(cause).split()):  # no key found: Hydra's node
+            message = f"{where}: {message}"
+        exit_config_error(message)
 
 
 @dataclass
@@ -301,6 +315,15 @@ def _fit(trainer: L.Trainer, module: PnPModule, datamodule: Any, ckpt_path: str 
         )
     except DataFileError as err:  # a truncated / corrupt cache file, a malformed source row
         exit_data_error(err)
+    except (FileExistsError, NotADirectoryError, IsADirectoryError) as err:
+        if not err.filename:  # only a path conflict in the data cache is a data error
+            raise
+        exit_data_error(
+            DataFileError(
+                f"{err.filename}: {err.strerror} (a file where the data cache needs a folder, or "
+                "the reverse); move or delete it to have it regenerated"
+            )
+        )
     except SIGTERMException:
         log.warning(
             "SIGTERM: stopped at global step %d; %s holds the last checkpoint; continue with the "
@@ -343,7 +366,8 @@ def run(cfg: DictConfig) -> float:
         out_dir = resumed.out_dir
     out_dir.mkdir(parents=True, exist_ok=True)
     with _locked(out_dir):
-        L.seed_everything(cfg.seed, workers=True)
+        L.seed_everything(cfg.seed, workers=True, verbose=False)  # stderr: errors only
+        log.info("seed %d", cfg.seed)
         if resumed is not None:
             with open_dict(cfg):
                 cfg.paths.output_dir = str(out_dir)
@@ -434,6 +458,15 @@ def _run_logged(
     if getattr(datamodule, "resumable_order", False):  # EpochSampler restores mid-epoch order
         warnings.filterwarnings("ignore", message=".*resuming from a checkpoint that ended before")
     _fit(trainer, module, datamodule, ckpt_path)
+    skipped = int(getattr(module, "skipped_steps", 0))
+    if skipped and skipped >= trainer.global_step:  # nan_policy=skip dropped every update
+        _exit(
+            3,
+            "non-finite loss: nan_policy=skip skipped all %d training steps, the network was "
+            "never updated (its weights are the initial ones; nothing is tested); fix the cause "
+            "(see the warnings above)",
+            skipped,
+        )
     checkpoint = trainer.checkpoint_callback
     best = getattr(checkpoint, "best_model_score", None)
     ckpt = "best" if getattr(checkpoint, "best_model_path", "") else None
@@ -511,6 +544,7 @@ def cli() -> None:
             with initialize_config_dir(version_base="1.3", config_dir=str(CONF_DIR)):
                 cfg = compose("config", overrides=args, return_hydra_config=True)
             check_config(cfg)  # the same check main() runs: its one line goes to stderr here
+            check_run_dir(args)
         except (ConfigCompositionException, MissingConfigException, OverrideParseException) as err:
             print(f"config error: {composition_message(err, args)}", file=sys.stderr)
             sys.exit(2)
@@ -520,6 +554,34 @@ def cli() -> None:
     elif all(a in ("-m", "--multirun") for a in args if a.startswith("-")):
         check_multirun([a for a in args if not a.startswith("-")])
     main()
+
+
+def check_run_dir(args: list[str]) -> None:
+    """An explicit ``hydra.run.dir=<dir>`` must be a folder this process can create and write in
+    (else Hydra fails with a traceback when it sets up the run's log file): a temporary folder is
+    made and removed in ``<dir>``, or in its nearest existing parent. Raises :class:`ConfigError`."""
+    import tempfile
+
+    from pedpnp.runs.schema import fail
+
+    given = [a.split("=", 1)[1] for a in args if a.split("=", 1)[0].lstrip("+") == "hydra.run.dir"]
+    if not given or not given[-1]:
+        return
+    folder = Path(given[-1].strip("'\""))
+    probe = folder
+    while not probe.exists() and probe != probe.parent:
+        probe = probe.parent
+    try:
+        if not probe.is_dir():
+            raise NotADirectoryError(f"{probe} is not a folder")
+        Path(tempfile.mkdtemp(prefix=".pedpnp-probe-", dir=probe)).rmdir()
+    except OSError as err:
+        fail(
+            "hydra.run.dir",
+            str(folder),
+            f"cannot create or write the run folder there ({type(err).__name__}: {err}); "
+            "allowed: a folder this user can write in",
+        )
 
 
 def check_multirun(args: list[str]) -> None:

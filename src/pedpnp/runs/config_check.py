@@ -64,6 +64,13 @@ def _type_ok(value: Any, want: Any) -> bool:
 
 
 def _describe(want: Any) -> str:
+    """``int``, ``int or null`` (for ``Optional[int]``), ``int or str``, ..."""
+    origin = typing.get_origin(want)
+    if origin is typing.Union or str(origin) == "<class 'types.UnionType'>":
+        names = [_describe(a) for a in typing.get_args(want) if a is not type(None)]
+        if type(None) in typing.get_args(want):
+            names.append("null")
+        return " or ".join(names)
     return getattr(want, "__name__", str(want)).replace("typing.", "")
 
 
@@ -152,6 +159,7 @@ def check_config(cfg: DictConfig, choices: Mapping[str, Any] | None = None) -> N
                 cfg.data.voxel[name],
                 "unknown key; allowed: z_min, z_max, z_res",
             )
+    _check_run_scalars(cfg)
     _check_loss(cfg.loss)
     _check_data(cfg.data)
     _check_model(cfg.model, _choices(cfg) if choices is None else choices)
@@ -171,6 +179,21 @@ def _choices(cfg: DictConfig) -> Mapping[str, Any]:
     return {}
 
 
+#: ``seed_everything``'s range (numpy's).
+SEED_MAX = 2**32 - 1
+
+
+def _check_run_scalars(cfg: DictConfig) -> None:
+    """``seed`` within numpy's range; ``experiment_name`` a non-empty name (MLflow refuses
+    ``''``, which would otherwise read as an outage and send the run offline)."""
+    seed = cfg.get("seed")
+    if isinstance(seed, int) and not isinstance(seed, bool) and not 0 <= seed <= SEED_MAX:
+        _fail("seed", seed, f"expected an int in [0, {SEED_MAX}]")
+    name = cfg.get("experiment_name")
+    if name is not None and (not isinstance(name, str) or not name.strip()):
+        _fail("experiment_name", name, "expected a non-empty MLflow experiment name")
+
+
 def _int_at_least(key: str, value: Any, low: int, allowed: str) -> None:
     """``value`` must be an int >= ``low`` (``None`` passes: the class's default)."""
     if value is None:
@@ -186,6 +209,19 @@ def _check_data(data: DictConfig) -> None:
         "data.num_workers", data.get("num_workers"), 0, "expected an int >= 0 (0: main process)"
     )
     _int_at_least("data.generate_workers", data.get("generate_workers"), 1, "expected an int >= 1")
+    cache = data.get("cache_dir")
+    if isinstance(cache, str) and cache:
+        from pathlib import Path
+
+        probe = Path(cache)
+        while not probe.exists() and probe != probe.parent:
+            probe = probe.parent
+        if probe.exists() and not probe.is_dir():
+            _fail(
+                "data.cache_dir",
+                cache,
+                f"{probe} is a file; allowed: a folder (created if missing)",
+            )
 
 
 #: The switches that define the SA-GNN ablations (``conf/model/{fcn,...,sagnn}.yaml``).
