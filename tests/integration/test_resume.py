@@ -417,3 +417,82 @@ def test_resuming_a_finished_run_says_so_and_changes_nothing(cache, reference):
     assert (reference / RUN_RECORD).read_text() == record
     assert not (reference / RUN_LOCK).exists()
     print(f"finished-run resume took {time.monotonic() - t0:.1f} s")
+
+
+#: ``python -c`` with this: ``pedpnp.train`` with one more callback, which SIGKILLs the process
+#: at its first test batch (a deterministic "kill during test", as test_failures.py injects).
+KILL_IN_TEST = (
+    "import os, signal, sys\n"
+    "import lightning as L\n"
+    "import pedpnp.cli.train as t\n"
+    "class KillInTest(L.Callback):\n"
+    "    def on_test_batch_start(self, *args, **kwargs):\n"
+    "        os.kill(os.getpid(), signal.SIGKILL)\n"
+    "make = t.make_callbacks\n"
+    "t.make_callbacks = lambda cfg: [*make(cfg), KillInTest()]\n"
+    "sys.argv = ['train', *sys.argv[1:]]\n"
+    "t.cli()\n"
+)
+SMOKE = ["scale=smoke", "trainer.max_epochs=1", "trainer.enable_progress_bar=false"]
+
+
+def _smoke(root: Path, cache: Path, *extra: str, code: str | None = None):
+    head = [sys.executable, "-c", code] if code else [sys.executable, "-m", "pedpnp.train"]
+    return subprocess.run(
+        [*head, *SMOKE, *extra], cwd=root, env=run_env(root, cache, OMP_NUM_THREADS="1"),
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+
+
+def _status(root: Path) -> str:
+    client = mlflow.MlflowClient(tracking_uri=f"sqlite:///{root}/mlflow.db")
+    (run,) = client.search_runs([client.get_experiment_by_name("pedpnp").experiment_id])
+    return run.info.status
+
+
+@pytest.mark.slow  # three smoke runs and a refused resume: 36 s on the loaded 2-core machine
+def test_kill_during_test_leaves_running_and_an_unreadable_last_ckpt_falls_back(tmp_path, cache):
+    """k04: a run SIGKILLed during its test phase was already FINISHED in MLflow (Lightning ends
+    the run after ``fit``); now it is RUNNING, with no metrics.json, and resumable. r03: its
+    ``last.ckpt`` cut in half, ``resume=true`` exits 4 with one line naming it while no checkpoint
+    of the folder is readable (nothing changed), else warns once and resumes from the newest
+    readable one (the epoch checkpoint), keeping the bad file; the run then ends FINISHED."""
+    out = tmp_path / "run"
+    proc = _smoke(tmp_path, cache, f"hydra.run.dir={out}", code=KILL_IN_TEST)
+    assert proc.returncode == -signal.SIGKILL, (proc.stdout + proc.stderr)[-4000:]
+    assert _status(tmp_path) == "RUNNING"  # k04: not FINISHED without test metrics
+    assert not (out / "metrics.json").exists()
+    assert json.loads((out / RUN_RECORD).read_text())["status"] == "running"
+
+    ckpts = out / "checkpoints"
+    last = ckpts / "last.ckpt"
+    others = sorted(p for p in ckpts.glob("*.ckpt") if p != last)
+    assert others, sorted(ckpts.iterdir())  # ModelCheckpoint's epoch checkpoint
+    saved = {p: p.read_bytes() for p in others}
+    last.write_bytes(last.read_bytes()[: last.stat().st_size // 2])
+    for p in others:
+        p.write_bytes(saved[p][: len(saved[p]) // 2])
+    before = {p.name: p.read_bytes() for p in ckpts.iterdir()}
+    proc = _smoke(tmp_path, cache, f"hydra.run.dir={out}", "resume=true")
+    assert proc.returncode == 4, (proc.stdout + proc.stderr)[-4000:]
+    lines = [x for x in proc.stderr.splitlines() if x.startswith("data error:")]
+    assert len(lines) == 1, proc.stderr[-4000:]
+    assert f"data error: {last}: not a readable checkpoint" in lines[0]
+    assert lines[0].endswith("delete it or start without resume=true")
+    assert "Traceback" not in proc.stdout + proc.stderr
+    assert {p.name: p.read_bytes() for p in ckpts.iterdir()} == before  # nothing changed
+
+    for p, data in saved.items():
+        p.write_bytes(data)
+    proc = _smoke(tmp_path, cache, f"hydra.run.dir={out}", "resume=true")
+    text = proc.stdout + proc.stderr
+    assert proc.returncode == 0, text[-4000:]
+    warned = [x for x in text.splitlines() if "is not a readable checkpoint" in x]
+    assert len(warned) == 1 and str(last) in warned[0], text[-4000:]
+    assert f"resuming from {others[-1].name}" in warned[0] or any(
+        f"resuming from {p.name}" in warned[0] for p in others
+    )
+    assert list(ckpts.glob("last.ckpt.unreadable-*"))  # kept, not deleted
+    assert (out / "metrics.json").is_file() and (out / "model.ckpt").is_file()
+    assert _status(tmp_path) == "FINISHED"
+    assert not (out / RUN_LOCK).exists()

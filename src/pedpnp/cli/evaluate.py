@@ -277,9 +277,30 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
     paths = save_figures(evaluation_figures(result, dt=meta["dt"]), out_dir / "figures")
     log.info("wrote %s and %d figures to %s", out_dir / "metrics.json", len(paths), out_dir)
     if cfg.log_mlflow:
-        rid = log_to_mlflow(cfg, run_id, out_dir, result["scalars"])
-        log.info("logged to MLflow run %s", rid)
+        log_or_warn(cfg, run_id, out_dir, result["scalars"])
     return written
+
+
+def log_or_warn(cfg: DictConfig, run_id: str | None, out_dir: Path, scalars: dict) -> str | None:
+    """:func:`log_to_mlflow`; when the store is unreachable, locked or corrupt, one warning
+    instead (the evaluation's files are written already and stay the result); returns the run."""
+    from pedpnp.runs.logger import store_errors
+
+    try:
+        rid = log_to_mlflow(cfg, run_id, out_dir, scalars)
+    except store_errors() as err:
+        text = " ".join(str(err).split())[:300]
+        log.warning(
+            "evaluate: MLflow unreachable at %s (%s: %s); not logged to MLflow; the evaluation "
+            "is in %s",
+            cfg.logger.tracking_uri,
+            type(err).__name__,
+            text,
+            out_dir,
+        )
+        return None
+    log.info("logged to MLflow run %s", rid)
+    return rid
 
 
 def hydra_quote(value: str) -> str:

@@ -64,7 +64,7 @@ from pedpnp.core.paths import CONF_DIR
 from pedpnp.core.results import write_metrics
 from pedpnp.data.cache import DataFileError
 from pedpnp.runs.config_check import ConfigError, check_config, parameters
-from pedpnp.runs.logger import OFFLINE_LOG
+from pedpnp.runs.logger import OFFLINE_LOG, ResilientMLFlowLogger
 from pedpnp.runs.resume import (
     CONFIG_HASH_TAG,
     FINISHED,
@@ -87,6 +87,7 @@ from pedpnp.training.callbacks import (
     NonFiniteLossError,
     ResumeCheckpoint,
 )
+from pedpnp.training.checkpoint import pick_resume_checkpoint
 from pedpnp.training.factory import build
 from pedpnp.training.module import PnPModule, metrics_meta
 
@@ -335,6 +336,37 @@ def _fit(trainer: L.Trainer, module: PnPModule, datamodule: Any, ckpt_path: str 
         sys.exit(SIGTERM_EXIT)
 
 
+def _resume_from(last: Path) -> str:
+    """The checkpoint ``resume=true`` continues from: ``last``, or when it is unreadable (a kill
+    or a full disk while it was copied in) the newest readable checkpoint beside it, with one
+    warning; ``last`` is then kept as ``last.ckpt.unreadable-<time>`` (the next save would
+    replace it). None readable: exit status 4 and one line naming ``last``; nothing is changed."""
+    chosen, why = pick_resume_checkpoint(last)
+    if why is None:
+        return str(last)
+    if chosen is None:
+        exit_data_error(
+            DataFileError(
+                f"{last}: not a readable checkpoint ({why}), and no other checkpoint in "
+                f"{last.parent} is; resume=true cannot continue the run: delete it or start "
+                "without resume=true"
+            )
+        )
+    kept = last.with_name(f"{last.name}.unreadable-{time.strftime('%Y%m%d-%H%M%S')}")
+    if rank_zero_only.rank == 0:  # DDP ranks > 0 share their rank 0's folder
+        last.rename(kept)
+    log.warning(
+        "resume: %s is not a readable checkpoint (%s); kept as %s; resuming from %s, the newest "
+        "readable checkpoint in %s",
+        last,
+        why,
+        kept.name,
+        chosen.name,
+        last.parent,
+    )
+    return str(chosen)
+
+
 def _last_checkpoint(trainer: L.Trainer) -> Path:
     """Where ``last.ckpt`` is written: ResumeCheckpoint's, else ModelCheckpoint's folder."""
     for cb in trainer.callbacks:
@@ -441,7 +473,11 @@ def _run_logged(
     out_dir: Path,
     resumed: bool,
 ) -> float:
-    """:func:`run` once the logger exists: record, fit, test, write the outputs."""
+    """:func:`run` once the logger exists: record, fit, test, write the outputs. The MLflow run
+    is FINISHED only once the test metrics, ``model.ckpt`` and ``metrics.json`` are written (not
+    when Lightning ends ``fit``): a run killed during its test stays RUNNING and resumes."""
+    if isinstance(logger, ResilientMLFlowLogger):
+        logger.hold_finish()
     _record(cfg, logger, out_dir, resumed)
     trainer = instantiate(
         cfg.trainer,
@@ -452,7 +488,7 @@ def _run_logged(
     ckpt_path, last = None, _last_checkpoint(trainer)
     if resumed:
         if last.is_file():
-            ckpt_path = str(last)
+            ckpt_path = _resume_from(last)
         else:
             log.warning("resume: %s does not exist; training from the start", last)
     if getattr(datamodule, "resumable_order", False):  # EpochSampler restores mid-epoch order
@@ -482,6 +518,8 @@ def _run_logged(
         write_outputs(out_dir, checkpoint, module, _run_id(logger))
         best_value = None if math.isnan(value) else value
         update_record(out_dir, status=FINISHED, best=best_value, exit_status=0, error=None)
+    if isinstance(logger, ResilientMLFlowLogger):
+        logger.finish()
     log.info("%s = %.4f (run %s)", cfg.optimized_metric, value, _run_id(logger))
     return value
 

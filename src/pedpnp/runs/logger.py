@@ -89,6 +89,7 @@ class ResilientMLFlowLogger(MLFlowLogger):
     ) -> None:
         self.fallback_dir = Path(fallback_dir)
         self.offline = False
+        self._finish_held = False
         self._newline_checked = False
         try:
             super().__init__(*args, **kwargs)
@@ -256,7 +257,27 @@ class ResilientMLFlowLogger(MLFlowLogger):
             self.log_metrics(missing, step)
         return missing
 
+    def hold_finish(self) -> None:
+        """From now on a successful :meth:`finalize` (Lightning calls it at the end of ``fit``
+        and of ``test``) logs the checkpoints but leaves the run RUNNING, until :meth:`finish`:
+        ``pedpnp.train`` calls that once the test metrics, ``model.ckpt`` and ``metrics.json``
+        are written, so a run killed before then is never FINISHED (``resume=true`` continues
+        it). A failed or killed status is still set at once."""
+        self._finish_held = True
+
+    def finish(self) -> None:
+        """End the run FINISHED (after :meth:`hold_finish`)."""
+        self._finish_held = False
+        self.finalize("success")
+
     def finalize(self, status: str = "success") -> None:
+        if self._finish_held and status in ("success", "finished", "FINISHED"):
+            if self._checkpoint_callback is not None and (self._initialized or self.offline):
+                try:
+                    self._scan_and_log_checkpoints(self._checkpoint_callback)
+                except OSError as err:  # a checkpoint removed meanwhile
+                    log.warning("could not list the checkpoints: %s", err)
+            return
         if self.offline:
             if self._checkpoint_callback is not None:  # what MLflow gets online (log_model)
                 try:

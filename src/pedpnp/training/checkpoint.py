@@ -110,3 +110,44 @@ def upgrade_checkpoint(
         raise ValueError(f"upgrade_checkpoint: {old_ckpt} is already in the current format")
     new = upgrade_state(checkpoint, OmegaConf.load(train_config_yaml))
     return atomic_write(out_path, lambda tmp: torch.save(new, tmp))
+
+
+def unreadable_reason(path: str | os.PathLike[str]) -> str | None:
+    """Why ``path`` is no Lightning checkpoint to resume from (truncated, not a torch file, no
+    ``state_dict`` or ``global_step``), ``None`` when it loads."""
+    try:
+        checkpoint = torch.load(path, map_location="cpu", weights_only=False)  # our own file
+    except Exception as err:  # truncated, not a torch file, a pickle of something else
+        return f"{type(err).__name__}: {' '.join(str(err).split())[:200]}"
+    if not isinstance(checkpoint, dict) or not {"state_dict", "global_step"} <= checkpoint.keys():
+        return "not a Lightning checkpoint (no state_dict or global_step)"
+    return None
+
+
+def resume_candidates(last: str | os.PathLike[str]) -> list[Path]:
+    """The other checkpoints a resume can fall back to when ``last`` is unreadable: the ``*.ckpt``
+    files beside it (the epoch checkpoints of ModelCheckpoint, step checkpoints), newest first;
+    not ``nonfinite-step*.ckpt`` (the state before a step that gave NaN/Inf: it would again)."""
+    last = Path(last)
+    found = []
+    for path in last.parent.glob("*.ckpt"):
+        if path.name == last.name or path.name.startswith("nonfinite-") or not path.is_file():
+            continue
+        try:
+            found.append((path.stat().st_mtime, path.name, path))
+        except OSError:  # removed meanwhile
+            continue
+    return [p for _, _, p in sorted(found, reverse=True)]
+
+
+def pick_resume_checkpoint(last: str | os.PathLike[str]) -> tuple[Path | None, str | None]:
+    """``(checkpoint to resume from, why last is unreadable)``: ``(last, None)`` when it loads,
+    else the newest readable :func:`resume_candidates` (``None`` when none is) and the reason."""
+    last = Path(last)
+    why = unreadable_reason(last)
+    if why is None:
+        return last, None
+    for path in resume_candidates(last):
+        if unreadable_reason(path) is None:
+            return path, why
+    return None, why
