@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import json
 import os
 import platform
+from datetime import datetime, timezone
+from pathlib import Path
 
 
 def machine_info() -> dict:
@@ -22,3 +25,15 @@ def machine_info() -> dict:
         "device": f"cuda:{torch.cuda.get_device_name(0)}" if cuda else "cpu",
         "load_average_1m": os.getloadavg()[0],
     }
+
+
+def write_results(out: str, name: str, results: list) -> Path:
+    """``<out>/<UTC date>-<name>-<host>.json`` with ``machine_info()`` and ``results``; prints and
+    returns the path."""
+    stamp = datetime.now(timezone.utc).strftime("%Y-%m-%d")
+    out_dir = Path(out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / f"{stamp}-{name}-{platform.node() or 'host'}.json"
+    path.write_text(json.dumps({"machine": machine_info(), "results": results}, indent=2))
+    print(f"wrote {path}")
+    return path

@@ -24,17 +24,14 @@ holds). Writes JSON with machine info to ``benchmarks/results/`` and prints a ta
 from __future__ import annotations
 
 import argparse
-import json
-import platform
 import resource
 import sys
 import time
-from datetime import datetime, timezone
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _instrument as ins
-from _machine import machine_info
+from _machine import write_results
 
 HERE = Path(__file__).resolve().parent
 
@@ -149,12 +146,7 @@ def main() -> None:
         res = run(args.scale, n, args.repeats, args.warmup, args.device)
         print_table(res)
         results.append(res)
-    stamp = datetime.now(timezone.utc).strftime("%Y-%m-%d")
-    out_dir = Path(args.out)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    path = out_dir / f"{stamp}-cost_model-{args.scale}-{platform.node() or 'host'}.json"
-    path.write_text(json.dumps({"machine": machine_info(), "results": results}, indent=2))
-    print(f"wrote {path}")
+    write_results(args.out, f"cost_model-{args.scale}", results)
 
 
 if __name__ == "__main__":

@@ -18,17 +18,14 @@ Writes JSON with machine info to ``benchmarks/results/`` and prints old ms, new 
 from __future__ import annotations
 
 import argparse
-import json
-import platform
 import statistics
 import sys
 import time
-from datetime import datetime, timezone
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _instrument as ins
-from _machine import machine_info
+from _machine import write_results
 
 HERE = Path(__file__).resolve().parent
 FORMS = {"concat": False, "split": True}  # old, new: the value of SAGNNHead.shared_receiver
@@ -160,14 +157,9 @@ def main() -> None:
                 flush=True,
             )
             results.append(res)
-    stamp = datetime.now(timezone.utc).strftime("%Y-%m-%d")
-    out_dir = Path(args.out)
-    out_dir.mkdir(parents=True, exist_ok=True)
     tag = "-".join(args.scales) + "-" + "-".join(map(str, args.actors))
     tag += "-quick" if args.quick else ""
-    path = out_dir / f"{stamp}-sagnn_split-{tag}-{platform.node() or 'host'}.json"
-    path.write_text(json.dumps({"machine": machine_info(), "results": results}, indent=2))
-    print(f"wrote {path}")
+    write_results(args.out, f"sagnn_split-{tag}", results)
 
 
 if __name__ == "__main__":

@@ -23,6 +23,7 @@ import io
 import json
 import math
 import statistics
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -156,18 +157,28 @@ def _mean_sd(values: dict[int, float], digits: int = 2) -> str:
     return text + (f" (n={len(finite)})" if len(finite) < len(values) else "")
 
 
+def _fold_rows(h: Holdout) -> Iterator[tuple[str, str, str, str, dict[str, float]]]:
+    """``(fold, experiment, source, label pattern, values)`` in table order: per fold, per
+    experiment evaluated on it, the model and then its references."""
+    for fold in h.folds:
+        for exp in h.experiments:
+            if fold in h.values["model"][exp]:
+                for source, pattern in SOURCES:
+                    yield fold, exp, source, pattern, h.values[source][exp][fold]
+
+
 def render_markdown(h: Holdout) -> str:
     """Per-fold table, summary over folds with paired tests, footnotes."""
     head = ["held-out file", "row", *(c.header for c in COLUMNS), *(n for _, n in COUNTS)]
-    rows = []
-    for fold in h.folds:
-        for exp in h.experiments:
-            if fold not in h.values["model"][exp]:
-                continue
-            for source, pattern in SOURCES:
-                v = h.values[source][exp][fold]
-                cells = [_fmt(v[c.key], c.digits) for c in COLUMNS]
-                rows.append([fold, pattern.format(_label(exp)), *cells, *_count(v)])
+    rows = [
+        [
+            fold,
+            pattern.format(_label(exp)),
+            *(_fmt(v[c.key], c.digits) for c in COLUMNS),
+            *_count(v),
+        ]
+        for fold, exp, _, pattern, v in _fold_rows(h)
+    ]
     summary_head = ["row", "folds", *(c.header for c in COLUMNS)]
     summary, tests = [], []
     for exp in h.experiments:
@@ -222,15 +233,8 @@ def render_csv(h: Holdout) -> str:
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(["fold", "experiment", "row", *keys])
-    for fold in h.folds:
-        for exp in h.experiments:
-            if fold not in h.values["model"][exp]:
-                continue
-            for source, _ in SOURCES:
-                v = h.values[source][exp][fold]
-                w.writerow(
-                    [fold, exp, source, *(repr(v[k]) if math.isfinite(v[k]) else "" for k in keys)]
-                )
+    for fold, exp, source, _, v in _fold_rows(h):
+        w.writerow([fold, exp, source, *(repr(v[k]) if math.isfinite(v[k]) else "" for k in keys)])
     return buf.getvalue()
 
 
