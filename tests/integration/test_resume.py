@@ -496,3 +496,22 @@ def test_kill_during_test_leaves_running_and_an_unreadable_last_ckpt_falls_back(
     assert (out / "metrics.json").is_file() and (out / "model.ckpt").is_file()
     assert _status(tmp_path) == "FINISHED"
     assert not (out / RUN_LOCK).exists()
+
+
+@pytest.mark.slow  # two smoke runs
+def test_sigterm_during_test_exits_143_failed_and_resumes(tmp_path, cache):
+    """k07: SIGTERM while the test phase runs (at its first of several batches): exit 143, the
+    MLflow run FAILED, no metrics.json; ``resume=true`` then tests it and ends FINISHED. (A SIGTERM
+    during the last test batch lets that batch and the outputs finish: Lightning checks its flag
+    between batches.)"""
+    out = tmp_path / "run"
+    code = KILL_IN_TEST.replace("signal.SIGKILL", "signal.SIGTERM")
+    several = "data.splits.test=[200000,4]"
+    proc = _smoke(tmp_path, cache, several, f"hydra.run.dir={out}", code=code)
+    assert proc.returncode == 143, (proc.stdout + proc.stderr)[-4000:]
+    assert "SIGTERM during test" in proc.stdout + proc.stderr
+    assert _status(tmp_path) == "FAILED"
+    assert not (out / "metrics.json").exists()
+    proc = _smoke(tmp_path, cache, several, f"hydra.run.dir={out}", "resume=true")
+    assert proc.returncode == 0, (proc.stdout + proc.stderr)[-4000:]
+    assert (out / "metrics.json").is_file() and _status(tmp_path) == "FINISHED"
