@@ -22,7 +22,6 @@ import csv
 import io
 import json
 import math
-import statistics
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,7 +29,7 @@ from typing import Any
 
 from pedpnp.core.io import atomic_write_text
 from pedpnp.report.evaldir import ReportError, load_metrics, metric, progress
-from pedpnp.report.stats import ALPHA, compare
+from pedpnp.report.stats import ALPHA, compare, summarize
 
 
 @dataclass(frozen=True)
@@ -148,13 +147,10 @@ def _label(exp: str) -> str:
 
 
 def _mean_sd(values: dict[int, float], digits: int = 2) -> str:
-    finite = [v for v in values.values() if math.isfinite(v)]
-    if not finite:
-        return "—"
-    text = _fmt(statistics.mean(finite), digits)
-    if len(finite) > 1:
-        text += f" ± {_fmt(statistics.stdev(finite), digits)}"
-    return text + (f" (n={len(finite)})" if len(finite) < len(values) else "")
+    """Mean ± sample std over the finite folds (:func:`~pedpnp.report.stats.summarize`); "—"
+    where no fold has a value (a reference without that column)."""
+    summary = summarize(values)
+    return summary.format(digits=digits) if summary.n else "—"
 
 
 def _fold_rows(h: Holdout) -> Iterator[tuple[str, str, str, str, dict[str, float]]]:
@@ -247,22 +243,17 @@ def flat_metrics(h: Holdout) -> dict[str, float]:
         out[f"{exp}/n_folds"] = float(len(h.values["model"][exp]))
         for c in COLUMNS:
             mod = h.series("model", exp, c.key)
-            items = [(f"{exp}/{c.key}_mean", _finite_mean(mod))]
+            items = [(f"{exp}/{c.key}_mean", summarize(mod).mean)]
             for source, _ in SOURCES[1:]:
                 ref = h.series(source, exp, c.key)
                 t = compare(mod, ref)
                 items += [
-                    (f"{exp}_{source}/{c.key}_mean", _finite_mean(ref)),
+                    (f"{exp}_{source}/{c.key}_mean", summarize(ref).mean),
                     (f"{exp}/{c.key}_delta_{source}", t.delta),
                     (f"{exp}/{c.key}_p_{source}", t.p),
                 ]
             out |= {k: v for k, v in items if math.isfinite(v)}
     return out
-
-
-def _finite_mean(values: dict[int, float]) -> float:
-    finite = [v for v in values.values() if math.isfinite(v)]
-    return statistics.mean(finite) if finite else math.nan
 
 
 def make_holdout(eval_dir: Path, out_dir: Path) -> Holdout:
