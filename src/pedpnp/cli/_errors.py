@@ -126,3 +126,29 @@ def constructor_error_message(err: BaseException, cfg: DictConfig, overrides: li
     if OmegaConf.is_config(value):
         value = OmegaConf.to_container(value, resolve=True)
     return f"{key} = {value!r}: {text}"
+
+
+@contextmanager
+def constructor_errors_exit(cfg: DictConfig) -> Iterator[None]:
+    """Around building objects from ``cfg``: a ``ValueError`` a constructor raises (directly or
+    inside Hydra's ``InstantiationException``) exits with status 2 and one ``config error:`` line
+    naming the config key, its value and what is allowed (:func:`constructor_error_message`); one
+    about a data file it read exits with status 4 (:func:`data_error`)."""
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.errors import InstantiationException
+
+    try:
+        yield
+    except (ValueError, InstantiationException) as err:
+        if (bad := data_error(err)) is not None:
+            exit_data_error(bad)
+        cause = err.__cause__ if isinstance(err, InstantiationException) and err.__cause__ else err
+        try:
+            overrides = list(HydraConfig.get().overrides.task)
+        except ValueError:  # not under Hydra
+            overrides = []
+        message = constructor_error_message(cause, cfg, overrides)
+        where = getattr(err, "full_key", None)
+        if where and message == " ".join(str(cause).split()):  # no key found: Hydra's node
+            message = f"{where}: {message}"
+        exit_config_error(message)

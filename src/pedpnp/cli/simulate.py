@@ -31,24 +31,11 @@ import sys
 from pathlib import Path
 
 import hydra
-from hydra import compose, initialize_config_dir
 from hydra.core.hydra_config import HydraConfig
-from hydra.errors import (
-    ConfigCompositionException,
-    InstantiationException,
-    MissingConfigException,
-    OverrideParseException,
-)
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
-from pedpnp.cli._errors import (
-    constructor_error_message,
-    data_error,
-    data_errors_exit,
-    exit_config_error,
-    exit_data_error,
-)
+from pedpnp.cli._errors import constructor_errors_exit, data_errors_exit, exit_config_error
 from pedpnp.core.paths import CONF_DIR
 
 _EXTRA = ("report", "png", "workers")
@@ -87,37 +74,21 @@ def run(cfg: DictConfig) -> dict:
 @hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="config")
 def _main(cfg: DictConfig) -> None:
     OmegaConf.set_struct(cfg, False)
-    with data_errors_exit():
-        try:
-            run(cfg)
-        except (ValueError, InstantiationException) as err:  # a constructor refused a value
-            if (bad := data_error(err)) is not None:
-                exit_data_error(bad)
-            cause = err.__cause__ if isinstance(err, InstantiationException) else err
-            overrides = list(HydraConfig.get().overrides.task)
-            exit_config_error(constructor_error_message(cause or err, cfg, overrides))
+    with data_errors_exit(), constructor_errors_exit(cfg):
+        run(cfg)
 
 
 def check_args(args: list[str]) -> None:
     """The checks ``pedpnp.train`` runs before anything starts (composition and
     :func:`pedpnp.runs.config_check.check_config`), and ``workers``: exit status 2 with one
     ``config error:`` line on stderr. Multiruns are left to Hydra."""
-    from pedpnp.cli.train import composition_message
-    from pedpnp.runs.config_check import ConfigError, check_config
+    from pedpnp.cli.train import check_single_run
 
     if any(a.startswith("-") for a in args):
         return
     extras = {a.split("=", 1)[0].lstrip("+"): a.split("=", 1)[1] for a in args if "=" in a}
     extras = {k: v for k, v in extras.items() if k in _EXTRA}
-    rest = [a for a in args if a.split("=", 1)[0].lstrip("+") not in _EXTRA]
-    try:
-        with initialize_config_dir(version_base="1.3", config_dir=str(CONF_DIR)):
-            cfg = compose("config", overrides=rest, return_hydra_config=True)
-        check_config(cfg)
-    except (ConfigCompositionException, MissingConfigException, OverrideParseException) as err:
-        exit_config_error(composition_message(err, rest))
-    except ConfigError as err:
-        exit_config_error(str(err))
+    check_single_run([a for a in args if a.split("=", 1)[0].lstrip("+") not in _EXTRA])
     workers = extras.get("workers")
     if workers is not None and not (workers.isdigit() and int(workers) >= 1):
         exit_config_error(f"workers = {workers!r}: expected an int >= 1 (generation processes)")

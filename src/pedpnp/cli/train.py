@@ -53,12 +53,7 @@ from lightning.pytorch.utilities import rank_zero_only
 from lightning.pytorch.utilities.exceptions import SIGTERMException
 from omegaconf import DictConfig, OmegaConf, open_dict
 
-from pedpnp.cli._errors import (
-    constructor_error_message,
-    data_error,
-    exit_config_error,
-    exit_data_error,
-)
+from pedpnp.cli._errors import constructor_errors_exit, exit_config_error, exit_data_error
 from pedpnp.core.io import atomic_write
 from pedpnp.core.paths import CONF_DIR
 from pedpnp.core.results import write_metrics
@@ -163,21 +158,8 @@ def _build(cfg: DictConfig) -> tuple[L.LightningDataModule, PnPModule]:
     """:func:`pedpnp.training.factory.build`; a value a constructor refuses exits with status 2
     and one ``config error:`` line on stderr naming the config key, its value and what is
     allowed (:func:`pedpnp.cli._errors.constructor_error_message`)."""
-    try:
+    with constructor_errors_exit(cfg):
         return build(cfg)
-    except (ValueError, InstantiationException) as err:  # constructors validate their ranges
-        if (bad := data_error(err)) is not None:  # a data file the constructor read: status 4
-            exit_data_error(bad)
-        cause = err.__cause__ if isinstance(err, InstantiationException) and err.__cause__ else err
-        try:
-            overrides = list(HydraConfig.get().overrides.task)
-        except ValueError:  # not under Hydra
-            overrides = []
-        message = constructor_error_message(cause, cfg, overrides)
-        where = getattr(err, "full_key", None)
-        if where and message == " ".join(str(cause).split()):  # no key found: Hydra's node
-            message = f"{where}: {message}"
-        exit_config_error(message)
 
 
 @dataclass
@@ -578,20 +560,26 @@ def cli() -> None:
     then Hydra runs as usual."""
     args = sys.argv[1:]
     if not any(a.startswith("-") for a in args):  # a single run (sweeps compose per job)
-        try:
-            with initialize_config_dir(version_base="1.3", config_dir=str(CONF_DIR)):
-                cfg = compose("config", overrides=args, return_hydra_config=True)
-            check_config(cfg)  # the same check main() runs: its one line goes to stderr here
-            check_run_dir(args)
-        except (ConfigCompositionException, MissingConfigException, OverrideParseException) as err:
-            print(f"config error: {composition_message(err, args)}", file=sys.stderr)
-            sys.exit(2)
-        except ConfigError as err:
-            print(f"config error: {err}", file=sys.stderr)
-            sys.exit(2)
+        check_single_run(args, run_dir=True)
     elif all(a in ("-m", "--multirun") for a in args if a.startswith("-")):
         check_multirun([a for a in args if not a.startswith("-")])
     main()
+
+
+def check_single_run(args: list[str], run_dir: bool = False) -> None:
+    """Compose ``args`` and run :func:`check_config` (the same check ``main()`` runs), and with
+    ``run_dir`` :func:`check_run_dir`: a composition error or what they refuse exits with status
+    2 and one ``config error:`` line on stderr (``pedpnp.simulate`` uses it too)."""
+    try:
+        with initialize_config_dir(version_base="1.3", config_dir=str(CONF_DIR)):
+            cfg = compose("config", overrides=args, return_hydra_config=True)
+        check_config(cfg)
+        if run_dir:
+            check_run_dir(args)
+    except (ConfigCompositionException, MissingConfigException, OverrideParseException) as err:
+        exit_config_error(composition_message(err, args))
+    except ConfigError as err:
+        exit_config_error(str(err))
 
 
 def check_run_dir(args: list[str]) -> None:
