@@ -341,7 +341,7 @@ CASES: list[Case] = [
     Case("m04", "elsewhere", where="tests/integration/test_resume.py::test_mlflow_down_from_the_start_kill_resume_from_the_folder_then_import (slow)"),
     Case("m06", "elsewhere", where="tests/integration/test_resume.py::test_mlflow_down_from_the_start_kill_resume_from_the_folder_then_import (slow; checkpoints imported, evaluate ckpt=<run id>)"),
     Case("m07", "elsewhere", where="tests/unit/training/test_reliability.py::test_mlflow_unreachable_training_goes_on_and_metrics_can_be_imported"),
-    Case("p01", "not_rerun", where="two first runs racing on a new MLflow store: a concurrency test"),
+    Case("p01", "elsewhere", where="tests/unit/runs/test_store.py::test_three_first_runs_at_once_on_a_new_store_all_reach_it (slow; fails without the store lock)"),
     Case("p02", "not_rerun", where="two runs sharing one cache: a concurrency test (GOOD in the review)"),
     # pedpnp-mlflow-import, pedpnp-tables
     Case("t01", "elsewhere", where="tests/unit/runs/test_mlflow_import.py::test_the_command_refuses_a_missing_log_and_a_broken_store"),

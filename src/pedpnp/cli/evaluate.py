@@ -76,9 +76,9 @@ ARCHITECTURE_DETECTION_KEYS = ("header_width",)
 
 
 def _client(cfg: DictConfig) -> Any:
-    import mlflow
+    from pedpnp.runs.store import open_client
 
-    return mlflow.MlflowClient(tracking_uri=cfg.logger.tracking_uri)
+    return open_client(cfg.logger.tracking_uri)
 
 
 def _walk(client: Any, run_id: str, path: str | None = None) -> list[str]:

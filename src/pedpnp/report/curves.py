@@ -55,9 +55,9 @@ KEYS = (*(key for _, lines, _ in PANELS for key, _ in lines), "train/gt_share")
 def histories(tracking_uri: str, experiment: str) -> dict[str, dict[str, Any]]:
     """``{variant: {"run_id": ..., key: [(step, value), ...]}}`` of the newest finished run of
     each variant."""
-    import mlflow
+    from pedpnp.runs.store import open_client
 
-    client = mlflow.MlflowClient(tracking_uri=tracking_uri)
+    client = open_client(tracking_uri)
     exp = client.get_experiment_by_name(experiment)
     if exp is None:
         names = [e.name for e in client.search_experiments()]

@@ -55,9 +55,9 @@ def collect(runs: list[Any], latest: bool = False) -> dict[tuple[str, int], dict
 
 def export(tracking_uri: str, experiment: str, out: Path, latest: bool = False) -> list[Path]:
     """Write the tree; returns the ``metrics.json`` paths written."""
-    import mlflow
+    from pedpnp.runs.store import open_client
 
-    client = mlflow.MlflowClient(tracking_uri=tracking_uri)
+    client = open_client(tracking_uri)
     exp = client.get_experiment_by_name(experiment)
     if exp is None:
         names = [e.name for e in client.search_experiments()]

@@ -18,6 +18,7 @@ from typing import Any
 from lightning.pytorch.loggers import MLFlowLogger
 from lightning.pytorch.loggers.logger import rank_zero_experiment
 
+from pedpnp.runs.store import open_client, store_lock
 from pedpnp.runs.sweep import ensure_experiment
 
 log = logging.getLogger(__name__)
@@ -92,7 +93,8 @@ class ResilientMLFlowLogger(MLFlowLogger):
         self._finish_held = False
         self._newline_checked = False
         try:
-            super().__init__(*args, **kwargs)
+            with store_lock(kwargs.get("tracking_uri")):  # a new store is migrated here
+                super().__init__(*args, **kwargs)
         except store_errors() as err:  # MLflow 3 opens the store here (its last statement)
             self._mlflow_client = None
             self.go_offline("connecting to the store", err)
@@ -107,8 +109,9 @@ class ResilientMLFlowLogger(MLFlowLogger):
     @rank_zero_experiment
     def experiment(self) -> Any:
         if not self.offline and not self._initialized:
-            try:
-                MLFlowLogger.experiment.fget(self)  # opens the store, the experiment, the run
+            try:  # opens the store, the experiment (created under the lock), the run
+                with store_lock(self._tracking_uri):
+                    MLFlowLogger.experiment.fget(self)
             except store_errors() as err:
                 self.go_offline("opening the MLflow run", err)
         return _Client(self)
@@ -385,7 +388,6 @@ def import_offline_log(
     again, tags and artifacts are overwritten with the same content. A truncated last line is
     skipped with a warning. The run folder's record (``pedpnp_run.json``) gets the run id when it
     had none, so that ``resume=true`` continues this MLflow run from then on."""
-    import mlflow
 
     from pedpnp.core.io import stable_hash
     from pedpnp.runs.resume import RunLock, _alive
@@ -399,7 +401,7 @@ def import_offline_log(
     head = heads[0]
     log_id = stable_hash(head, length=16)
     uri = tracking_uri or head["tracking_uri"]
-    client = mlflow.MlflowClient(tracking_uri=uri)
+    client = open_client(uri)
     run_id, created = _target_run(client, uri, heads, log_id)
     metrics, present = _import_metrics(client, run_id, entries)
     params = _import_params_and_tags(client, run_id, entries, {OFFLINE_LOG_TAG: log_id})

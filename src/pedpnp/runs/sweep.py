@@ -40,6 +40,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from pedpnp.core.io import atomic_write_json
 from pedpnp.runs.resume import OUT_DIR_TAG, RUN_RECORD
+from pedpnp.runs.store import open_client, store_lock
 from pedpnp.runs.tags import PARENT_ENV, git_commit
 
 log = logging.getLogger(__name__)
@@ -61,17 +62,19 @@ _stopped: dict[str, str] = {}
 
 
 def ensure_experiment(tracking_uri: str, name: str, artifact_location: str | None) -> str:
-    """Create the store and the experiment if missing (idempotent); returns the experiment id."""
+    """Create the store and the experiment if missing (idempotent, and safe when several processes
+    do it at once: :func:`pedpnp.runs.store.store_lock`); returns the experiment id."""
     import mlflow
 
-    client = mlflow.MlflowClient(tracking_uri=tracking_uri)
-    exp = client.get_experiment_by_name(name)
-    if exp is not None:
-        return exp.experiment_id
-    try:
-        return client.create_experiment(name, artifact_location=artifact_location)
-    except mlflow.exceptions.MlflowException:  # created meanwhile by another process
-        return client.get_experiment_by_name(name).experiment_id
+    with store_lock(tracking_uri):
+        client = mlflow.MlflowClient(tracking_uri=tracking_uri)
+        exp = client.get_experiment_by_name(name)
+        if exp is not None:
+            return exp.experiment_id
+        try:
+            return client.create_experiment(name, artifact_location=artifact_location)
+        except mlflow.exceptions.MlflowException:  # created meanwhile (a store without the lock)
+            return client.get_experiment_by_name(name).experiment_id
 
 
 class SweepJobError(RuntimeError):
@@ -208,7 +211,6 @@ def _fail_run(
 ) -> str | None:
     """Tag and end the job's run FAILED (creating it when the job failed before opening one);
     returns its id. Jobs without an MLflow logger (``logger=csv``, ``~logger``) have no run."""
-    import mlflow
 
     from pedpnp.runs.tags import run_name, run_tags
 
@@ -216,7 +218,7 @@ def _fail_run(
     uri = logger.get("tracking_uri") if logger is not None else None
     if not uri:
         return run_id
-    client = mlflow.MlflowClient(tracking_uri=str(uri))
+    client = open_client(str(uri))
     if run_id is None:
         exp_id = ensure_experiment(
             str(uri), str(cfg.experiment_name), logger.get("artifact_location")
@@ -318,11 +320,10 @@ class MlflowSweepCallback(Callback):
             log.warning("no MLflow parent run for this sweep: %s: %s", type(err).__name__, err)
 
     def _open_parent(self, config: DictConfig, logger: dict[str, Any]) -> None:
-        import mlflow
 
         uri, name = logger["tracking_uri"], logger["experiment_name"]
         exp_id = ensure_experiment(uri, name, logger.get("artifact_location"))
-        client = mlflow.MlflowClient(tracking_uri=uri)
+        client = open_client(uri)
         overrides = self._overrides
         sweep = next((o.split("=", 1)[1] for o in overrides if o.startswith("+sweep=")), None)
         node = config.hydra.sweeper.get("params")  # None when the sweep is all on the command line
@@ -395,10 +396,9 @@ class MlflowSweepCallback(Callback):
         return line, status
 
     def _end_parent(self, run_id: str, final: str, counts: dict[str, int], line: str) -> None:
-        import mlflow
 
         try:
-            client = mlflow.MlflowClient(tracking_uri=self._uri)
+            client = open_client(self._uri)
             for key, value in counts.items():
                 client.set_tag(run_id, key, str(value))
                 client.log_metric(run_id, key, value)
