@@ -71,9 +71,8 @@ class EpochSampler(DistributedSampler):
 
     The default ``shuffle=True`` draws its permutation from the global RNG, whose state after a
     restore differs from an uninterrupted run's; this sampler draws from a generator seeded with
-    ``(seed, epoch)`` instead. ``skip`` samples at the start of the next iteration are left out
-    (the batches a resumed epoch already trained on); ``skip`` of a whole epoch or more starts
-    the next epoch. Under ``torch.distributed`` each rank takes every ``world_size``-th index of
+    ``(seed, epoch)`` instead. :meth:`resume_from` leaves out the samples a resumed epoch already
+    trained on; a whole epoch or more starts the next epoch. Under ``torch.distributed`` each rank takes every ``world_size``-th index of
     the permutation (padded by wrapping, as ``DistributedSampler`` does). It subclasses
     ``DistributedSampler`` only so that Lightning keeps it instead of wrapping it in a second
     sharding sampler; none of the parent's state is used.
@@ -82,11 +81,18 @@ class EpochSampler(DistributedSampler):
     def __init__(self, num_samples: int, seed: int = 0, shuffle: bool = True) -> None:
         Sampler.__init__(self)  # not DistributedSampler's: it needs a process group
         self.num_samples, self.seed, self.shuffle = int(num_samples), int(seed), shuffle
-        self.epoch, self.skip = 0, 0
+        self.epoch = 0
+        self._resume_at: tuple[int, int] | None = None
 
     def set_epoch(self, epoch: int) -> None:
         """Called by Lightning before each epoch."""
         self.epoch = int(epoch)
+
+    def resume_from(self, epoch: int, skip: int) -> None:
+        """Leave out the first ``skip`` samples of ``epoch`` (where a checkpoint was in its data)
+        at the next iteration. When Lightning then sets a later epoch (a checkpoint saved after
+        its epoch's last batch, as the one after validation is), that epoch starts whole."""
+        self.epoch, self._resume_at = int(epoch), (int(epoch), int(skip))
 
     def _shard(self) -> tuple[int, int]:
         dist = torch.distributed
@@ -112,8 +118,11 @@ class EpochSampler(DistributedSampler):
         return perm[rank::world]
 
     def __iter__(self) -> Iterator[int]:
-        epoch, skip = self.epoch, self.skip
-        self.skip = 0
+        epoch, skip = self.epoch, 0
+        if self._resume_at is not None:
+            at, count = self._resume_at
+            self._resume_at = None
+            skip = count if epoch == at else 0
         if skip >= len(self) > 0:  # resumed after the epoch's last batch: the next epoch
             epoch, skip = epoch + 1, 0
             self.epoch = epoch
@@ -232,8 +241,8 @@ class CachedDataModule(L.LightningDataModule):
         if shuffle:  # training: an order that depends on (seed, epoch) only, resumable
             sampler = EpochSampler(len(dataset), self.seed, shuffle=True)
             if self._resume is not None:
-                sampler.epoch, batches = self._resume
-                sampler.skip = batches * self.batch_size
+                epoch, batches = self._resume
+                sampler.resume_from(epoch, batches * self.batch_size)
                 self._resume = None
         return DataLoader(
             dataset,

@@ -209,12 +209,43 @@ class AtomicCheckpointIO(TorchCheckpointIO):
             return
 
         def write(tmp: Path) -> None:
-            with open(tmp, "wb") as fh:
-                torch.save(checkpoint, fh)
-                fh.flush()
-                os.fsync(fh.fileno())
+            try:
+                with open(tmp, "wb") as fh:
+                    torch.save(checkpoint, fh)
+                    fh.flush()
+                    os.fsync(fh.fileno())
+            except (RuntimeError, OSError) as err:
+                raise disk_full_error(err, tmp, path) from err
 
         atomic_write(path, write)
+
+
+#: Free bytes below which a failed write counts as a full disk (:func:`disk_full_error`).
+DISK_FULL_BYTES = 1 << 20
+
+
+def disk_full_error(err: BaseException, tmp: Path, path: str | os.PathLike[str]) -> BaseException:
+    """``err`` of a failed checkpoint write, as ``OSError(ENOSPC)`` naming ``path`` when the disk is
+    full: torch's zip writer reports a short write as ``RuntimeError: ... unexpected pos``, which
+    says nothing of the cause. Judged while the partial ``tmp`` still takes its space: less than
+    :data:`DISK_FULL_BYTES` free (or an ``OSError`` that already says ENOSPC / EDQUOT)."""
+    import errno
+    import shutil
+
+    if isinstance(err, OSError) and err.errno in (errno.ENOSPC, errno.EDQUOT):
+        return OSError(err.errno, os.strerror(err.errno), str(path))
+    try:
+        free = shutil.disk_usage(tmp.parent).free
+    except OSError:
+        return err
+    if free >= DISK_FULL_BYTES:
+        return err
+    return OSError(
+        errno.ENOSPC,
+        f"{os.strerror(errno.ENOSPC)} ({free} bytes free; {type(err).__name__}: "
+        f"{' '.join(str(err).split())[:120]})",
+        str(path),
+    )
 
 
 def _panel_title(meta: dict[str, Any], frame: int) -> str:

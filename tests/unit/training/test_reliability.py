@@ -234,6 +234,41 @@ def test_checkpoint_writes_are_atomic(tmp_path, monkeypatch):
     assert isinstance(trainer(tmp_path).strategy.checkpoint_io, AtomicCheckpointIO)
 
 
+def test_a_checkpoint_write_that_fills_the_disk_says_so(tmp_path, monkeypatch):
+    """torch's zip writer reports a short write as ``RuntimeError: ... unexpected pos``: with the
+    disk full it becomes ``OSError(ENOSPC)`` naming the checkpoint; with space left it stays as
+    it was (a different failure)."""
+    import errno
+    import shutil
+    from collections import namedtuple
+
+    io, path = AtomicCheckpointIO(), tmp_path / "last.ckpt"
+
+    def short_write(obj, fh, *args, **kwargs):
+        fh.write(b"PK\x03\x04 part")
+        raise RuntimeError("[enforce fail at inline_container.cc:672] . unexpected pos 267264")
+
+    usage = namedtuple("usage", "total used free")
+    monkeypatch.setattr(torch, "save", short_write)
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: usage(700_000, 700_000, 0))
+    with pytest.raises(OSError) as full:
+        io.save_checkpoint({"global_step": 2}, path)
+    assert full.value.errno == errno.ENOSPC and full.value.filename == str(path)
+    assert "0 bytes free" in str(full.value) and "unexpected pos" in str(full.value)
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: usage(10**12, 0, 10**11))
+    with pytest.raises(RuntimeError, match="unexpected pos"):
+        io.save_checkpoint({"global_step": 2}, path)
+
+    def quota(obj, fh, *args, **kwargs):
+        raise OSError(errno.EDQUOT, "Disk quota exceeded")
+
+    monkeypatch.setattr(torch, "save", quota)
+    with pytest.raises(OSError) as over:
+        io.save_checkpoint({"global_step": 2}, path)
+    assert over.value.errno == errno.EDQUOT and over.value.filename == str(path)
+    assert list(tmp_path.iterdir()) == []  # no partial file left in any case
+
+
 def test_step_seeds_differ_per_ddp_rank_and_rank_zero_keeps_the_single_process_seed():
     import numpy as np
 
@@ -256,11 +291,18 @@ def test_training_order_depends_on_seed_and_epoch_only():
     second = list(a)
     assert second != first and sorted(second) == list(range(10))
     assert list(EpochSampler(10, seed=4)) != first
-    a.skip = 4  # a resumed epoch leaves out what it trained on
+    a.resume_from(1, 4)  # a resumed epoch leaves out what it trained on
     assert list(a) == second[4:] and list(a) == second  # skip applies once
-    a.set_epoch(0)
-    a.skip = 10  # resumed after the epoch's last batch: the next epoch
+    a.resume_from(0, 10)  # resumed after the epoch's last batch: the next epoch
     assert list(a) == second and a.epoch == 1
+    a.set_epoch(2)
+    third = list(a)
+    a.resume_from(1, 10)  # a checkpoint after epoch 1's validation: Lightning resumes in epoch 2
+    a.set_epoch(2)
+    assert list(a) == third and a.epoch == 2  # epoch 2 whole, not epoch 3 (nor 1 skipped twice)
+    a.resume_from(1, 4)
+    a.set_epoch(1)  # mid-epoch: Lightning resumes in the checkpoint's epoch
+    assert list(a) == second[4:]
 
 
 def _fit_logging_to(
