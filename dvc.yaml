@@ -25,6 +25,7 @@ stages:
       trainer.max_epochs=${epochs} curriculum.fit_fraction=${ss_fit_fraction}
       data.cache_dir=data/${data}-${scale}
       experiment_name=pipeline-${data}-${scale} hydra.run.dir=runs/${item.experiment}/seed${item.seed}
+      resume=auto
     deps:
       - data/${data}-${scale}
       - src/pedpnp
@@ -34,8 +35,9 @@ stages:
       - scale
       - epochs
       - ss_fit_fraction
-    outs:
-      - runs/${item.experiment}/seed${item.seed}
+    outs:  # persist: a killed stage's checkpoints stay for resume=auto to continue
+      - runs/${item.experiment}/seed${item.seed}:
+          persist: true
 
   train_more:  # the same stage for the rows that get fewer seeds (params.yaml)
     <<: *train

@@ -24,6 +24,8 @@ experiment_name: pedpnp
 # Failure and recovery (README): `resume=true` continues the newest run of this config from its
 # checkpoints/last.ckpt, written every `ckpt_every_n_steps` optimiser steps (0: after validation
 # only); a NaN/Inf loss term stops the run (`stop`) or drops that update with a warning (`skip`).
+# `resume=auto` (DVC's train stage): continue this folder's run if it is this config's and code's
+# and unfinished; else start anew, moving another run's files to <folder>.replaced-<time>.
 resume: false
 ckpt_every_n_steps: 50
 nan_policy: stop

@@ -43,6 +43,7 @@ class Case:
     setup: Callable[[Path], None] | None = None
     where: str = ""  # elsewhere: the test; accepted / not_rerun / still_open: why
     env: dict[str, str | None] = field(default_factory=dict)
+    after: Callable[[Path], None] | None = None  # more checks of an accepted run's outcome
 
 
 # -- setups ------------------------------------------------------------------------------------
@@ -215,6 +216,48 @@ def _a_file(tmp: Path) -> None:
     (tmp / "afile").write_text("x")
 
 
+GARBAGE_DB = b"this is not a SQLite database " * 200
+
+
+def _corrupt_store(tmp: Path) -> None:
+    (tmp / "mlflow.db").write_bytes(GARBAGE_DB)
+
+
+def _store_untouched_run_offline(tmp: Path) -> None:
+    assert (tmp / "mlflow.db").read_bytes() == GARBAGE_DB
+    assert (tmp / "run_m03" / "mlflow_offline.jsonl").is_file()
+
+
+def _finished_in_mlflow(tmp: Path) -> None:
+    import mlflow
+
+    client = mlflow.MlflowClient(tracking_uri=f"sqlite:///{tmp}/mlflow.db")
+    runs = client.search_runs([client.get_experiment_by_name("pedpnp").experiment_id])
+    assert [r.info.status for r in runs] == ["FINISHED"]
+
+
+#: Folders made immutable by a setup; the ``isolated`` fixture clears the flag afterwards.
+IMMUTABLE: list[Path] = []
+
+
+def _immutable(name: str) -> Callable[[Path], None]:
+    """A setup: ``<tmp>/<name>`` made immutable (``chattr +i``: not even root may write in it);
+    skipped where ``chattr`` is missing or the file system has no such flag."""
+
+    def setup(tmp: Path) -> None:
+        folder = tmp / name
+        folder.mkdir()
+        chattr = shutil.which("chattr")
+        if chattr is None:
+            pytest.skip("needs chattr (e2fsprogs) to make a folder immutable")
+        done = subprocess.run([chattr, "+i", str(folder)], capture_output=True, text=True)
+        if done.returncode != 0:
+            pytest.skip(f"chattr +i is not possible here: {done.stderr.strip()}")
+        IMMUTABLE.append(folder)
+
+    return setup
+
+
 T = ("scale=smoke", "model=fcn")
 E = ("scale=smoke", "log_mlflow=false")
 S = ("scale=smoke",)
@@ -254,7 +297,7 @@ CASES: list[Case] = [
     Case("c26", "train", (*T, "metrics.calibration_bins=0"), 2, (CFG + "metrics.calibration_bins = 0: must be >= 1",)),
     Case("c27", "train", (*T, "detection.min_points=-1", *OK), None, where="accepted: a minimum of -1 points keeps every box, as 0 does"),
     Case("c28", "train", (*T, "data.splits.train=[0,0]"), 2, (CFG + "data.splits.train=[0, 0]: the train split would have no scenes",)),
-    Case("c29", "train", (*T, "resume=yes"), 2, (CFG + "resume = 'yes': expected bool",)),
+    Case("c29", "train", (*T, "resume=yes"), 2, (CFG + "resume = 'yes': allowed: true (the newest run of this config), false, auto",)),
     Case("c30", "train", (*T, "data.batch_size=abc"), 2, (CFG + "data.batch_size = 'abc': expected int",)),
     Case("c31", "train", (*T, "model=sagnn_no_s2a", "model.scene_actor=true"), 2, (CFG + "model.scene_actor = True: model=sagnn_no_s2a is defined by scene_actor=False", "use model=sagnn")),
     Case("c32", "train", (*T, "trainer.max_epochs=0"), 2, (CFG + "trainer.max_epochs = 0: expected an int >= 1",)),
@@ -262,12 +305,12 @@ CASES: list[Case] = [
     Case("c34", "train", (*T, "optimized_metric=val/nope"), 2, (CFG + "optimized_metric = 'val/nope': ", "allowed: val/<key>")),
     Case("c35", "train", (*T, "trainer.max_epochs=-1"), 2, (CFG + "trainer.max_epochs = -1: expected an int >= 1",)),
     Case("c36", "train", (*T, "trainer.devices=3"), 2, (CFG + "trainer.devices = 3: more than one process needs a DDP trainer",)),
-    Case("c37", "not_rerun", where="optim.lr=1e6 trains a whole smoke run with MLflow figures; the cause (a figure error read as an outage) is pinned by tests/integration/test_failures.py::test_a_non_store_error_is_raised_not_reported_as_mlflow_unreachable"),
+    Case("c37", "train", (*T, "trainer.max_epochs=1", "trainer.enable_progress_bar=false", "optim.lr=1e6"), None, where="valid: huge but finite losses; a figure matplotlib cannot draw (FT_Render_Glyph raster overflow) is one warning naming it and the run finishes, FINISHED in MLflow", after=_finished_in_mlflow),
     Case("c38", "train", (*T, "grid.resolution=0.004"), 2, (CFG + "grid.resolution = 0.004: gives 6400 x 6400", "at most 4096 x 4096")),
     Case("c39", "train", (*T, "hydra.run.dir=/proc/x"), 2, (CFG + "hydra.run.dir = '/proc/x': cannot create or write the run folder there",)),
     Case("c39b", "train", (*T, "hydra.run.dir={tmp}/afile/run"), 2, (CFG + "hydra.run.dir = '{tmp}/afile/run': cannot create or write", "is not a folder"), setup=_a_file),
-    Case("c40", "not_rerun", where="needs chattr +i on a parent folder; the same check as c39 (a probe folder made and removed in the nearest existing parent)"),
-    Case("c41", "not_rerun", where="needs an immutable existing folder (chattr +i); the same check as c39"),
+    Case("c40", "train", (*T, "hydra.run.dir={tmp}/ro/run"), 2, (CFG + "hydra.run.dir = '{tmp}/ro/run': cannot create or write the run folder there",), setup=_immutable("ro")),
+    Case("c41", "train", (*T, "hydra.run.dir={tmp}/ro2"), 2, (CFG + "hydra.run.dir = '{tmp}/ro2': cannot create or write the run folder there",), setup=_immutable("ro2")),
     Case("c42", "train", (*T, "experiment_name="), 2, (CFG + "experiment_name = '': expected a non-empty MLflow experiment name",)),
     Case("c43", "train", (*T, "seed=-1"), 2, (CFG + "seed = -1: expected an int in [0, 4294967295]",)),
     Case("c44", "train", (*T, "grid.num_sweeps=0"), 2, (CFG + "grid.num_sweeps = 0: must be >= 1",)),
@@ -316,7 +359,7 @@ CASES: list[Case] = [
     Case("n02", "train", (*T, "data=nuscenes", "data.root={tmp}/nus_empty"), 4, (DATA + "{tmp}/nus_empty/v1.0-mini: no such nuScenes version folder", "found: none"), setup=_empty_dir("nus_empty")),
     Case("n04", "elsewhere", where="tests/integration/test_data_errors.py::test_simulate_exits_4_with_one_line_naming_file_and_record[malformed_table] (and [missing_table], [dangling_*])"),
     Case("n05", "elsewhere", where="tests/integration/test_data_errors.py::test_simulate_exits_4_with_one_line_naming_file_and_record[missing_blob] (a LiDAR file that cannot be read); train: test_train_exits_4_with_one_line"),
-    Case("n06", "not_rerun", where="a broken map-expansion JSON needs the nuScenes map fixture; the reader errors are DataFileErrors now (n04, n05)"),
+    Case("n06", "elsewhere", where="tests/integration/test_data_errors.py::test_simulate_exits_4_with_one_line_naming_file_and_record[broken_map] (and [map_without_polygons])"),
     # kill, resume, NaN
     Case("k01", "elsewhere", where="tests/integration/test_resume.py::test_sigkill_then_resume_matches_an_uninterrupted_run (slow)"),
     Case("k02", "elsewhere", where="tests/integration/test_resume.py::test_sigkill_then_resume_matches_an_uninterrupted_run (slow); tests/unit/training/test_reliability.py::test_mid_epoch_resume_is_exact"),
@@ -325,7 +368,7 @@ CASES: list[Case] = [
     Case("k05", "elsewhere", where="tests/integration/test_resume.py::test_sigterm_saves_exits_143_and_resumes (slow)"),
     Case("k06", "elsewhere", where="tests/unit/training/test_reliability.py::test_checkpoint_writes_are_atomic"),
     Case("k07", "elsewhere", where="tests/integration/test_resume.py::test_sigterm_during_test_exits_143_failed_and_resumes"),
-    Case("k08", "not_rerun", where="SIGINT: a timed kill of a full run (GOOD in the review: exit 1, resume identical)"),
+    Case("k08", "elsewhere", where="tests/integration/test_resume.py::test_ctrl_c_marks_the_run_killed_and_resumes_to_the_same_end (slow)"),
     Case("k09", "elsewhere", where="tests/integration/test_resume.py::test_a_second_live_process_in_the_run_folder_is_refused"),
     Case("k10", "elsewhere", where="tests/integration/test_resume.py::test_resuming_a_finished_run_says_so_and_changes_nothing"),
     Case("r01", "elsewhere", where="tests/integration/test_resume.py::test_resume_without_an_earlier_run_is_refused"),
@@ -337,12 +380,12 @@ CASES: list[Case] = [
     # MLflow, concurrency
     Case("m01", "elsewhere", where="tests/unit/runs/test_mlflow_import.py::test_import_uploads_checkpoints_and_artifacts_and_is_idempotent"),
     Case("m02", "elsewhere", where="tests/unit/training/test_reliability.py::test_mlflow_locked_training_goes_on"),
-    Case("m03", "not_rerun", where="a corrupt mlflow.db under a full run (GOOD in the review: offline, db untouched)"),
+    Case("m03", "train", (*T, "trainer.max_epochs=1", "trainer.enable_progress_bar=false"), None, setup=_corrupt_store, where="valid: MLflow unreachable (file is not a database) is a warning; the run logs offline and finishes, the store untouched", after=_store_untouched_run_offline),
     Case("m04", "elsewhere", where="tests/integration/test_resume.py::test_mlflow_down_from_the_start_kill_resume_from_the_folder_then_import (slow)"),
     Case("m06", "elsewhere", where="tests/integration/test_resume.py::test_mlflow_down_from_the_start_kill_resume_from_the_folder_then_import (slow; checkpoints imported, evaluate ckpt=<run id>)"),
     Case("m07", "elsewhere", where="tests/unit/training/test_reliability.py::test_mlflow_unreachable_training_goes_on_and_metrics_can_be_imported"),
     Case("p01", "elsewhere", where="tests/unit/runs/test_store.py::test_three_first_runs_at_once_on_a_new_store_all_reach_it (slow; fails without the store lock)"),
-    Case("p02", "not_rerun", where="two runs sharing one cache: a concurrency test (GOOD in the review)"),
+    Case("p02", "elsewhere", where="tests/integration/test_repeatable.py::test_two_runs_sharing_a_new_cache_both_finish_with_the_same_files (slow)"),
     # pedpnp-mlflow-import, pedpnp-tables
     Case("t01", "elsewhere", where="tests/unit/runs/test_mlflow_import.py::test_the_command_refuses_a_missing_log_and_a_broken_store"),
     Case("t02", "import", ("{tmp}/run",), 2, ("pedpnp-mlflow-import: error: ", "{tmp}/run/mlflow_offline.jsonl"), setup=_empty_run_folder),
@@ -357,10 +400,11 @@ CASES: list[Case] = [
     Case("e05", "evaluate", (*E, "ckpt={tmp}/config.yaml"), 4, (DATA + "{tmp}/config.yaml: not a readable checkpoint",), setup=_not_a_checkpoint),
     Case("e06", "elsewhere", where="tests/integration/test_resume.py::test_mlflow_down_from_the_start_kill_resume_from_the_folder_then_import (evaluate ckpt=<imported run id>, slow)"),
     Case("e08", "proc:pedpnp.evaluate", ("scale=smoke",), 2, (CFG + "ckpt = ???: missing",)),
+    Case("e04b", "evaluate", (*E, "ckpt=0123456789abcdef0123456789abcdef"), 1, ("run failed: StoreUnreachableError: ckpt = '0123456789abcdef0123456789abcdef' is no file, and the MLflow store at sqlite:///{tmp}/mlflow.db cannot be searched for a run of that id (", "pass the run's checkpoint file"), setup=_corrupt_store),
     Case("e09", "elsewhere", where="tests/unit/runs/test_finish_and_fallback.py::test_evaluate_with_a_locked_store_warns_and_keeps_its_files (slow; and ..._with_a_corrupt_store_...): one warning `evaluate: MLflow unreachable at … not logged to MLflow; the evaluation is in <out>`, metrics.json kept, exit 0"),
     # pedpnp.simulate
-    Case("s01", "not_rerun", where="SIGKILL during generation (GOOD in the review: atomic writes)"),
-    Case("s02", "not_rerun", where="SIGKILL of the pool's parent (GOOD in the review)"),
+    Case("s01", "elsewhere", where="tests/integration/test_repeatable.py::test_generation_killed_mid_way_resumes_to_identical_files[1-3]"),
+    Case("s02", "elsewhere", where="tests/integration/test_repeatable.py::test_generation_killed_mid_way_resumes_to_identical_files[2-6] (a pool of 2; no orphaned worker)"),
     Case("s03", "simulate", (*S, "data.sim.num_pedestrians=-3"), 2, (CFG + "data.sim.num_pedestrians = -3: ", "must be a non-negative integer")),
     Case("s04", "proc:pedpnp.simulate", (*S, "workers=abc"), 2, (CFG + "workers = 'abc': expected an int >= 1",)),
     Case("s05", "simulate", (*S, "+data.sim.num_pedestrans=5"), 2, (CFG + "data.sim.num_pedestrans = 5: unknown key; allowed: ",)),
@@ -369,8 +413,8 @@ CASES: list[Case] = [
     Case("w02", "train", ("-m", *T, "model=nope,fcn"), 2, (CFG + "model = 'nope': no such option of model",)),
     Case("w03", "train", ("-m", *T, "+sweep=nope"), 2, (CFG + "sweep = 'nope': no such option of sweep",)),
     # disk, DVC
-    Case("x01", "not_rerun", where="a full disk needs a tiny tmpfs mount"),
-    Case("v01", "not_rerun", where="dvc repro of a killed train stage: the DVC pipeline, not a bad input"),
+    Case("x01", "elsewhere", where="tests/integration/test_failures.py::test_a_full_disk_stops_with_one_line_and_resumes_once_there_is_space (slow; a 700 kB tmpfs, needs root)"),
+    Case("v01", "elsewhere", where="tests/integration/test_pipeline.py::test_dvc_repro_after_a_killed_train_stage_resumes_it (slow) and tests/integration/test_resume.py::test_resume_auto_continues_reports_then_replaces_with_nothing_lost (slow)"),
 ]  # fmt: skip
 
 #: The review's ids (the extra rows c39b, u15b, rounds, tab1 are not among them).
@@ -413,6 +457,8 @@ def isolated(tmp_path, monkeypatch):
     root = logging.getLogger()
     handlers, level = root.handlers[:], root.level
     yield tmp_path
+    while IMMUTABLE:
+        subprocess.run(["chattr", "-i", str(IMMUTABLE.pop())], check=True)
     for h in root.handlers:
         if h not in handlers:
             h.close()
@@ -492,6 +538,8 @@ def test_bad_input(case: Case, isolated: Path, monkeypatch, capfd):
     assert "Traceback" not in err + out, (err + out)[-3000:]
     if case.exit is None:  # accepted input: the run finished and wrote its test metrics
         assert (tmp / f"run_{case.id}" / "metrics.json").is_file(), (err + out)[-3000:]
+        if case.after is not None:
+            case.after(tmp)
         return
     lines = _error_lines(err)
     wanted = [_sub(f, tmp) for f in case.fragments]

@@ -73,6 +73,20 @@ def _malformed_table(root: Path) -> tuple[str, ...]:
     return str(root / "v1.0-mini" / "sample.json"), "not valid JSON"
 
 
+def _broken_map(root: Path) -> tuple[str, ...]:
+    write_tiny_nuscenes(root)
+    path = root / "maps" / "expansion" / "singapore-onenorth.json"
+    path.write_text(path.read_text()[: len(path.read_text()) // 2])  # cut mid-way
+    return str(path), "not valid JSON (line"
+
+
+def _map_without_polygons(root: Path) -> tuple[str, ...]:
+    write_tiny_nuscenes(root)
+    path = root / "maps" / "expansion" / "singapore-onenorth.json"
+    path.write_text(json.dumps({"node": [], "line": []}))
+    return str(path), "map expansion lacks its 'polygon' list"
+
+
 def _dangling_log(root: Path) -> tuple[str, ...]:
     write_tiny_nuscenes(root)
     path = root / "v1.0-mini" / "scene.json"
@@ -95,6 +109,8 @@ BROKEN: dict[str, Callable[[Path], tuple[str, ...]]] = {
     "missing_blob": _missing_blob,
     "missing_table": _missing_table,
     "malformed_table": _malformed_table,
+    "broken_map": _broken_map,
+    "map_without_polygons": _map_without_polygons,
     "dangling_log": _dangling_log,
     "dangling_ego_pose": _dangling_ego_pose,
 }

@@ -93,3 +93,59 @@ def test_a_non_store_error_is_raised_not_reported_as_mlflow_unreachable(tmp_path
     logger.log_metrics({"m": 1.0}, step=0)  # still logging to the store
     logger.finalize("success")
     assert _statuses(tmp_path) == ["FINISHED"]
+
+
+@pytest.fixture
+def tiny_disk(tmp_path: Path):
+    """A 700 kB tmpfs (a disk that fills during the first checkpoints of a smoke run); skipped
+    where this process may not mount one (not root, no tmpfs)."""
+    import os
+
+    disk = tmp_path / "tiny"
+    disk.mkdir()
+    if os.geteuid() != 0:
+        pytest.skip("needs root to mount a 700 kB tmpfs (a full disk)")
+    mounted = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", "size=700k", "tmpfs", str(disk)],
+        capture_output=True,
+        text=True,
+    )
+    if mounted.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {mounted.stderr.strip()}")
+    yield disk
+    subprocess.run(["umount", "-l", str(disk)], check=True)
+
+
+@pytest.mark.slow  # two smoke runs: about 30 s
+def test_a_full_disk_stops_with_one_line_and_resumes_once_there_is_space(tmp_path, tiny_disk):
+    """x01: the run folder on a disk that fills while ``last.ckpt`` is written. Status 1 and one
+    line saying the disk is full, naming the file and ``resume=true`` (torch's own message is
+    ``unexpected pos``); no partial file left; the MLflow run FAILED. With space again,
+    ``resume=true`` continues from the epoch checkpoint written before (``last.ckpt`` is
+    missing) and the same MLflow run ends FINISHED."""
+    out = tiny_disk / "run"
+    args = ["scale=smoke", "model=fcn", "trainer.enable_progress_bar=false", f"hydra.run.dir={out}"]
+    first = subprocess.run(
+        [sys.executable, "-m", "pedpnp.train", *args], cwd=tmp_path, env=_env(tmp_path),
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    said = first.stdout + first.stderr
+    assert first.returncode == 1, said[-4000:]
+    assert "Traceback" not in said
+    lines = [x for x in first.stderr.splitlines() if x.startswith("run failed")]
+    assert len(lines) == 1 and lines[0].startswith("run failed: disk full: [Errno 28]"), said[
+        -3000:
+    ]
+    assert str(out / "checkpoints" / "last.ckpt") in lines[0] and "resume=true" in lines[0]
+    assert not list(out.rglob("*.tmp*"))  # the partial write was removed
+    assert _statuses(tmp_path) == ["FAILED"]
+
+    subprocess.run(["mount", "-o", "remount,size=64m", str(tiny_disk)], check=True)
+    second = subprocess.run(
+        [sys.executable, "-m", "pedpnp.train", *args, "resume=true"], cwd=tmp_path,
+        env=_env(tmp_path), capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    said = second.stdout + second.stderr
+    assert second.returncode == 0, said[-4000:]
+    assert "last.ckpt does not exist (its write failed?); resuming from epoch=" in said
+    assert (out / "metrics.json").is_file() and _statuses(tmp_path) == ["FINISHED"]

@@ -134,3 +134,64 @@ def test_dvc_repro_on_nuscenes_gives_the_nuscenes_tables(tmp_path: Path) -> None
     assert all(0.0 <= a <= 100.0 for a in aps) and aps == sorted(aps)  # AP grows with distance
     evaluated = json.loads((work / "eval" / "sagnn" / "seed0" / "metrics.json").read_text())
     assert {"det_ap_0.5", "det_ap_1", "det_ap_2", "det_ap_4"} <= set(evaluated)
+
+
+@pytest.mark.slow  # about 90 s: the smoke data, a train stage killed after its first epoch, resumed
+@pytest.mark.timeout(900)
+def test_dvc_repro_after_a_killed_train_stage_resumes_it(tmp_path: Path) -> None:
+    """v01: the train stage's folder persists (``persist: true``) and its command passes
+    ``resume=auto``, so ``dvc repro`` after a SIGKILL continues the run from its ``last.ckpt`` in
+    the same MLflow run, which ends FINISHED; a third ``dvc repro`` has nothing to do."""
+    import signal
+    import time
+
+    import mlflow
+    import torch
+
+    from pedpnp.runs.resume import RUN_LOCK
+
+    work = _pipeline_copy(
+        tmp_path / "pipe", scale="smoke", epochs=3, seeds=[0], experiments=["fcn"],
+        more_experiments=[],
+    )  # fmt: skip
+    run = work / "runs" / "fcn" / "seed0"
+    last, lock = run / "checkpoints" / "last.ckpt", run / RUN_LOCK
+    bin_dir = str(Path(sys.executable).parent)
+    env = {**os.environ, "PATH": f"{bin_dir}{os.pathsep}{os.environ['PATH']}"}
+    env["PEDPNP_MLFLOW_DIR"] = str(work)
+    with open(tmp_path / "first.log", "w") as out:
+        first = subprocess.Popen(
+            [str(Path(bin_dir) / "dvc"), "repro", "train@fcn-0"], cwd=work, env=env,
+            stdout=out, stderr=subprocess.STDOUT,
+        )  # fmt: skip
+    step, deadline = 0, time.monotonic() + 600
+    while step == 0 and first.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.2)
+        try:
+            step = int(torch.load(last, map_location="cpu", weights_only=False)["global_step"])
+            pid = int(json.loads(lock.read_text())["pid"])
+        except (OSError, RuntimeError, EOFError, ValueError, KeyError):
+            step = 0
+    assert step > 0, (tmp_path / "first.log").read_text()[-3000:]
+    os.kill(pid, signal.SIGKILL)  # the train process, as an OOM killer or a node loss would
+    assert first.wait(timeout=120) != 0
+    assert last.is_file()
+
+    second = _dvc(["repro", "train@fcn-0"], work)
+    said = second.stdout + second.stderr
+    assert second.returncode == 0, said[-4000:]
+    assert "holds this config's unfinished run" in said and "resuming MLflow run" in said, said
+    assert "Restored all states from the checkpoint" in said
+    client = mlflow.MlflowClient(tracking_uri=f"sqlite:///{work / 'mlflow.db'}")
+    exp = client.get_experiment_by_name("pipeline-simtown-smoke")
+    (only,) = client.search_runs([exp.experiment_id])
+    assert only.info.status == "FINISHED" and (run / "metrics.json").is_file()
+    losses = client.get_metric_history(only.info.run_id, "train/loss")
+    by_step: dict[int, set[float]] = {}
+    for m in losses:
+        by_step.setdefault(m.step, set()).add(m.value)
+    assert by_step and all(len(v) == 1 for v in by_step.values())  # a step redone: same loss
+    assert not list(run.parent.glob("seed0.replaced-*"))
+
+    third = _dvc(["repro", "train@fcn-0"], work)
+    assert third.returncode == 0 and "up to date" in third.stdout, third.stdout[-2000:]

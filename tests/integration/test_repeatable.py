@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
 import torch
 from tests.helpers.config import compose_config
 
@@ -46,10 +47,12 @@ def test_same_seed_gives_byte_identical_scene_files(tmp_path):
     )
 
 
-def _simulate(cache: Path) -> subprocess.Popen:
+def _simulate(cache: Path, workers: int = 1, scenes: int = 3) -> subprocess.Popen:
     env = dict(os.environ, PEDPNP_CACHE=str(cache))
+    args = [a for a in SIMULATE if not a.startswith(("data.generate_workers", "data.splits.train"))]
+    args += [f"data.generate_workers={workers}", f"data.splits.train=[0,{scenes}]"]
     return subprocess.Popen(
-        [sys.executable, "-m", "pedpnp.simulate", *SIMULATE, f"hydra.run.dir={cache}/hydra"],
+        [sys.executable, "-m", "pedpnp.simulate", *args, f"hydra.run.dir={cache}/hydra"],
         cwd=cache.parent,
         env=env,
         stdout=subprocess.DEVNULL,
@@ -57,27 +60,96 @@ def _simulate(cache: Path) -> subprocess.Popen:
     )
 
 
-def test_generation_killed_mid_way_resumes_to_identical_files(tmp_path):
+def _processes_naming(text: str) -> list[int]:
+    """PIDs whose command line holds ``text`` (forked pool workers keep their parent's)."""
+    pids = []
+    for cmdline in Path("/proc").glob("[0-9]*/cmdline"):
+        try:
+            if text.encode() in cmdline.read_bytes():
+                pids.append(int(cmdline.parent.name))
+        except OSError:  # gone meanwhile
+            continue
+    return pids
+
+
+@pytest.mark.parametrize(("workers", "scenes"), [(1, 3), (2, 6)])
+def test_generation_killed_mid_way_resumes_to_identical_files(tmp_path, workers, scenes):
+    """s01 (one process) and s02 (a pool of 2: the parent SIGKILLed, its workers exit with it,
+    no orphan goes on writing): complete scene files only, then a rerun gives exactly the files
+    of an uninterrupted generation."""
     whole, killed = tmp_path / "whole", tmp_path / "killed"
     whole.mkdir()
     killed.mkdir()
-    ref = _simulate(whole)
-    proc = _simulate(killed)
+    ref = _simulate(whole, workers, scenes)
+    proc = _simulate(killed, workers, scenes)
     t0 = time.monotonic()
     while not list(killed.rglob("scene_*.npz")):  # the first scene is written
         assert proc.poll() is None and time.monotonic() - t0 < 240
         time.sleep(0.02)
     proc.kill()
     proc.wait(timeout=30)
+    if Path("/proc/self/cmdline").is_file():
+        t0 = time.monotonic()
+        while _processes_naming(f"{killed}/hydra") and time.monotonic() - t0 < 30:
+            time.sleep(0.2)
+        assert _processes_naming(f"{killed}/hydra") == []  # no orphaned worker
     written = sorted(p.name for p in killed.rglob("scene_*.npz"))
-    assert 1 <= len(written) < 3 and not list(killed.rglob("manifest.json"))
+    assert 1 <= len(written) < scenes and not list(killed.rglob("manifest.json"))
     assert not list(killed.rglob(".scene_*"))  # or only a temp file, never a half scene_*.npz
     assert ref.wait(timeout=240) == 0
-    again = _simulate(killed)
+    again = _simulate(killed, workers, scenes)
     assert again.wait(timeout=240) == 0
     got, want = manifests(killed), manifests(whole)
     train = next(k for k in want if "/train/" in k)
-    assert got == want and len(want[train]) == 3
+    assert got == want and len(want[train]) == scenes
+
+
+@pytest.mark.slow  # two smoke trainings at once and one generation: about 60 s on 2 cores
+def test_two_runs_sharing_a_new_cache_both_finish_with_the_same_files(tmp_path):
+    """p02: two trainings started together on one empty data cache both generate into it (each
+    scene file written atomically, the manifests compared to a separate generation's), both
+    finish, and their runs stay apart."""
+    shared, alone = tmp_path / "shared", tmp_path / "alone"
+    env = dict(os.environ, PEDPNP_CACHE=str(shared), PEDPNP_MLFLOW_DIR=str(tmp_path))
+    env["OMP_NUM_THREADS"] = "1"
+    smoke = ["scale=smoke", "trainer.max_epochs=1", "trainer.enable_progress_bar=false"]
+    runs = [
+        subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "pedpnp.train",
+                *smoke,
+                f"seed={i}",
+                f"hydra.run.dir={tmp_path}/run{i}",
+            ],
+            cwd=tmp_path,
+            env=env,
+            stdout=open(tmp_path / f"run{i}.log", "w"),  # noqa: SIM115 (a pipe could fill)
+            stderr=subprocess.STDOUT,
+        )
+        for i in (0, 1)
+    ]
+    codes = [r.wait(timeout=600) for r in runs]
+    logs = [(tmp_path / f"run{i}.log").read_text()[-2000:] for i in (0, 1)]
+    assert codes == [0, 0], logs
+    for i in (0, 1):
+        assert (tmp_path / f"run{i}" / "metrics.json").is_file()
+    ref = subprocess.run(
+        [sys.executable, "-m", "pedpnp.simulate", "scale=smoke", f"hydra.run.dir={alone}/hydra"],
+        cwd=tmp_path, env={**env, "PEDPNP_CACHE": str(alone)}, capture_output=True, text=True,
+        timeout=600,
+    )  # fmt: skip
+    assert ref.returncode == 0, ref.stderr[-2000:]
+    got, want = manifests(shared), manifests(alone)
+    assert got == want and len(want) == 3  # train, val, test: same files, same checksums
+    assert not list(shared.rglob(".scene_*"))
+    import mlflow
+
+    client = mlflow.MlflowClient(tracking_uri=f"sqlite:///{tmp_path}/mlflow.db")
+    found = client.search_runs([client.get_experiment_by_name("pedpnp").experiment_id])
+    assert sorted(r.data.tags["seed"] for r in found) == ["0", "1"]
+    assert {r.info.status for r in found} == {"FINISHED"}
 
 
 def _index_backward(src: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:

@@ -203,6 +203,36 @@ def test_sigterm_saves_exits_143_and_resumes(tmp_path, cache, reference):
     assert run_id == run.info.run_id
 
 
+@pytest.mark.slow  # about 45 s: two more runs
+def test_ctrl_c_marks_the_run_killed_and_resumes_to_the_same_end(tmp_path, cache, reference):
+    """k08: SIGINT (Ctrl-C) mid-epoch. Lightning shuts down gracefully (no checkpoint of its
+    own); exit status 130 with one warning, the run record says ``killed`` and the MLflow run
+    KILLED, the lock is released; the
+    same command plus ``resume=true`` continues from ``last.ckpt`` in the same MLflow run and
+    ends with the uninterrupted run's weights, optimiser state and test metrics."""
+    out = tmp_path / "run"
+    proc = _start(tmp_path, cache, f"hydra.run.dir={out}")
+    _wait_for_step(out / "checkpoints" / "last.ckpt", 2, proc)
+    proc.send_signal(signal.SIGINT)
+    proc.wait(timeout=120)
+    said = (tmp_path / "first.log").read_text()
+    assert proc.returncode == 130, said[-3000:]  # the shell's 128 + SIGINT
+    assert "Ctrl-C: stopped at global step" in said and "resume=true" in said, said[-3000:]
+    assert "Traceback" not in said, said[-3000:]
+    assert json.loads((out / RUN_RECORD).read_text())["status"] == "killed"
+    assert not (out / RUN_LOCK).exists() and not (out / "metrics.json").exists()
+    client = mlflow.MlflowClient(tracking_uri=f"sqlite:///{tmp_path}/mlflow.db")
+    (run,) = client.search_runs([client.get_experiment_by_name("pedpnp").experiment_id])
+    assert run.info.status == "KILLED"
+
+    resumed = _train(tmp_path, cache, f"hydra.run.dir={out}", "resume=true")
+    assert resumed.returncode == 0, resumed.stdout[-4000:]
+    _assert_same_state(out / "checkpoints" / "last.ckpt", reference / "checkpoints" / "last.ckpt")
+    _assert_same_metrics(out / "metrics.json", reference / "metrics.json")
+    run_id, history = _losses(tmp_path)
+    assert run_id == run.info.run_id and all(len(v) == 1 for v in history.values())
+
+
 def test_resume_without_an_earlier_run_is_refused(tmp_path):
     out = tmp_path / "run"  # its siblings (other runs of the config) are this test's own
     out.mkdir()
@@ -515,3 +545,62 @@ def test_sigterm_during_test_exits_143_failed_and_resumes(tmp_path, cache):
     proc = _smoke(tmp_path, cache, several, f"hydra.run.dir={out}", "resume=true")
     assert proc.returncode == 0, (proc.stdout + proc.stderr)[-4000:]
     assert (out / "metrics.json").is_file() and _status(tmp_path) == "FINISHED"
+
+
+def _runs(uri: str) -> dict[str, tuple[str, str, dict[str, str]]]:
+    """``{run id: (seed tag, status, tags)}`` of the experiment."""
+    client = mlflow.MlflowClient(tracking_uri=uri)
+    exp = client.get_experiment_by_name("pedpnp")
+    return {
+        r.info.run_id: (r.data.tags.get("seed"), r.info.status, r.data.tags)
+        for r in client.search_runs([exp.experiment_id])
+    }
+
+
+@pytest.mark.slow  # four smoke runs, two killed at their test: about 80 s on the 2-core machine
+def test_resume_auto_continues_reports_then_replaces_with_nothing_lost(tmp_path, cache):
+    """v01 (``resume=auto``, the DVC train stage's mode) in one fixed folder: a fresh run killed
+    in its test is continued in the same MLflow run; then it is reported finished; a run of
+    another config moves the finished one aside (its MLflow run stays FINISHED); a third config
+    moves aside that killed run too, whose MLflow run a kill had left RUNNING: now KILLED."""
+    out, uri = tmp_path / "run", f"sqlite:///{tmp_path}/mlflow.db"
+    auto = [f"hydra.run.dir={out}", "resume=auto"]
+
+    first = _smoke(tmp_path, cache, *auto, code=KILL_IN_TEST)
+    assert first.returncode == -signal.SIGKILL, first.stderr[-3000:]
+    ((run0, (_, status0, _)),) = _runs(uri).items()
+    assert status0 == "RUNNING" and (out / "checkpoints" / "last.ckpt").is_file()
+
+    cont = _smoke(tmp_path, cache, *auto)
+    said = cont.stdout + cont.stderr
+    assert cont.returncode == 0, said[-3000:]
+    assert "holds this config's unfinished run" in said and f"resuming MLflow run {run0}" in said
+    assert {k: v[1] for k, v in _runs(uri).items()} == {run0: "FINISHED"}
+    assert not list(tmp_path.glob("run.replaced-*"))
+
+    again = _smoke(tmp_path, cache, *auto)
+    assert again.returncode == 0 and "is finished, nothing to resume" in again.stdout
+    assert "Testing" not in again.stdout + again.stderr
+
+    other = _smoke(tmp_path, cache, *auto, "seed=1", code=KILL_IN_TEST)
+    assert other.returncode == -signal.SIGKILL, other.stderr[-3000:]
+    (aside,) = tmp_path.glob("run.replaced-*")
+    assert (aside / "metrics.json").is_file() and (aside / "model.ckpt").is_file()
+    assert json.loads((aside / RUN_RECORD).read_text())["run_id"] == run0
+    runs = _runs(uri)
+    (run1,) = set(runs) - {run0}
+    assert runs[run0][1] == "FINISHED" and runs[run1][:2] == ("1", "RUNNING")
+
+    third = _smoke(tmp_path, cache, *auto, "seed=2")
+    said = third.stdout + third.stderr
+    assert third.returncode == 0, said[-3000:]
+    assert "a run of another config" in said and "marked KILLED" in said
+    asides = sorted(tmp_path.glob("run.replaced-*"))
+    assert len(asides) == 2
+    (newer,) = set(asides) - {aside}
+    assert (newer / "checkpoints" / "last.ckpt").is_file() and not (newer / "metrics.json").exists()
+    runs = _runs(uri)
+    (run2,) = set(runs) - {run0, run1}
+    assert runs[run1][1] == "KILLED" and runs[run1][2]["pedpnp.replaced"] == str(newer.resolve())
+    assert runs[run0][1] == "FINISHED" and runs[run2][:2] == ("2", "FINISHED")
+    assert json.loads((out / RUN_RECORD).read_text())["run_id"] == run2

@@ -66,6 +66,14 @@ from pedpnp.viz.plots import evaluation_figures, save_figures
 log = logging.getLogger(__name__)
 
 
+#: MLflow's error codes for a run id that names no run (or is not one).
+NO_SUCH_RUN = ("RESOURCE_DOES_NOT_EXIST", "INVALID_PARAMETER_VALUE")
+
+
+class StoreUnreachableError(RuntimeError):
+    """``ckpt=<run id>`` and the MLflow store cannot be read (locked, corrupt, down)."""
+
+
 class EvaluateConfigError(ValueError):
     """A ``ckpt=`` that names no checkpoint, or a checkpoint that does not fit the configured
     data: exit status 2 and one ``config error:`` line."""
@@ -103,10 +111,21 @@ def resolve_checkpoint(cfg: DictConfig, work: Path) -> tuple[Path, str | None, P
         )
     import mlflow
 
-    client = _client(cfg)
+    from pedpnp.runs.logger import store_errors
+
     try:
+        client = _client(cfg)
         client.get_run(ckpt)
     except Exception as err:  # MLflow raises its own exception types
+        unknown = getattr(err, "error_code", None) in NO_SUCH_RUN
+        if not unknown and isinstance(err, store_errors()):
+            first = (str(err).splitlines() or [""])[0][:200]
+            raise StoreUnreachableError(
+                f"ckpt = {ckpt!r} is no file, and the MLflow store at {cfg.logger.tracking_uri} "
+                f"cannot be searched for a run of that id ({type(err).__name__}: {first}); pass "
+                "the run's checkpoint file (e.g. <out>/model.ckpt), or retry when the store is "
+                "reachable"
+            ) from err
         raise EvaluateConfigError(
             f"ckpt = {ckpt!r}: neither a checkpoint file nor a run id in "
             f"{cfg.logger.tracking_uri}; allowed: a checkpoint file or an MLflow run id"

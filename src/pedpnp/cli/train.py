@@ -17,13 +17,15 @@ MLflow run id, so a run that started while MLflow was unreachable resumes from i
 folder is locked while a process trains in it (``pedpnp_run.lock``); ``resume=true`` of a finished
 run says so and exits 0. Exit status: 0 done (or already finished), 2 config error (or nothing to
 resume, or the folder in use by another live process), 3 non-finite loss under
-``nan_policy=stop``, 4 a bad data file (named, left in place), 143 (``SIGTERM_EXIT``) stopped by
-SIGTERM after saving a checkpoint.
+``nan_policy=stop``, 4 a bad data file (named, left in place), 130 (``INTERRUPT_EXIT``) stopped by
+Ctrl-C, 143 (``SIGTERM_EXIT``) stopped by SIGTERM after saving a checkpoint. ``resume=auto``
+(DVC's train stage) continues the folder's own run when it is this config's and code's.
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import logging
 import math
 import os
@@ -62,19 +64,25 @@ from pedpnp.runs.config_check import ConfigError, check_config, parameters
 from pedpnp.runs.logger import OFFLINE_LOG, ResilientMLFlowLogger
 from pedpnp.runs.resume import (
     CONFIG_HASH_TAG,
+    DONE,
     FINISHED,
+    FRESH,
     OUT_DIR_TAG,
+    RESUME,
     ResumeError,
     RunLock,
     RunLockedError,
+    auto_plan,
+    code_hash,
     config_hash,
     find_resume,
     is_finished,
     read_record,
+    set_aside,
     update_record,
     write_record,
 )
-from pedpnp.runs.sweep import sweep_job
+from pedpnp.runs.sweep import INTERRUPT_EXIT, interrupted, sweep_job
 from pedpnp.runs.tags import run_name, run_tags
 from pedpnp.training.callbacks import (
     SIGTERM_EXIT,
@@ -82,7 +90,11 @@ from pedpnp.training.callbacks import (
     NonFiniteLossError,
     ResumeCheckpoint,
 )
-from pedpnp.training.checkpoint import pick_resume_checkpoint
+from pedpnp.training.checkpoint import (
+    pick_resume_checkpoint,
+    resume_candidates,
+    unreadable_reason,
+)
 from pedpnp.training.factory import build
 from pedpnp.training.module import PnPModule, metrics_meta
 
@@ -175,14 +187,76 @@ class _Resumed:
 def _resume(cfg: DictConfig, cfg_hash: str, out_dir: Path) -> _Resumed | None:
     """The run to continue under ``resume=true`` (:func:`pedpnp.runs.resume.find_resume`), else
     ``None``; nothing to resume exits with status 2."""
-    if not cfg.get("resume", False):
+    if cfg.get("resume") is not True:
         return None
     uri = (cfg.get("logger") or {}).get("tracking_uri", "")
     try:
         run_id, out_dir = find_resume(cfg_hash, out_dir, uri, cfg.experiment_name)
     except ResumeError as err:
         _exit(2, "%s", err)
-    return _Resumed(run_id, out_dir, read_record(out_dir))
+    record = read_record(out_dir)
+    code = (record or {}).get("code_hash")
+    if code is not None and code != code_hash():
+        log.warning(
+            "resume=true: pedpnp's code changed since this run started (code hash %s, now %s); "
+            "continuing it with the new code",
+            code,
+            code_hash(),
+        )
+    return _Resumed(run_id, out_dir, record)
+
+
+def _own_files(out_dir: Path) -> set[str]:
+    """What this process made in ``out_dir`` before the run: Hydra's ``.hydra/`` and log file."""
+    log_file = _log_file()
+    own = {".hydra"}
+    if log_file is not None and log_file.parent.resolve() == out_dir.resolve():
+        own.add(log_file.name)
+    return own
+
+
+def _resume_auto(cfg: DictConfig, cfg_hash: str, out_dir: Path) -> _Resumed | None:
+    """``resume=auto`` (the DVC ``train`` stage's mode), run under the folder's lock: continue the
+    run in ``out_dir`` when it is this config's and this code's and unfinished, report it when it
+    is finished, else start a new run there, after moving another run's files to
+    ``<out_dir>.replaced-<time>`` (its MLflow run, if left RUNNING by a kill, is marked KILLED)."""
+    record = read_record(out_dir)
+    own = _own_files(out_dir)
+    plan, why = auto_plan(out_dir, record, cfg_hash, code_hash(), own)
+    if plan in (RESUME, DONE):
+        log.info("resume=auto: %s holds %s", out_dir, why)
+        return _Resumed((record or {}).get("run_id") or None, out_dir, record)
+    if plan == FRESH or rank_zero_only.rank != 0:  # DDP ranks > 0 follow their rank 0
+        return None
+    moved = set_aside(out_dir, own)
+    log.warning(
+        "resume=auto: %s held %s; its files are now in %s (delete that folder when it is no "
+        "longer needed); starting a new run",
+        out_dir,
+        why,
+        moved,
+    )
+    _end_replaced(record, moved)
+    return None
+
+
+def _end_replaced(record: dict[str, Any] | None, moved: Path) -> None:
+    """Mark the replaced run's MLflow run KILLED when a kill left it RUNNING (tagged with where
+    its files went); a store error is a warning only."""
+    run_id, uri = (record or {}).get("run_id"), (record or {}).get("tracking_uri")
+    if not run_id or not uri or (record or {}).get("status") != "running":
+        return
+    from pedpnp.runs.logger import store_errors
+    from pedpnp.runs.store import open_client
+
+    try:
+        client = open_client(uri)
+        if client.get_run(run_id).info.status == "RUNNING":
+            client.set_tag(run_id, "pedpnp.replaced", str(moved.resolve()))
+            client.set_terminated(run_id, "KILLED")
+            log.info("resume=auto: MLflow run %s (left RUNNING by a kill) marked KILLED", run_id)
+    except store_errors() as err:
+        log.warning("resume=auto: could not mark MLflow run %s KILLED: %s", run_id, err)
 
 
 def _say(line: str, stream: Any = sys.stdout) -> None:
@@ -227,6 +301,7 @@ def _start_record(
         out_dir,
         {
             "config_hash": cfg_hash,
+            "code_hash": code_hash(),
             "out_dir": str(out_dir.resolve()),
             "checkpoint": str(checkpoint.resolve()),
             "run_id": resumed.run_id if resumed is not None else None,
@@ -316,13 +391,46 @@ def _fit(trainer: L.Trainer, module: PnPModule, datamodule: Any, ckpt_path: str 
             SIGTERM_EXIT,
         )
         sys.exit(SIGTERM_EXIT)
+    except SystemExit as err:
+        if not interrupted(err):
+            raise
+        _exit_interrupted(f"at global step {trainer.global_step}; {last} holds the last checkpoint")
+
+
+def _exit_interrupted(where: str) -> NoReturn:
+    """Ctrl-C: Lightning shut down (it exits 1); one warning, exit status ``INTERRUPT_EXIT``
+    (:func:`run` marks the run killed, MLflow KILLED)."""
+    log.warning(
+        "Ctrl-C: stopped %s; continue with the same command plus resume=true (exit status %d)",
+        where,
+        INTERRUPT_EXIT,
+    )
+    sys.exit(INTERRUPT_EXIT)
 
 
 def _resume_from(last: Path) -> str:
     """The checkpoint ``resume=true`` continues from: ``last``, or when it is unreadable (a kill
-    or a full disk while it was copied in) the newest readable checkpoint beside it, with one
-    warning; ``last`` is then kept as ``last.ckpt.unreadable-<time>`` (the next save would
-    replace it). None readable: exit status 4 and one line naming ``last``; nothing is changed."""
+    while it was copied in) or missing (a full disk while it was written) the newest readable
+    checkpoint beside it, with one warning; an unreadable ``last`` is then kept as
+    ``last.ckpt.unreadable-<time>`` (the next save would replace it). None readable: exit status
+    4 and one line naming ``last``; nothing is changed."""
+    if not last.exists():
+        chosen = next((p for p in resume_candidates(last) if unreadable_reason(p) is None), None)
+        if chosen is None:
+            exit_data_error(
+                DataFileError(
+                    f"{last} does not exist and no other checkpoint in {last.parent} is readable; "
+                    "resume=true cannot continue the run: start it without resume=true"
+                )
+            )
+        log.warning(
+            "resume: %s does not exist (its write failed?); resuming from %s, the newest readable "
+            "checkpoint in %s",
+            last,
+            chosen.name,
+            last.parent,
+        )
+        return str(chosen)
     chosen, why = pick_resume_checkpoint(last)
     if why is None:
         return str(last)
@@ -380,6 +488,8 @@ def run(cfg: DictConfig) -> float:
         out_dir = resumed.out_dir
     out_dir.mkdir(parents=True, exist_ok=True)
     with _locked(out_dir):
+        if cfg.get("resume") == "auto":
+            resumed = _resume_auto(cfg, cfg_hash, out_dir)
         L.seed_everything(cfg.seed, workers=True, verbose=False)  # stderr: errors only
         log.info("seed %d", cfg.seed)
         if resumed is not None:
@@ -426,7 +536,7 @@ def _mark_ended(out_dir: Path, err: BaseException) -> None:
     ``sys.exit(0)`` leaves it."""
     if rank_zero_only.rank != 0 or (isinstance(err, SystemExit) and err.code in (0, None)):
         return
-    status = "killed" if isinstance(err, KeyboardInterrupt) else "failed"
+    status = "killed" if interrupted(err) else "failed"
     code = err.code if isinstance(err, SystemExit) else None
     try:
         update_record(out_dir, status=status, exit_status=code, error=type(err).__name__)
@@ -440,7 +550,7 @@ def _end_failed_run(logger: Any, err: BaseException) -> None:
     already ended is set again (idempotent); a failure to do so is a warning only."""
     if logger is None or (isinstance(err, SystemExit) and err.code in (0, None)):
         return
-    status = "KILLED" if isinstance(err, KeyboardInterrupt) else "failed"
+    status = "KILLED" if interrupted(err) else "failed"
     try:
         logger.finalize(status)
     except Exception as fin:  # never hide the original error
@@ -469,7 +579,7 @@ def _run_logged(
     )
     ckpt_path, last = None, _last_checkpoint(trainer)
     if resumed:
-        if last.is_file():
+        if last.is_file() or resume_candidates(last):
             ckpt_path = _resume_from(last)
         else:
             log.warning("resume: %s does not exist; training from the start", last)
@@ -493,6 +603,10 @@ def _run_logged(
     except SIGTERMException:
         log.warning("SIGTERM during test; rerun with resume=true to test again")
         sys.exit(SIGTERM_EXIT)
+    except SystemExit as err:
+        if not interrupted(err):
+            raise
+        _exit_interrupted("during test (training is done; resume=true tests again)")
     value = float(best) if best is not None else float("nan")
     if math.isnan(value):
         value = float(trainer.callback_metrics.get(cfg.optimized_metric, float("nan")))
@@ -540,6 +654,12 @@ def _exit_failed(err: Exception) -> NoReturn:
     text = " ".join(str(cause).split())
     where = _log_file()
     line = f"run failed: {type(cause).__name__}: {text} (log: {where or 'none'})"
+    if isinstance(cause, OSError) and cause.errno in (errno.ENOSPC, errno.EDQUOT):
+        line = (
+            f"run failed: disk full: {text}; the checkpoints written before it are complete "
+            "(writes are atomic): free space there, then run the same command plus resume=true "
+            f"(log: {where or 'none'})"
+        )
     record = log.makeRecord(log.name, logging.ERROR, __file__, 0, line, (), sys.exc_info())
     for handler in logging.getLogger().handlers:
         if isinstance(handler, logging.FileHandler):

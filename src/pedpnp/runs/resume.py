@@ -11,18 +11,21 @@ resume its run. :class:`RunLock` (:data:`RUN_LOCK`) keeps a second live process 
 from __future__ import annotations
 
 import contextlib
+import functools
+import hashlib
 import json
 import logging
 import os
 import socket
 import time
-from collections.abc import Iterator
+from collections.abc import Collection, Iterator
 from pathlib import Path
 from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
 from pedpnp.core.io import atomic_write_text, stable_hash
+from pedpnp.runs.store import open_client
 
 log = logging.getLogger(__name__)
 
@@ -144,10 +147,9 @@ def find_resume(
     if record is not None and record.get("config_hash") == cfg_hash:
         return (str(record["run_id"]) if record.get("run_id") else None), out_dir
     sibling = _newest_sibling(cfg_hash, out_dir)
-    import mlflow
 
     try:
-        client = mlflow.MlflowClient(tracking_uri=tracking_uri)
+        client = open_client(tracking_uri)
         exp = client.get_experiment_by_name(experiment_name)
         runs = (
             client.search_runs(
@@ -185,6 +187,86 @@ def find_resume(
         f"resume=true: no run of this config (hash {cfg_hash}) in experiment "
         f"{experiment_name!r} at {tracking_uri} or in {out_dir}; start it without resume=true"
     )
+
+
+# --------------------------------------------------------------------------- resume=auto
+
+
+@functools.cache
+def code_hash() -> str:
+    """Short sha256 of the installed pedpnp package's files (sources and package data, no
+    bytecode): ``resume=auto`` continues only a run made by the same code."""
+    import pedpnp
+
+    root = Path(pedpnp.__file__).resolve().parent
+    digest = hashlib.sha256()
+    for path in sorted(root.rglob("*")):
+        if path.is_file() and "__pycache__" not in path.parts and path.suffix != ".pyc":
+            digest.update(str(path.relative_to(root)).encode() + b"\0" + path.read_bytes() + b"\0")
+    return digest.hexdigest()[:16]
+
+
+#: What ``resume=auto`` does with a run folder (:func:`auto_plan`).
+FRESH, RESUME, DONE, REPLACE = "fresh", "resume", "finished", "replace"
+
+
+def auto_plan(
+    folder: str | os.PathLike[str],
+    record: dict[str, Any] | None,
+    cfg_hash: str,
+    code: str,
+    own: Collection[str] = (),
+) -> tuple[str, str]:
+    """``(plan, why)`` for ``resume=auto`` in ``folder`` (its run record ``record``; ``own``: the
+    names this process already made there, Hydra's ``.hydra/`` and log file, the lock):
+    :data:`FRESH` nothing of a run is there; :data:`RESUME` this config's unfinished run made by
+    this code; :data:`DONE` that run, finished; :data:`REPLACE` another run's files (another
+    config, other code, or files without a record), which :func:`set_aside` moves away."""
+    folder = Path(folder)
+    own = {*own, RUN_LOCK}
+    try:
+        left = sorted(p.name for p in folder.iterdir() if p.name not in own)
+    except OSError:  # no folder yet
+        left = []
+    if record is None:
+        return (
+            (REPLACE, f"files without a run record ({', '.join(left[:3])})")
+            if left
+            else (FRESH, "")
+        )
+    if record.get("config_hash") != cfg_hash:
+        return REPLACE, f"a run of another config (hash {record.get('config_hash')})"
+    if record.get("code_hash") != code:
+        return (
+            REPLACE,
+            f"a run of this config made by other code (pedpnp {record.get('code_hash')})",
+        )
+    if is_finished(folder, record):
+        return DONE, "this config's finished run"
+    return RESUME, "this config's unfinished run"
+
+
+def set_aside(folder: str | os.PathLike[str], own: Collection[str] = ()) -> Path:
+    """Move what ``folder`` holds, except ``own`` (see :func:`auto_plan`), into a new sibling
+    ``<folder>.replaced-<time>`` and return it; the log files among ``own`` are copied there too
+    (they hold the earlier run's lines). Nothing is deleted."""
+    import shutil
+
+    folder = Path(folder)
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    dest = folder.with_name(f"{folder.name}.replaced-{stamp}")
+    n = 1
+    while dest.exists():
+        dest = folder.with_name(f"{folder.name}.replaced-{stamp}-{n}")
+        n += 1
+    dest.mkdir()
+    own = {*own, RUN_LOCK}
+    for path in sorted(folder.iterdir()):
+        if path.name not in own:
+            path.rename(dest / path.name)
+        elif path.is_file() and path.suffix == ".log":
+            shutil.copy2(path, dest / path.name)
+    return dest
 
 
 # --------------------------------------------------------------------------- the lock

@@ -56,7 +56,7 @@ class RunConfig:
     optimized_metric: str
     optimized_mode: str
     match_radius: float
-    resume: bool
+    resume: bool | str
     ckpt_every_n_steps: int
     nan_policy: str
 
@@ -68,6 +68,13 @@ class RunConfig:
                 "ckpt_every_n_steps",
                 self.ckpt_every_n_steps,
                 "expected an int >= 0 (0: after validation only)",
+            )
+        if isinstance(self.resume, str) and self.resume != "auto":
+            fail(
+                "resume",
+                self.resume,
+                "allowed: true (the newest run of this config), false, auto (this folder's run "
+                "if it is this config's and code's and unfinished, else a new one: DVC's mode)",
             )
         _one_of("nan_policy", self.nan_policy, {"stop": "", "skip": ""})
         _one_of("optimized_mode", self.optimized_mode, {"min": "", "max": ""})

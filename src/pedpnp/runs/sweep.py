@@ -92,6 +92,22 @@ class SweepJobError(RuntimeError):
 FAILURE_COUNTING_SWEEPERS = ("hydra_plugins.hydra_optuna_sweeper.",)
 
 
+#: ``pedpnp.train``'s exit status after Ctrl-C (SIGINT), the shell's 128 + 2.
+INTERRUPT_EXIT = 130
+
+
+def interrupted(err: BaseException) -> bool:
+    """Whether ``err`` ends a Ctrl-C: a ``KeyboardInterrupt``, or a ``SystemExit`` raised while
+    handling one (Lightning's graceful shutdown exits 1; ``pedpnp.train`` re-exits 130)."""
+    seen: set[int] = set()
+    while err is not None and id(err) not in seen:
+        if isinstance(err, KeyboardInterrupt):
+            return True
+        seen.add(id(err))
+        err = err.__context__
+    return False
+
+
 def sweep_job(task: Callable[[DictConfig], Any]) -> Callable[[DictConfig], Any]:
     """Wrap a Hydra task function so that, under ``-m``, a failing job is recorded and the sweep
     goes on (module docstring); outside a multirun it is ``task`` unchanged. Apply it under
@@ -108,7 +124,7 @@ def sweep_job(task: Callable[[DictConfig], Any]) -> Callable[[DictConfig], Any]:
             _stopped["status"] = "KILLED"
             raise
         except SystemExit as err:
-            if isinstance(err.__context__, KeyboardInterrupt):  # Lightning exits 1 on Ctrl-C
+            if interrupted(err):  # Ctrl-C (Lightning exits 1 after its graceful shutdown)
                 _stopped["status"] = "KILLED"
                 raise
             status = exit_status(err.code)

@@ -40,7 +40,11 @@ BAD = [
     (["loss.hard_negative_ratio=0"], "loss.hard_negative_ratio = 0: must be > 0"),
     (["+oops=1"], "oops = 1: unknown top-level key"),
     (["actor_grid.height=0"], "height, width >= 1"),
-    (["resume=maybe"], "resume = 'maybe': expected bool"),
+    (
+        ["resume=maybe"],
+        "resume = 'maybe': allowed: true (the newest run of this config), false, auto",
+    ),
+    (["resume=1"], "resume = 1: expected bool or str"),
     (["ckpt_every_n_steps=-1"], "ckpt_every_n_steps = -1: expected an int >= 0"),
     (["nan_policy=ignore"], "nan_policy = 'ignore': allowed: stop, skip"),
     (

@@ -18,17 +18,24 @@ import pytest
 
 from pedpnp.runs.resume import (
     CONFIG_HASH_TAG,
+    DONE,
     FINISHED,
+    FRESH,
     OUT_DIR_TAG,
+    REPLACE,
+    RESUME,
     RUN_LOCK,
     RUN_RECORD,
     ResumeError,
     RunLock,
     RunLockedError,
     _start_time,
+    auto_plan,
+    code_hash,
     find_resume,
     is_finished,
     read_record,
+    set_aside,
     update_record,
     write_record,
 )
@@ -240,3 +247,87 @@ def test_processes_racing_for_a_stale_lock_let_exactly_one_in(tmp_path: Path) ->
         for p in procs:
             p.kill()
     assert not (tmp_path / "run" / RUN_LOCK).exists()
+
+
+# ------------------------------------------------------------------ resume=auto (DVC's train stage)
+
+
+def _folder(tmp_path: Path, status: str = "running", cfg: str = "c1", code: str = "k1") -> Path:
+    out = tmp_path / "seed0"
+    (out / "checkpoints").mkdir(parents=True)
+    (out / "checkpoints" / "last.ckpt").write_bytes(b"ckpt")
+    (out / ".hydra").mkdir()
+    (out / "train.log").write_text("the earlier run's lines\n")
+    record = {"config_hash": cfg, "code_hash": code, "status": status, "run_id": "r1"}
+    if status == FINISHED:
+        (out / "model.ckpt").write_bytes(b"m")
+        (out / "metrics.json").write_text("{}")
+    write_record(out, record)
+    return out
+
+
+OWN = {".hydra", "train.log"}
+
+
+def test_auto_plan_in_an_empty_or_hydra_only_folder_is_a_fresh_run(tmp_path: Path) -> None:
+    assert auto_plan(tmp_path / "missing", None, "c1", "k1", OWN) == (FRESH, "")
+    out = tmp_path / "run"
+    (out / ".hydra").mkdir(parents=True)
+    (out / "train.log").write_text("")
+    (out / RUN_LOCK).write_text("{}")
+    assert auto_plan(out, None, "c1", "k1", OWN) == (FRESH, "")
+    (out / "stray.txt").write_text("x")
+    plan, why = auto_plan(out, None, "c1", "k1", OWN)
+    assert plan == REPLACE and "stray.txt" in why
+
+
+@pytest.mark.parametrize(
+    ("status", "cfg", "code", "plan", "fragment"),
+    [
+        ("running", "c1", "k1", RESUME, "unfinished"),
+        ("failed", "c1", "k1", RESUME, "unfinished"),
+        (FINISHED, "c1", "k1", DONE, "finished"),
+        ("running", "c2", "k1", REPLACE, "another config (hash c2)"),
+        (FINISHED, "c1", "k0", REPLACE, "other code (pedpnp k0)"),
+        ("running", "c1", None, REPLACE, "other code"),  # a record from before code hashes
+    ],
+)
+def test_auto_plan_resumes_only_this_config_and_code(tmp_path, status, cfg, code, plan, fragment):
+    out = _folder(tmp_path, status, cfg, code)
+    got, why = auto_plan(out, read_record(out), "c1", "k1", OWN)
+    assert got == plan and fragment in why
+
+
+def test_set_aside_moves_the_earlier_run_and_keeps_this_processs_files(tmp_path: Path) -> None:
+    out = _folder(tmp_path)
+    (out / RUN_LOCK).write_text("{}")
+    before = {p.relative_to(out) for p in out.rglob("*")}
+    dest = set_aside(out, OWN)
+    assert dest.parent == out.parent and dest.name.startswith("seed0.replaced-")
+    assert sorted(p.name for p in out.iterdir()) == sorted([".hydra", "train.log", RUN_LOCK])
+    moved = {p.relative_to(dest) for p in dest.rglob("*")}
+    assert moved == before - {Path(".hydra"), Path(RUN_LOCK)}  # the log copied, not moved
+    assert (dest / "checkpoints" / "last.ckpt").read_bytes() == b"ckpt"
+    assert (dest / "train.log").read_text() == (out / "train.log").read_text()
+    again = set_aside(out, OWN)  # a second replacement in the same second gets its own folder
+    assert again != dest and again.is_dir() and dest.is_dir()
+
+
+def test_code_hash_follows_the_package_files(tmp_path: Path, monkeypatch) -> None:
+    import pedpnp
+
+    fake = tmp_path / "pedpnp"
+    (fake / "__pycache__").mkdir(parents=True)
+    (fake / "__init__.py").write_text("x = 1\n")
+    monkeypatch.setattr(pedpnp, "__file__", str(fake / "__init__.py"))
+    code_hash.cache_clear()
+    try:
+        first = code_hash()
+        (fake / "__pycache__" / "__init__.cpython.pyc").write_bytes(b"bytecode")
+        code_hash.cache_clear()
+        assert code_hash() == first  # bytecode does not count
+        (fake / "__init__.py").write_text("x = 2\n")
+        code_hash.cache_clear()
+        assert code_hash() != first
+    finally:
+        code_hash.cache_clear()

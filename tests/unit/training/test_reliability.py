@@ -149,6 +149,38 @@ def test_mid_epoch_resume_is_exact(tmp_path, kill_at):
         assert same(a, b), name
 
 
+class SaveAtEpochEnd(L.Callback):
+    """``epoch_end.ckpt`` after epoch 0's last batch, where ModelCheckpoint saves ``last.ckpt``
+    after validation; then :class:`KilledError` at the next batch."""
+
+    def __init__(self, folder) -> None:
+        self.path = folder / "epoch_end.ckpt"
+
+    def on_train_epoch_end(self, trainer, pl_module):
+        if trainer.current_epoch == 0:
+            trainer.save_checkpoint(self.path)
+
+    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx):
+        if self.path.is_file():
+            raise KilledError
+
+
+def test_resume_from_an_epoch_end_checkpoint_is_exact(tmp_path):
+    """Lightning resumes such a checkpoint in the next epoch and sets the sampler's epoch before
+    iterating; that epoch must start whole (not be taken as the one whose batches were done)."""
+    ref = fit(tmp_path / "ref")
+    (tmp_path / "run").mkdir()
+    with pytest.raises(KilledError):
+        fit(tmp_path / "run", SaveAtEpochEnd(tmp_path / "run"), every=0)
+    ckpt = tmp_path / "run" / "epoch_end.ckpt"
+    assert torch.load(ckpt, weights_only=False)["global_step"] == 4
+    torch.manual_seed(12345)
+    resumed = fit(tmp_path / "run", ckpt=str(ckpt), module=tiny_module(), every=0)
+    assert resumed.global_step == ref.global_step == 8
+    for (name, a), b in zip(ref.state_dict().items(), resumed.state_dict().values(), strict=True):
+        assert same(a, b), name
+
+
 def _nan_on_call(monkeypatch, bad_call: int) -> None:
     calls = {"n": 0}
     real = module_mod.motion_nll_loss
