@@ -384,7 +384,7 @@ CASES: list[Case] = [
     Case("m04", "elsewhere", where="tests/integration/test_resume.py::test_mlflow_down_from_the_start_kill_resume_from_the_folder_then_import (slow)"),
     Case("m06", "elsewhere", where="tests/integration/test_resume.py::test_mlflow_down_from_the_start_kill_resume_from_the_folder_then_import (slow; checkpoints imported, evaluate ckpt=<run id>)"),
     Case("m07", "elsewhere", where="tests/unit/training/test_reliability.py::test_mlflow_unreachable_training_goes_on_and_metrics_can_be_imported"),
-    Case("p01", "elsewhere", where="tests/unit/runs/test_store.py::test_three_first_runs_at_once_on_a_new_store_all_reach_it (slow; fails without the store lock)"),
+    Case("p01", "elsewhere", where="tests/unit/core/test_mlflow_store.py::test_three_first_runs_at_once_on_a_new_store_all_reach_it (slow; fails without the store lock)"),
     Case("p02", "elsewhere", where="tests/integration/test_repeatable.py::test_two_runs_sharing_a_new_cache_both_finish_with_the_same_files (slow)"),
     # pedpnp-mlflow-import, pedpnp-tables
     Case("t01", "elsewhere", where="tests/unit/runs/test_mlflow_import.py::test_the_command_refuses_a_missing_log_and_a_broken_store"),
@@ -553,6 +553,8 @@ def test_bad_input(case: Case, isolated: Path, monkeypatch, capfd):
         assert len(lines) == 1, lines
     if case.exit == 2 and case.entry != "import" and case.entry != "tables":
         assert not (tmp / "cache").exists() or case.setup is not None  # refused before any data
+    if case.exit == 2 and case.entry == "train":  # nothing written: no run folder either
+        assert not (tmp / f"run_{case.id}").exists(), sorted((tmp / f"run_{case.id}").rglob("*"))
 
 
 def test_counts_in_the_doc_match_the_table():

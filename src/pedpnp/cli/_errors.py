@@ -18,6 +18,7 @@ from typing import Any, NoReturn
 
 from omegaconf import DictConfig, OmegaConf
 
+from pedpnp.core.errors import in_chain
 from pedpnp.data.cache import DataFileError
 
 log = logging.getLogger(__name__)
@@ -31,14 +32,7 @@ CONFIG_ERROR_EXIT = 2
 def data_error(err: BaseException) -> DataFileError | None:
     """The :class:`DataFileError` that ``err`` is or was caused by (e.g. under Hydra's
     ``InstantiationException``), else None."""
-    seen: set[int] = set()
-    cur: BaseException | None = err
-    while cur is not None and id(cur) not in seen:
-        if isinstance(cur, DataFileError):
-            return cur
-        seen.add(id(cur))
-        cur = cur.__cause__
-    return None
+    return in_chain(err, DataFileError)
 
 
 def exit_data_error(err: DataFileError) -> NoReturn:

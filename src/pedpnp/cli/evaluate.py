@@ -84,7 +84,7 @@ ARCHITECTURE_DETECTION_KEYS = ("header_width",)
 
 
 def _client(cfg: DictConfig) -> Any:
-    from pedpnp.runs.store import open_client
+    from pedpnp.core.mlflow_store import open_client
 
     return open_client(cfg.logger.tracking_uri)
 

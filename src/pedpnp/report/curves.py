@@ -55,7 +55,7 @@ KEYS = (*(key for _, lines, _ in PANELS for key, _ in lines), "train/gt_share")
 def histories(tracking_uri: str, experiment: str) -> dict[str, dict[str, Any]]:
     """``{variant: {"run_id": ..., key: [(step, value), ...]}}`` of the newest finished run of
     each variant."""
-    from pedpnp.runs.store import open_client
+    from pedpnp.core.mlflow_store import open_client
 
     client = open_client(tracking_uri)
     exp = client.get_experiment_by_name(experiment)

@@ -55,7 +55,7 @@ def collect(runs: list[Any], latest: bool = False) -> dict[tuple[str, int], dict
 
 def export(tracking_uri: str, experiment: str, out: Path, latest: bool = False) -> list[Path]:
     """Write the tree; returns the ``metrics.json`` paths written."""
-    from pedpnp.runs.store import open_client
+    from pedpnp.core.mlflow_store import open_client
 
     client = open_client(tracking_uri)
     exp = client.get_experiment_by_name(experiment)

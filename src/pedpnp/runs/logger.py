@@ -18,7 +18,7 @@ from typing import Any
 from lightning.pytorch.loggers import MLFlowLogger
 from lightning.pytorch.loggers.logger import rank_zero_experiment
 
-from pedpnp.runs.store import open_client, store_lock
+from pedpnp.core.mlflow_store import open_client, store_lock
 from pedpnp.runs.sweep import ensure_experiment
 
 log = logging.getLogger(__name__)

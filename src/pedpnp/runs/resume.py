@@ -25,7 +25,7 @@ from typing import Any
 from omegaconf import DictConfig, OmegaConf
 
 from pedpnp.core.io import atomic_write_text, stable_hash
-from pedpnp.runs.store import open_client
+from pedpnp.core.mlflow_store import open_client
 
 log = logging.getLogger(__name__)
 

@@ -38,9 +38,10 @@ from typing import Any
 from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf
 
+from pedpnp.core.errors import in_chain
 from pedpnp.core.io import atomic_write_json
+from pedpnp.core.mlflow_store import open_client, store_lock
 from pedpnp.runs.resume import OUT_DIR_TAG, RUN_RECORD
-from pedpnp.runs.store import open_client, store_lock
 from pedpnp.runs.tags import PARENT_ENV, git_commit
 
 log = logging.getLogger(__name__)
@@ -63,7 +64,7 @@ _stopped: dict[str, str] = {}
 
 def ensure_experiment(tracking_uri: str, name: str, artifact_location: str | None) -> str:
     """Create the store and the experiment if missing (idempotent, and safe when several processes
-    do it at once: :func:`pedpnp.runs.store.store_lock`); returns the experiment id."""
+    do it at once: :func:`pedpnp.core.mlflow_store.store_lock`); returns the experiment id."""
     import mlflow
 
     with store_lock(tracking_uri):
@@ -99,13 +100,7 @@ INTERRUPT_EXIT = 130
 def interrupted(err: BaseException) -> bool:
     """Whether ``err`` ends a Ctrl-C: a ``KeyboardInterrupt``, or a ``SystemExit`` raised while
     handling one (Lightning's graceful shutdown exits 1; ``pedpnp.train`` re-exits 130)."""
-    seen: set[int] = set()
-    while err is not None and id(err) not in seen:
-        if isinstance(err, KeyboardInterrupt):
-            return True
-        seen.add(id(err))
-        err = err.__context__
-    return False
+    return in_chain(err, KeyboardInterrupt, "__context__") is not None
 
 
 def sweep_job(task: Callable[[DictConfig], Any]) -> Callable[[DictConfig], Any]:

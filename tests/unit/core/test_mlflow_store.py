@@ -15,7 +15,7 @@ from pathlib import Path
 import mlflow
 import pytest
 
-from pedpnp.runs.store import sqlite_path, store_lock
+from pedpnp.core.mlflow_store import sqlite_path, store_lock
 
 
 @pytest.mark.parametrize(
@@ -46,7 +46,7 @@ def test_the_lock_waits_for_its_holder_then_goes_on_with_a_warning(tmp_path, cap
 
     with store_lock(uri):
         thread = threading.Thread(target=second)
-        with caplog.at_level(logging.WARNING, logger="pedpnp.runs.store"):
+        with caplog.at_level(logging.WARNING, logger="pedpnp.core.mlflow_store"):
             thread.start()
             thread.join()
     assert entered and entered[0] >= 0.3  # it waited for the holder (another open file)
