@@ -246,8 +246,8 @@ def _end_replaced(record: dict[str, Any] | None, moved: Path) -> None:
     run_id, uri = (record or {}).get("run_id"), (record or {}).get("tracking_uri")
     if not run_id or not uri or (record or {}).get("status") != "running":
         return
+    from pedpnp.core.mlflow_store import open_client
     from pedpnp.runs.logger import store_errors
-    from pedpnp.runs.store import open_client
 
     try:
         client = open_client(uri)
@@ -486,6 +486,34 @@ def run(cfg: DictConfig) -> float:
     resumed = _resume(cfg, cfg_hash, out_dir)
     if resumed is not None:
         out_dir = resumed.out_dir
+    new = resumed is None and _holds_only(out_dir, _own_files(out_dir))
+    try:
+        return _run_in(cfg, cfg_hash, out_dir, resumed)
+    except _BuildConfigError:
+        if new and HydraConfig.get().mode != RunMode.MULTIRUN:
+            shutil.rmtree(out_dir, ignore_errors=True)  # only Hydra's files: nothing was run
+            if out_dir.parent.name == "outputs" and out_dir.parent.resolve() != Path.cwd():
+                with contextlib.suppress(OSError):  # Hydra's default parent, if now empty
+                    out_dir.parent.rmdir()
+        sys.exit(2)
+
+
+class _BuildConfigError(Exception):
+    """A constructor refused a config value (already reported on stderr: exit status 2)."""
+
+
+def _holds_only(folder: Path, names: set[str]) -> bool:
+    """Whether ``folder`` holds nothing but ``names`` (a missing folder holds nothing)."""
+    try:
+        return {p.name for p in folder.iterdir()} <= names
+    except OSError:
+        return True
+
+
+def _run_in(cfg: DictConfig, cfg_hash: str, out_dir: Path, resumed: _Resumed | None) -> float:
+    """:func:`run` in ``out_dir``, under its lock; a constructor's config error (exit status 2)
+    comes out as :class:`_BuildConfigError`, so that a folder holding only Hydra's own files
+    (a single run's new ``outputs/<time>/``) is removed: a bad config writes nothing."""
     out_dir.mkdir(parents=True, exist_ok=True)
     with _locked(out_dir):
         if cfg.get("resume") == "auto":
@@ -502,7 +530,12 @@ def run(cfg: DictConfig) -> float:
                 log.info("resuming MLflow run %s in %s", resumed.run_id, out_dir)
             else:
                 log.info("resuming the run in %s from its folder (it has no MLflow run)", out_dir)
-        datamodule, module = _build(cfg)
+        try:
+            datamodule, module = _build(cfg)
+        except SystemExit as err:
+            if err.code == 2:
+                raise _BuildConfigError from err
+            raise
         if resumed is None:
             _rotate_offline_log(out_dir)
         _start_record(cfg, out_dir, cfg_hash, resumed, _checkpoint_path(cfg, out_dir))
