@@ -119,6 +119,55 @@ def test_ddp_test_metrics_equal_one_process_evaluation(ddp_run, tmp_path):
             assert math.isclose(a, b, rel_tol=1e-4, abs_tol=1e-5), (key, a, b)
 
 
+@pytest.mark.slow  # ~1.5 min: a killed 2-process run and its resume
+def test_ddp_spawn_killed_offline_then_resumed_ends_as_the_uninterrupted_run(ddp_run, tmp_path):
+    """A 2-process run started while MLflow is unreachable, SIGKILLed after its first optimiser
+    step (no rank left behind), then ``resume=auto`` in its folder (the DVC stage's mode) while
+    MLflow is still down: it continues from ``last.ckpt`` offline, without Lightning's "not
+    resumable" warning, and its test metrics are those of the uninterrupted DDP run."""
+    import os
+    import signal
+
+    import torch
+
+    root, _ = ddp_run
+    (ref,) = [p for p in (root / "outputs").iterdir() if p.is_dir()]
+    ml = tmp_path / "ml"
+    ml.write_text("")  # the store's folder is a file: MLflow cannot open it
+    env = {**_env(tmp_path), "PEDPNP_MLFLOW_DIR": str(ml), "PEDPNP_CACHE": str(root / "cache")}
+    out = tmp_path / "run"
+    args = [sys.executable, "-m", "pedpnp.train", *DDP_ARGS, "ckpt_every_n_steps=1"]
+    args += [f"hydra.run.dir={out}", "resume=auto"]
+    with open(tmp_path / "first.log", "w") as log:
+        first = subprocess.Popen(args, cwd=tmp_path, env=env, stdout=log, stderr=subprocess.STDOUT)
+    last, step, t0 = out / "checkpoints" / "last.ckpt", 0, time.monotonic()
+    while step < 1 and first.poll() is None and time.monotonic() - t0 < 300:
+        time.sleep(0.2)
+        try:
+            step = int(torch.load(last, map_location="cpu", weights_only=False)["global_step"])
+        except (OSError, RuntimeError, EOFError, KeyError):
+            step = 0
+    assert step >= 1, (tmp_path / "first.log").read_text()[-3000:]
+    first.send_signal(signal.SIGKILL)
+    first.wait(timeout=30)
+    time.sleep(3)
+    mine = [c for c in Path("/proc").glob("[0-9]*/cmdline") if str(out).encode() in c.read_bytes()]
+    assert mine == []  # no rank left running
+    assert os.path.exists(out / "mlflow_offline.jsonl")
+
+    resumed = subprocess.run(args, cwd=tmp_path, env=env, capture_output=True, text=True,
+                             timeout=400)  # fmt: skip
+    said = resumed.stdout + resumed.stderr
+    assert resumed.returncode == 0, said[-4000:]
+    assert "holds this config's unfinished run" in said and "Restored all states" in said
+    assert "ended before the epoch ended" not in said  # the order is resumable, on every rank
+    a, b = (json.loads((d / "metrics.json").read_text()) for d in (out, ref))
+    meta = {"schema", "ckpt", "run_id"}
+    assert {k: v for k, v in a.items() if k not in meta} == {
+        k: v for k, v in b.items() if k not in meta
+    }
+
+
 def _cfg(*overrides: str):
     return compose_config(*overrides)
 

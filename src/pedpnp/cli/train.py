@@ -32,7 +32,6 @@ import os
 import shutil
 import sys
 import time
-import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -616,8 +615,6 @@ def _run_logged(
             ckpt_path = _resume_from(last)
         else:
             log.warning("resume: %s does not exist; training from the start", last)
-    if getattr(datamodule, "resumable_order", False):  # EpochSampler restores mid-epoch order
-        warnings.filterwarnings("ignore", message=".*resuming from a checkpoint that ended before")
     _fit(trainer, module, datamodule, ckpt_path)
     skipped = int(getattr(module, "skipped_steps", 0))
     if skipped and skipped >= trainer.global_step:  # nan_policy=skip dropped every update

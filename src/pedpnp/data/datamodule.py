@@ -7,6 +7,7 @@ contents) so a changed config never reads stale frames.
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
@@ -165,7 +166,6 @@ class CachedDataModule(L.LightningDataModule):
         self.root = Path(".")
         #: seed of the training order (:class:`EpochSampler`); ``pedpnp.train`` sets ``cfg.seed``
         self.seed = 0
-        self.resumable_order = True
         self._resume: tuple[int, int] | None = None
 
     @property
@@ -266,9 +266,13 @@ class CachedDataModule(L.LightningDataModule):
         return {"epoch": int(trainer.current_epoch), "batches": int(progress.processed)}
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
-        """Restore the training order of a checkpoint (used by the next ``train_dataloader``)."""
+        """Restore the training order of a checkpoint (used by the next ``train_dataloader``).
+        Lightning then warns that a mid-epoch resume "can cause unreliable results" unless the
+        dataloader is resumable; :class:`EpochSampler` is, so the warning is silenced here, in
+        every process that restores (DDP's spawned ranks too)."""
         if "epoch" in state_dict:
             self._resume = (int(state_dict["epoch"]), int(state_dict["batches"]))
+        warnings.filterwarnings("ignore", message=".*resuming from a checkpoint that ended before")
 
     def val_dataloader(self) -> DataLoader:
         return self._loader("val", shuffle=False)
