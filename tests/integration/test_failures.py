@@ -149,3 +149,70 @@ def test_a_full_disk_stops_with_one_line_and_resumes_once_there_is_space(tmp_pat
     assert second.returncode == 0, said[-4000:]
     assert "last.ckpt does not exist (its write failed?); resuming from epoch=" in said
     assert (out / "metrics.json").is_file() and _statuses(tmp_path) == ["FINISHED"]
+
+
+def test_a_log_file_that_cannot_be_written_is_reported_once(tmp_path, capsys):
+    """A full disk makes every write to ``train.log`` fail; logging's default would print a
+    traceback per record. Now one stderr line names the file, and logging goes on."""
+    import logging
+
+    from pedpnp.cli._errors import report_log_errors_once
+
+    root = logging.getLogger()
+    handler = logging.FileHandler(tmp_path / "train.log")
+    root.addHandler(handler)
+    try:
+        report_log_errors_once()
+        report_log_errors_once()  # idempotent
+        handler.stream.close()  # every write now fails, as on a full disk
+        for i in range(3):
+            logging.getLogger("pedpnp.test").warning("line %d", i)
+    finally:
+        root.removeHandler(handler)
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and "--- Logging error ---" not in err
+    lines = [x for x in err.splitlines() if "logging to" in x]
+    assert len(lines) == 1 and str(tmp_path / "train.log") in lines[0]
+    assert "ValueError: I/O operation on closed file" in lines[0]
+
+
+def test_ctrl_c_before_training_exits_130_with_one_line(tmp_path: Path):
+    """Ctrl-C outside ``fit`` and ``test`` (here while the data and model are built): exit 130 and
+    one warning, no traceback."""
+    code = (
+        "import sys\n"
+        "import pedpnp.cli.train as t\n"
+        "def interrupted(cfg):\n"
+        "    raise KeyboardInterrupt\n"
+        "t._build = interrupted\n"
+        "sys.argv = ['train', *sys.argv[1:]]\n"
+        "t.cli()\n"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", code, "scale=smoke", f"hydra.run.dir={tmp_path}/run"],
+        cwd=tmp_path, env=_env(tmp_path), capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    said = proc.stdout + proc.stderr
+    assert proc.returncode == 130, said[-3000:]
+    assert "Traceback" not in said and "Ctrl-C: stopped before or after training" in said
+
+
+def test_a_constructor_config_error_removes_only_a_folder_made_for_it(tmp_path: Path):
+    """``model.rounds=-1`` is refused by a constructor, after Hydra made the run folder: a new
+    folder is removed again (a bad config writes nothing), an existing one is left as it was."""
+    args = [sys.executable, "-m", "pedpnp.train", "scale=smoke", "model.rounds=-1"]
+    new = subprocess.run(
+        [*args, f"hydra.run.dir={tmp_path}/new"], cwd=tmp_path, env=_env(tmp_path),
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert new.returncode == 2 and "config error: model.rounds = -1" in new.stderr
+    assert not (tmp_path / "new").exists()
+    old = tmp_path / "old"
+    (old / ".hydra").mkdir(parents=True)
+    (old / "train.log").write_text("an earlier attempt's lines\n")
+    again = subprocess.run(
+        [*args, f"hydra.run.dir={old}"], cwd=tmp_path, env=_env(tmp_path),
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert again.returncode == 2
+    assert (old / "train.log").read_text().startswith("an earlier attempt's lines\n")

@@ -60,23 +60,27 @@ def _simulate(cache: Path, workers: int = 1, scenes: int = 3) -> subprocess.Pope
     )
 
 
-def _processes_naming(text: str) -> list[int]:
-    """PIDs whose command line holds ``text`` (forked pool workers keep their parent's)."""
-    pids = []
-    for cmdline in Path("/proc").glob("[0-9]*/cmdline"):
+def _children(pid: int) -> list[int]:
+    """The PIDs whose parent is ``pid`` (``/proc/<pid>/stat`` field 4); [] without ``/proc``."""
+    kids = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
         try:
-            if text.encode() in cmdline.read_bytes():
-                pids.append(int(cmdline.parent.name))
-        except OSError:  # gone meanwhile
+            if int(stat.read_text().rsplit(")", 1)[1].split()[1]) == pid:
+                kids.append(int(stat.parent.name))
+        except (OSError, ValueError, IndexError):  # gone meanwhile
             continue
-    return pids
+    return kids
+
+
+def _alive(pids: list[int]) -> list[int]:
+    return [p for p in pids if Path(f"/proc/{p}").exists()]
 
 
 @pytest.mark.parametrize(("workers", "scenes"), [(1, 3), (2, 6)])
 def test_generation_killed_mid_way_resumes_to_identical_files(tmp_path, workers, scenes):
-    """s01 (one process) and s02 (a pool of 2: the parent SIGKILLed, its workers exit with it,
-    no orphan goes on writing): complete scene files only, then a rerun gives exactly the files
-    of an uninterrupted generation."""
+    """s01 (one process) and s02 (a pool of 2: the parent SIGKILLed; each worker finishes the
+    scene it is writing, atomically, and exits: none is left running): complete scene files only,
+    then a rerun gives exactly the files of an uninterrupted generation."""
     whole, killed = tmp_path / "whole", tmp_path / "killed"
     whole.mkdir()
     killed.mkdir()
@@ -86,13 +90,15 @@ def test_generation_killed_mid_way_resumes_to_identical_files(tmp_path, workers,
     while not list(killed.rglob("scene_*.npz")):  # the first scene is written
         assert proc.poll() is None and time.monotonic() - t0 < 240
         time.sleep(0.02)
+    workers_seen = _children(proc.pid)
     proc.kill()
     proc.wait(timeout=30)
-    if Path("/proc/self/cmdline").is_file():
+    if workers > 1 and Path("/proc/self/stat").is_file():
+        assert len(workers_seen) >= workers, workers_seen  # the pool was running
         t0 = time.monotonic()
-        while _processes_naming(f"{killed}/hydra") and time.monotonic() - t0 < 30:
+        while _alive(workers_seen) and time.monotonic() - t0 < 120:
             time.sleep(0.2)
-        assert _processes_naming(f"{killed}/hydra") == []  # no orphaned worker
+        assert _alive(workers_seen) == []  # no orphaned worker goes on
     written = sorted(p.name for p in killed.rglob("scene_*.npz"))
     assert 1 <= len(written) < scenes and not list(killed.rglob("manifest.json"))
     assert not list(killed.rglob(".scene_*"))  # or only a temp file, never a half scene_*.npz

@@ -35,6 +35,29 @@ def data_error(err: BaseException) -> DataFileError | None:
     return in_chain(err, DataFileError)
 
 
+def report_log_errors_once() -> None:
+    """Where writing the run's log file fails (a full disk, a removed folder), logging prints a
+    traceback for every record; instead the root logger's file handlers say it once, on stderr,
+    naming the file (the console keeps every line)."""
+    for handler in logging.getLogger().handlers:
+        if not isinstance(handler, logging.FileHandler) or getattr(handler, "quiet_errors", False):
+            continue
+
+        def once(record: logging.LogRecord, handler: logging.FileHandler = handler) -> None:
+            if not handler.quiet_errors_said:
+                handler.quiet_errors_said = True
+                err = sys.exc_info()[1]
+                print(
+                    f"logging to {handler.baseFilename} failed ({type(err).__name__}: {err}); "
+                    "the rest of this run's log is on the console only",
+                    file=sys.stderr,
+                    flush=True,
+                )
+
+        handler.quiet_errors, handler.quiet_errors_said = True, False
+        handler.handleError = once  # type: ignore[method-assign]
+
+
 def exit_data_error(err: DataFileError) -> NoReturn:
     """Log ``err``, write it as one line on stderr and exit with :data:`DATA_ERROR_EXIT`."""
     line = "data error: " + " ".join(str(err).splitlines())

@@ -229,17 +229,13 @@ def log_to_mlflow(cfg: DictConfig, run_id: str | None, out_dir: Path, scalars: d
     import mlflow
     from mlflow.entities import Metric
 
+    from pedpnp.runs.sweep import ensure_experiment
+
     client = _client(cfg)
     new_run = run_id is None
     if new_run:
-        exp = client.get_experiment_by_name(cfg.experiment_name)
-        exp_id = (
-            exp.experiment_id
-            if exp is not None
-            else client.create_experiment(
-                cfg.experiment_name, artifact_location=cfg.logger.artifact_location
-            )
-        )
+        uri = cfg.logger.tracking_uri
+        exp_id = ensure_experiment(uri, cfg.experiment_name, cfg.logger.artifact_location)
         run_id = client.create_run(
             exp_id, run_name="evaluate", tags={"pedpnp.ckpt": str(cfg.ckpt)}
         ).info.run_id

@@ -54,7 +54,12 @@ from lightning.pytorch.utilities import rank_zero_only
 from lightning.pytorch.utilities.exceptions import SIGTERMException
 from omegaconf import DictConfig, OmegaConf, open_dict
 
-from pedpnp.cli._errors import constructor_errors_exit, exit_config_error, exit_data_error
+from pedpnp.cli._errors import (
+    constructor_errors_exit,
+    exit_config_error,
+    exit_data_error,
+    report_log_errors_once,
+)
 from pedpnp.core.io import atomic_write
 from pedpnp.core.paths import CONF_DIR
 from pedpnp.core.results import write_metrics
@@ -68,6 +73,7 @@ from pedpnp.runs.resume import (
     FRESH,
     OUT_DIR_TAG,
     RESUME,
+    RUN_LOCK,
     ResumeError,
     RunLock,
     RunLockedError,
@@ -181,6 +187,7 @@ class _Resumed:
     run_id: str | None
     out_dir: Path
     record: dict[str, Any] | None
+    mode: str = "true"  # resume=true or resume=auto
 
 
 def _resume(cfg: DictConfig, cfg_hash: str, out_dir: Path) -> _Resumed | None:
@@ -214,20 +221,27 @@ def _own_files(out_dir: Path) -> set[str]:
     return own
 
 
-def _resume_auto(cfg: DictConfig, cfg_hash: str, out_dir: Path) -> _Resumed | None:
-    """``resume=auto`` (the DVC ``train`` stage's mode), run under the folder's lock: continue the
-    run in ``out_dir`` when it is this config's and this code's and unfinished, report it when it
-    is finished, else start a new run there, after moving another run's files to
-    ``<out_dir>.replaced-<time>`` (its MLflow run, if left RUNNING by a kill, is marked KILLED)."""
+def _resume_auto(
+    cfg: DictConfig, cfg_hash: str, out_dir: Path
+) -> tuple[_Resumed | None, tuple[dict[str, Any] | None, str] | None]:
+    """``resume=auto`` (the DVC ``train`` stage's mode), run under the folder's lock: the run in
+    ``out_dir`` to continue (or report finished) when it is this config's and this code's, else
+    ``None`` and, when another run's files are there, ``(its record, why)`` for :func:`_replace`
+    (called once the new run's config has been built)."""
     record = read_record(out_dir)
-    own = _own_files(out_dir)
-    plan, why = auto_plan(out_dir, record, cfg_hash, code_hash(), own)
+    plan, why = auto_plan(out_dir, record, cfg_hash, code_hash(), _own_files(out_dir))
     if plan in (RESUME, DONE):
         log.info("resume=auto: %s holds %s", out_dir, why)
-        return _Resumed((record or {}).get("run_id") or None, out_dir, record)
+        return _Resumed((record or {}).get("run_id") or None, out_dir, record, "auto"), None
     if plan == FRESH or rank_zero_only.rank != 0:  # DDP ranks > 0 follow their rank 0
-        return None
-    moved = set_aside(out_dir, own)
+        return None, None
+    return None, (record, why)
+
+
+def _replace(out_dir: Path, record: dict[str, Any] | None, why: str) -> None:
+    """Move another run's files from ``out_dir`` to ``<out_dir>.replaced-<time>`` (its record
+    last) and mark its MLflow run KILLED if a kill left it RUNNING."""
+    moved = set_aside(out_dir, _own_files(out_dir))
     log.warning(
         "resume=auto: %s held %s; its files are now in %s (delete that folder when it is no "
         "longer needed); starting a new run",
@@ -236,7 +250,6 @@ def _resume_auto(cfg: DictConfig, cfg_hash: str, out_dir: Path) -> _Resumed | No
         moved,
     )
     _end_replaced(record, moved)
-    return None
 
 
 def _end_replaced(record: dict[str, Any] | None, moved: Path) -> None:
@@ -480,25 +493,18 @@ def run(cfg: DictConfig) -> float:
     """Fit, validate and test as ``cfg`` says; returns the best ``cfg.optimized_metric``. The
     output folder is locked while the run is in it; ``resume=true`` of a finished run says so and
     returns its best value without training or testing."""
+    report_log_errors_once()
     cfg_hash = config_hash(cfg)
     out_dir = Path(HydraConfig.get().runtime.output_dir)
     resumed = _resume(cfg, cfg_hash, out_dir)
     if resumed is not None:
         out_dir = resumed.out_dir
-    new = resumed is None and _holds_only(out_dir, _own_files(out_dir))
-    try:
-        return _run_in(cfg, cfg_hash, out_dir, resumed)
-    except _BuildConfigError:
-        if new and HydraConfig.get().mode != RunMode.MULTIRUN:
-            shutil.rmtree(out_dir, ignore_errors=True)  # only Hydra's files: nothing was run
-            if out_dir.parent.name == "outputs" and out_dir.parent.resolve() != Path.cwd():
-                with contextlib.suppress(OSError):  # Hydra's default parent, if now empty
-                    out_dir.parent.rmdir()
-        sys.exit(2)
+    return _run_in(cfg, cfg_hash, out_dir, resumed)
 
 
-class _BuildConfigError(Exception):
-    """A constructor refused a config value (already reported on stderr: exit status 2)."""
+#: Whether the run folder existed before Hydra made it: set by :func:`cli` from an explicit
+#: ``hydra.run.dir`` (``outputs/<time>/`` is always new); unknown (``True``) otherwise.
+_RUN_DIR_EXISTED = True
 
 
 def _holds_only(folder: Path, names: set[str]) -> bool:
@@ -509,14 +515,29 @@ def _holds_only(folder: Path, names: set[str]) -> bool:
         return True
 
 
+def _remove_new_folder(out_dir: Path) -> None:
+    """After a constructor's config error (run under the folder's lock): remove ``out_dir`` when
+    Hydra made it for this single run and it holds only Hydra's files and the lock, so that a bad
+    config writes nothing."""
+    if (
+        _RUN_DIR_EXISTED
+        or _multirun()
+        or not _holds_only(out_dir, _own_files(out_dir) | {RUN_LOCK})
+    ):
+        return
+    shutil.rmtree(out_dir, ignore_errors=True)
+    if out_dir.parent.name == "outputs" and out_dir.parent.resolve() != Path.cwd():
+        with contextlib.suppress(OSError):  # Hydra's default parent, if now empty
+            out_dir.parent.rmdir()
+
+
 def _run_in(cfg: DictConfig, cfg_hash: str, out_dir: Path, resumed: _Resumed | None) -> float:
-    """:func:`run` in ``out_dir``, under its lock; a constructor's config error (exit status 2)
-    comes out as :class:`_BuildConfigError`, so that a folder holding only Hydra's own files
-    (a single run's new ``outputs/<time>/``) is removed: a bad config writes nothing."""
+    """:func:`run` in ``out_dir``, under its lock (``resume=auto`` decides there)."""
     out_dir.mkdir(parents=True, exist_ok=True)
+    replace = None
     with _locked(out_dir):
         if cfg.get("resume") == "auto":
-            resumed = _resume_auto(cfg, cfg_hash, out_dir)
+            resumed, replace = _resume_auto(cfg, cfg_hash, out_dir)
         L.seed_everything(cfg.seed, workers=True, verbose=False)  # stderr: errors only
         log.info("seed %d", cfg.seed)
         if resumed is not None:
@@ -532,9 +553,11 @@ def _run_in(cfg: DictConfig, cfg_hash: str, out_dir: Path, resumed: _Resumed | N
         try:
             datamodule, module = _build(cfg)
         except SystemExit as err:
-            if err.code == 2:
-                raise _BuildConfigError from err
+            if err.code == 2 and resumed is None and replace is None:
+                _remove_new_folder(out_dir)
             raise
+        if replace is not None:  # only now: a config error above leaves the earlier run in place
+            _replace(out_dir, *replace)
         if resumed is None:
             _rotate_offline_log(out_dir)
         _start_record(cfg, out_dir, cfg_hash, resumed, _checkpoint_path(cfg, out_dir))
@@ -556,8 +579,8 @@ def _finished(resumed: _Resumed) -> float:
     run_id = record.get("run_id") or resumed.run_id
     which = f" (MLflow run {run_id})" if run_id and record.get("tracking_uri") else ""
     _say(
-        f"resume=true: the run in {out}{which} is finished, nothing to resume; its test metrics "
-        f"are in {out / 'metrics.json'}, its tested checkpoint is {out / 'model.ckpt'}"
+        f"resume={resumed.mode}: the run in {out}{which} is finished, nothing to resume; its test "
+        f"metrics are in {out / 'metrics.json'}, its tested checkpoint is {out / 'model.ckpt'}"
     )
     best = record.get("best")
     return float(best) if isinstance(best, int | float) else float("nan")
@@ -660,8 +683,19 @@ def main(cfg: DictConfig) -> float:
         sys.exit(2)
     try:
         return run(cfg)
+    except KeyboardInterrupt:  # Ctrl-C outside fit and test (building, opening MLflow, ...)
+        if _multirun():
+            raise
+        _exit_interrupted("before or after training (no step was lost)")
     except Exception as err:  # unmapped failures: one paragraph, status 1
         _exit_failed(err)
+
+
+def _multirun() -> bool:
+    try:
+        return HydraConfig.get().mode == RunMode.MULTIRUN
+    except ValueError:  # not under Hydra
+        return False
 
 
 def _log_file() -> Path | None:
@@ -695,11 +729,7 @@ def _exit_failed(err: Exception) -> NoReturn:
         if isinstance(handler, logging.FileHandler):
             handler.handle(record)
     print(line, file=sys.stderr, flush=True)
-    try:
-        multirun = HydraConfig.get().mode == RunMode.MULTIRUN
-    except ValueError:
-        multirun = False
-    if multirun:
+    if _multirun():
         raise err
     sys.exit(1)
 
@@ -708,9 +738,12 @@ def cli() -> None:
     """Entry point: composition errors (unknown option, key or override) and what
     :func:`check_config` refuses exit with status 2 and one ``config error:`` line on stderr;
     then Hydra runs as usual."""
+    global _RUN_DIR_EXISTED
     args = sys.argv[1:]
     if not any(a.startswith("-") for a in args):  # a single run (sweeps compose per job)
         check_single_run(args, run_dir=True)
+        given = _given_run_dir(args)
+        _RUN_DIR_EXISTED = given is not None and given.exists()
     elif all(a in ("-m", "--multirun") for a in args if a.startswith("-")):
         check_multirun([a for a in args if not a.startswith("-")])
     main()
@@ -732,6 +765,14 @@ def check_single_run(args: list[str], run_dir: bool = False) -> None:
         exit_config_error(str(err))
 
 
+def _given_run_dir(args: list[str]) -> Path | None:
+    """The folder of an explicit ``hydra.run.dir=<dir>`` override (the last one), else ``None``."""
+    given = [a.split("=", 1)[1] for a in args if a.split("=", 1)[0].lstrip("+") == "hydra.run.dir"]
+    if not given or not given[-1]:
+        return None
+    return Path(given[-1].strip("'\""))
+
+
 def check_run_dir(args: list[str]) -> None:
     """An explicit ``hydra.run.dir=<dir>`` must be a folder this process can create and write in
     (else Hydra fails with a traceback when it sets up the run's log file): a temporary folder is
@@ -740,10 +781,9 @@ def check_run_dir(args: list[str]) -> None:
 
     from pedpnp.runs.schema import fail
 
-    given = [a.split("=", 1)[1] for a in args if a.split("=", 1)[0].lstrip("+") == "hydra.run.dir"]
-    if not given or not given[-1]:
+    folder = _given_run_dir(args)
+    if folder is None:
         return
-    folder = Path(given[-1].strip("'\""))
     probe = folder
     while not probe.exists() and probe != probe.parent:
         probe = probe.parent

@@ -249,7 +249,10 @@ def auto_plan(
 def set_aside(folder: str | os.PathLike[str], own: Collection[str] = ()) -> Path:
     """Move what ``folder`` holds, except ``own`` (see :func:`auto_plan`), into a new sibling
     ``<folder>.replaced-<time>`` and return it; the log files among ``own`` are copied there too
-    (they hold the earlier run's lines). Nothing is deleted."""
+    (they hold the earlier run's lines). The run record goes last, so that a move cut short
+    leaves a folder that is still another run's (the next ``resume=auto`` moves the rest). Nothing
+    is deleted; Hydra has already replaced the earlier run's ``.hydra/`` (its resolved
+    ``config.yaml`` is moved)."""
     import shutil
 
     folder = Path(folder)
@@ -261,7 +264,7 @@ def set_aside(folder: str | os.PathLike[str], own: Collection[str] = ()) -> Path
         n += 1
     dest.mkdir()
     own = {*own, RUN_LOCK}
-    for path in sorted(folder.iterdir()):
+    for path in sorted(folder.iterdir(), key=lambda p: (p.name == RUN_RECORD, p.name)):
         if path.name not in own:
             path.rename(dest / path.name)
         elif path.is_file() and path.suffix == ".log":

@@ -215,7 +215,10 @@ class AtomicCheckpointIO(TorchCheckpointIO):
                     fh.flush()
                     os.fsync(fh.fileno())
             except (RuntimeError, OSError) as err:
-                raise disk_full_error(err, tmp, path) from err
+                mapped = disk_full_error(err, tmp, path)
+                if mapped is err:
+                    raise
+                raise mapped from err
 
         atomic_write(path, write)
 

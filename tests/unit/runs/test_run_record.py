@@ -313,6 +313,27 @@ def test_set_aside_moves_the_earlier_run_and_keeps_this_processs_files(tmp_path:
     assert again != dest and again.is_dir() and dest.is_dir()
 
 
+def test_set_aside_moves_the_record_last(tmp_path: Path, monkeypatch) -> None:
+    """A move cut short (a kill) leaves the record in place: the folder is still another run's."""
+    out = _folder(tmp_path)
+    moved: list[str] = []
+    real = Path.rename
+
+    def rename(self: Path, target):
+        moved.append(self.name)
+        if len(moved) == 2:
+            raise KeyboardInterrupt  # killed after the first entry
+        return real(self, target)
+
+    monkeypatch.setattr(Path, "rename", rename)
+    with pytest.raises(KeyboardInterrupt):
+        set_aside(out, OWN)
+    assert (out / RUN_RECORD).is_file() and read_record(out)["config_hash"] == "c1"
+    monkeypatch.undo()
+    assert set_aside(out, OWN).joinpath(RUN_RECORD).is_file()
+    assert not (out / RUN_RECORD).exists()
+
+
 def test_code_hash_follows_the_package_files(tmp_path: Path, monkeypatch) -> None:
     import pedpnp
 
