@@ -25,7 +25,6 @@ Ctrl-C, 143 (``SIGTERM_EXIT``) stopped by SIGTERM after saving a checkpoint. ``r
 from __future__ import annotations
 
 import contextlib
-import errno
 import logging
 import math
 import os
@@ -73,7 +72,6 @@ from pedpnp.runs.resume import (
     FRESH,
     OUT_DIR_TAG,
     RESUME,
-    RUN_LOCK,
     ResumeError,
     RunLock,
     RunLockedError,
@@ -82,6 +80,7 @@ from pedpnp.runs.resume import (
     config_hash,
     find_resume,
     is_finished,
+    others,
     read_record,
     set_aside,
     update_record,
@@ -90,6 +89,7 @@ from pedpnp.runs.resume import (
 from pedpnp.runs.sweep import INTERRUPT_EXIT, interrupted, sweep_job
 from pedpnp.runs.tags import run_name, run_tags
 from pedpnp.training.callbacks import (
+    DISK_FULL_ERRNOS,
     SIGTERM_EXIT,
     AtomicCheckpointIO,
     NonFiniteLossError,
@@ -507,23 +507,11 @@ def run(cfg: DictConfig) -> float:
 _RUN_DIR_EXISTED = True
 
 
-def _holds_only(folder: Path, names: set[str]) -> bool:
-    """Whether ``folder`` holds nothing but ``names`` (a missing folder holds nothing)."""
-    try:
-        return {p.name for p in folder.iterdir()} <= names
-    except OSError:
-        return True
-
-
 def _remove_new_folder(out_dir: Path) -> None:
     """After a constructor's config error (run under the folder's lock): remove ``out_dir`` when
     Hydra made it for this single run and it holds only Hydra's files and the lock, so that a bad
     config writes nothing."""
-    if (
-        _RUN_DIR_EXISTED
-        or _multirun()
-        or not _holds_only(out_dir, _own_files(out_dir) | {RUN_LOCK})
-    ):
+    if _RUN_DIR_EXISTED or _multirun() or others(out_dir, _own_files(out_dir)):
         return
     shutil.rmtree(out_dir, ignore_errors=True)
     if out_dir.parent.name == "outputs" and out_dir.parent.resolve() != Path.cwd():
@@ -718,7 +706,7 @@ def _exit_failed(err: Exception) -> NoReturn:
     text = " ".join(str(cause).split())
     where = _log_file()
     line = f"run failed: {type(cause).__name__}: {text} (log: {where or 'none'})"
-    if isinstance(cause, OSError) and cause.errno in (errno.ENOSPC, errno.EDQUOT):
+    if isinstance(cause, OSError) and cause.errno in DISK_FULL_ERRNOS:
         line = (
             f"run failed: disk full: {text}; the checkpoints written before it are complete "
             "(writes are atomic): free space there, then run the same command plus resume=true "

@@ -73,8 +73,9 @@ class EpochSampler(DistributedSampler):
     The default ``shuffle=True`` draws its permutation from the global RNG, whose state after a
     restore differs from an uninterrupted run's; this sampler draws from a generator seeded with
     ``(seed, epoch)`` instead. :meth:`resume_from` leaves out the samples a resumed epoch already
-    trained on; a whole epoch or more starts the next epoch. Under ``torch.distributed`` each rank takes every ``world_size``-th index of
-    the permutation (padded by wrapping, as ``DistributedSampler`` does). It subclasses
+    trained on; a whole epoch or more starts the next epoch. Under ``torch.distributed`` each rank
+    takes every ``world_size``-th index of the permutation (padded by wrapping, as
+    ``DistributedSampler`` does). It subclasses
     ``DistributedSampler`` only so that Lightning keeps it instead of wrapping it in a second
     sharding sampler; none of the parent's state is used.
     """

@@ -210,6 +210,16 @@ def code_hash() -> str:
 FRESH, RESUME, DONE, REPLACE = "fresh", "resume", "finished", "replace"
 
 
+def others(folder: str | os.PathLike[str], own: Collection[str] = ()) -> list[str]:
+    """The names in ``folder`` other than ``own`` (what this process made there: Hydra's
+    ``.hydra/`` and log file) and the lock, sorted; ``[]`` for a missing folder."""
+    own = {*own, RUN_LOCK}
+    try:
+        return sorted(p.name for p in Path(folder).iterdir() if p.name not in own)
+    except OSError:  # no folder yet
+        return []
+
+
 def auto_plan(
     folder: str | os.PathLike[str],
     record: dict[str, Any] | None,
@@ -223,11 +233,7 @@ def auto_plan(
     this code; :data:`DONE` that run, finished; :data:`REPLACE` another run's files (another
     config, other code, or files without a record), which :func:`set_aside` moves away."""
     folder = Path(folder)
-    own = {*own, RUN_LOCK}
-    try:
-        left = sorted(p.name for p in folder.iterdir() if p.name not in own)
-    except OSError:  # no folder yet
-        left = []
+    left = others(folder, own)
     if record is None:
         return (
             (REPLACE, f"files without a run record ({', '.join(left[:3])})")

@@ -24,6 +24,7 @@ evaluation passes and logs the validation figures to MLflow.
 
 from __future__ import annotations
 
+import errno
 import logging
 import os
 import random
@@ -225,6 +226,8 @@ class AtomicCheckpointIO(TorchCheckpointIO):
 
 #: Free bytes below which a failed write counts as a full disk (:func:`disk_full_error`).
 DISK_FULL_BYTES = 1 << 20
+#: The ``OSError`` numbers of a full disk or quota (``pedpnp.train`` says "disk full" for them).
+DISK_FULL_ERRNOS = (errno.ENOSPC, errno.EDQUOT)
 
 
 def disk_full_error(err: BaseException, tmp: Path, path: str | os.PathLike[str]) -> BaseException:
@@ -232,10 +235,9 @@ def disk_full_error(err: BaseException, tmp: Path, path: str | os.PathLike[str])
     full: torch's zip writer reports a short write as ``RuntimeError: ... unexpected pos``, which
     says nothing of the cause. Judged while the partial ``tmp`` still takes its space: less than
     :data:`DISK_FULL_BYTES` free (or an ``OSError`` that already says ENOSPC / EDQUOT)."""
-    import errno
     import shutil
 
-    if isinstance(err, OSError) and err.errno in (errno.ENOSPC, errno.EDQUOT):
+    if isinstance(err, OSError) and err.errno in DISK_FULL_ERRNOS:
         return OSError(err.errno, os.strerror(err.errno), str(path))
     try:
         free = shutil.disk_usage(tmp.parent).free

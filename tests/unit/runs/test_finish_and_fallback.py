@@ -24,13 +24,19 @@ def _status(uri: str, run_id: str) -> str:
     return mlflow.MlflowClient(tracking_uri=uri).get_run(run_id).info.status
 
 
-def test_a_held_finish_leaves_the_run_running_until_finish(tmp_path):
+def _held(tmp_path: Path) -> tuple[str, ResilientMLFlowLogger]:
+    """``(uri, logger)``: an online logger with its finish held and one metric logged."""
     uri = f"sqlite:///{tmp_path}/mlflow.db"
     logger = ResilientMLFlowLogger(
         experiment_name="pedpnp", tracking_uri=uri, fallback_dir=str(tmp_path / "out")
     )
     logger.hold_finish()
     logger.log_metrics({"m": 1.0}, step=0)
+    return uri, logger
+
+
+def test_a_held_finish_leaves_the_run_running_until_finish(tmp_path):
+    uri, logger = _held(tmp_path)
     logger.finalize("success")  # what Lightning does at the end of fit and of test
     assert _status(uri, logger.run_id) == "RUNNING"
     logger.finish()
@@ -38,12 +44,7 @@ def test_a_held_finish_leaves_the_run_running_until_finish(tmp_path):
 
 
 def test_a_held_finish_still_marks_a_failure_at_once(tmp_path):
-    uri = f"sqlite:///{tmp_path}/mlflow.db"
-    logger = ResilientMLFlowLogger(
-        experiment_name="pedpnp", tracking_uri=uri, fallback_dir=str(tmp_path / "out")
-    )
-    logger.hold_finish()
-    logger.log_metrics({"m": 1.0}, step=0)
+    uri, logger = _held(tmp_path)
     logger.finalize("failed")
     assert _status(uri, logger.run_id) == "FAILED"
 
