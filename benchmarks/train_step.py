@@ -142,7 +142,9 @@ def run_model(
     _, module = build(compose(scale, model))
     trained = None
     if args.ckpt:
-        state = torch.load(args.ckpt, map_location="cpu", weights_only=False)  # our own file
+        from pedpnp.core.checkpoint_file import load_checkpoint
+
+        state = load_checkpoint(args.ckpt)
         module.load_state_dict(state["state_dict"])
         trained = copy.deepcopy(module)
     ins.label_components(module)

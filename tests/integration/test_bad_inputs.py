@@ -43,7 +43,7 @@ class Case:
     setup: Callable[[Path], None] | None = None
     where: str = ""  # elsewhere: the test; accepted / not_rerun / still_open: why
     env: dict[str, str | None] = field(default_factory=dict)
-    after: Callable[[Path], None] | None = None  # more checks of an accepted run's outcome
+    after: Callable[[Path], None] | None = None  # more checks of the outcome
 
 
 # -- setups ------------------------------------------------------------------------------------
@@ -206,6 +206,26 @@ def _truncated_checkpoint(tmp: Path) -> None:
     torch.save({"state_dict": {"w": torch.zeros(1000)}}, tmp / "full.ckpt")
     data = (tmp / "full.ckpt").read_bytes()
     (tmp / "trunc.ckpt").write_bytes(data[: len(data) // 2])
+
+
+def _unsafe_checkpoint(tmp: Path) -> None:
+    from tests.unit.core.test_checkpoint_file import malicious
+
+    malicious(tmp)  # {tmp}/evil.ckpt, whose pickle would create {tmp}/ran
+
+
+def _nothing_ran(tmp: Path) -> None:
+    assert not (tmp / "ran").exists()
+
+
+def _flipped_checkpoint(tmp: Path) -> None:
+    import torch
+    from tests.unit.core.test_checkpoint_file import flip_byte_in_tensor_data
+
+    from pedpnp.core.checkpoint_file import save_checkpoint
+
+    save_checkpoint({"state_dict": {"w": torch.randn(1000)}}, tmp / "flip.ckpt")
+    flip_byte_in_tensor_data(tmp / "flip.ckpt")
 
 
 def _empty_run_folder(tmp: Path) -> None:
@@ -402,6 +422,9 @@ CASES: list[Case] = [
     Case("e08", "proc:pedpnp.evaluate", ("scale=smoke",), 2, (CFG + "ckpt = ???: missing",)),
     Case("e04b", "evaluate", (*E, "ckpt=0123456789abcdef0123456789abcdef"), 1, ("run failed: StoreUnreachableError: ckpt = '0123456789abcdef0123456789abcdef' is no file, and the MLflow store at sqlite:///{tmp}/mlflow.db cannot be searched for a run of that id (", "pass the run's checkpoint file"), setup=_corrupt_store),
     Case("e09", "elsewhere", where="tests/unit/runs/test_finish_and_fallback.py::test_evaluate_with_a_locked_store_warns_and_keeps_its_files (slow; and ..._with_a_corrupt_store_...): one warning `evaluate: MLflow unreachable at … not logged to MLflow; the evaluation is in <out>`, metrics.json kept, exit 0"),
+    # checkpoints that are not what they seem (third pass)
+    Case("z01", "evaluate", (*E, "ckpt={tmp}/evil.ckpt"), 2, (CFG + "{tmp}/evil.ckpt: refused: its pickle needs io.open", "nothing of it was run"), setup=_unsafe_checkpoint, after=_nothing_ran),
+    Case("z02", "evaluate", (*E, "ckpt={tmp}/flip.ckpt"), 4, (DATA + "{tmp}/flip.ckpt: content hash mismatch",), setup=_flipped_checkpoint),
     # pedpnp.simulate
     Case("s01", "elsewhere", where="tests/integration/test_repeatable.py::test_generation_killed_mid_way_resumes_to_identical_files[1-3]"),
     Case("s02", "elsewhere", where="tests/integration/test_repeatable.py::test_generation_killed_mid_way_resumes_to_identical_files[2-6] (a pool of 2; no orphaned worker)"),
@@ -555,6 +578,8 @@ def test_bad_input(case: Case, isolated: Path, monkeypatch, capfd):
         assert not (tmp / "cache").exists() or case.setup is not None  # refused before any data
     if case.exit == 2 and case.entry == "train":  # nothing written: no run folder either
         assert not (tmp / f"run_{case.id}").exists(), sorted((tmp / f"run_{case.id}").rglob("*"))
+    if case.after is not None:
+        case.after(tmp)
 
 
 def test_counts_in_the_doc_match_the_table():

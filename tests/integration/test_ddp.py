@@ -144,7 +144,7 @@ def test_ddp_spawn_killed_offline_then_resumed_ends_as_the_uninterrupted_run(ddp
     while step < 1 and first.poll() is None and time.monotonic() - t0 < 300:
         time.sleep(0.2)
         try:
-            step = int(torch.load(last, map_location="cpu", weights_only=False)["global_step"])
+            step = int(torch.load(last, map_location="cpu", weights_only=True)["global_step"])
         except (OSError, RuntimeError, EOFError, KeyError):
             step = 0
     assert step >= 1, (tmp_path / "first.log").read_text()[-3000:]

@@ -168,7 +168,7 @@ def test_dvc_repro_after_a_killed_train_stage_resumes_it(tmp_path: Path) -> None
     while step == 0 and first.poll() is None and time.monotonic() < deadline:
         time.sleep(0.2)
         try:
-            step = int(torch.load(last, map_location="cpu", weights_only=False)["global_step"])
+            step = int(torch.load(last, map_location="cpu", weights_only=True)["global_step"])
             pid = int(json.loads(lock.read_text())["pid"])
         except (OSError, RuntimeError, EOFError, ValueError, KeyError):
             step = 0

@@ -104,8 +104,8 @@ def _assert_same_metrics(a: Path, b: Path) -> float:
 
 
 def _assert_same_state(a: Path, b: Path) -> int:
-    ca = torch.load(a, map_location="cpu", weights_only=False)
-    cb = torch.load(b, map_location="cpu", weights_only=False)
+    ca = torch.load(a, map_location="cpu", weights_only=True)
+    cb = torch.load(b, map_location="cpu", weights_only=True)
     assert ca["global_step"] == cb["global_step"] and ca["epoch"] == cb["epoch"]
     for key, value in ca["state_dict"].items():
         other = cb["state_dict"][key]  # NaN == NaN: the operating point may be none yet
@@ -153,7 +153,7 @@ def test_sigkill_then_resume_matches_an_uninterrupted_run(tmp_path, cache, refer
     proc.kill()  # SIGKILL: no handler runs
     proc.wait(timeout=30)
     out_dir = last.parents[1]
-    killed_at = torch.load(last, map_location="cpu", weights_only=False)["global_step"]
+    killed_at = torch.load(last, map_location="cpu", weights_only=True)["global_step"]
     assert 1 <= killed_at < 7  # mid-run
     assert not (out_dir / "metrics.json").exists()
 
@@ -165,7 +165,7 @@ def test_sigkill_then_resume_matches_an_uninterrupted_run(tmp_path, cache, refer
     )
     assert (
         steps
-        == torch.load(reference / "checkpoints" / "last.ckpt", weights_only=False)["global_step"]
+        == torch.load(reference / "checkpoints" / "last.ckpt", weights_only=True)["global_step"]
     )
     worst = _assert_same_metrics(out_dir / "metrics.json", reference / "metrics.json")
     print(f"killed at step {killed_at}; max |metric difference| {worst:.2e}")
@@ -189,7 +189,7 @@ def test_sigterm_saves_exits_143_and_resumes(tmp_path, cache, reference):
     err = (tmp_path / "first.log").read_text()
     assert proc.returncode == 143, err[-3000:]
     assert "SIGTERM: stopped at global step" in err and "resume=true" in err
-    saved = torch.load(out / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)
+    saved = torch.load(out / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
     assert 1 <= saved["global_step"] < 8
     client = mlflow.MlflowClient(tracking_uri=f"sqlite:///{tmp_path}/mlflow.db")
     (run,) = client.search_runs([client.get_experiment_by_name("pedpnp").experiment_id])
@@ -288,7 +288,7 @@ def _rows(uri: str) -> dict[str, dict[str, int]]:
 
 def _step(ckpt: Path) -> int:
     try:
-        return int(torch.load(ckpt, map_location="cpu", weights_only=False)["global_step"])
+        return int(torch.load(ckpt, map_location="cpu", weights_only=True)["global_step"])
     except (OSError, RuntimeError, EOFError):  # not there yet
         return -1
 

@@ -18,6 +18,7 @@ from typing import Any, NoReturn
 
 from omegaconf import DictConfig, OmegaConf
 
+from pedpnp.core.checkpoint_file import CorruptCheckpointError
 from pedpnp.core.errors import in_chain
 from pedpnp.data.cache import DataFileError
 
@@ -29,10 +30,11 @@ DATA_ERROR_EXIT = 4
 CONFIG_ERROR_EXIT = 2
 
 
-def data_error(err: BaseException) -> DataFileError | None:
-    """The :class:`DataFileError` that ``err`` is or was caused by (e.g. under Hydra's
-    ``InstantiationException``), else None."""
-    return in_chain(err, DataFileError)
+def data_error(err: BaseException) -> DataFileError | CorruptCheckpointError | None:
+    """The :class:`DataFileError` (or damaged checkpoint,
+    :class:`~pedpnp.core.checkpoint_file.CorruptCheckpointError`) that ``err`` is or was caused by
+    (e.g. under Hydra's ``InstantiationException``), else None."""
+    return in_chain(err, DataFileError) or in_chain(err, CorruptCheckpointError)
 
 
 def report_log_errors_once() -> None:
@@ -58,7 +60,7 @@ def report_log_errors_once() -> None:
         handler.handleError = once  # type: ignore[method-assign]
 
 
-def exit_data_error(err: DataFileError) -> NoReturn:
+def exit_data_error(err: DataFileError | CorruptCheckpointError) -> NoReturn:
     """Log ``err``, write it as one line on stderr and exit with :data:`DATA_ERROR_EXIT`."""
     line = "data error: " + " ".join(str(err).splitlines())
     log.error("%s", line)  # the run's log file (and Hydra's console)

@@ -39,6 +39,7 @@ and one line on stderr for a bad data file (:mod:`pedpnp.cli._errors`).
 
 from __future__ import annotations
 
+import io
 import logging
 import math
 import re
@@ -55,6 +56,12 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
 from pedpnp.cli._errors import data_errors_exit, exit_config_error
+from pedpnp.core.checkpoint_file import (
+    CorruptCheckpointError,
+    UnsafeCheckpointError,
+    load_checkpoint,
+    seal,
+)
 from pedpnp.core.paths import CONF_DIR
 from pedpnp.core.results import write_curves, write_metrics
 from pedpnp.data.cache import DataFileError
@@ -155,15 +162,22 @@ def resolve_checkpoint(cfg: DictConfig, work: Path) -> tuple[Path, str | None, P
     return Path(local), ckpt, train_cfg
 
 
-def current_checkpoint(
-    ckpt_path: Path, train_cfg: Path | None, work: Path
-) -> tuple[Path, dict[str, Any]]:
-    """``(path, hyper-parameters)`` of ``ckpt_path``, or for a legacy checkpoint of its upgrade
-    (written into ``work``) made with the training run's ``train_cfg`` (see
-    :mod:`pedpnp.training.checkpoint`)."""
+def current_checkpoint(ckpt_path: Path, train_cfg: Path | None) -> tuple[bytes, dict[str, Any]]:
+    """``(checkpoint bytes, hyper-parameters)`` of ``ckpt_path``, or for a legacy checkpoint of its
+    upgrade made with the training run's ``train_cfg`` (see :mod:`pedpnp.training.checkpoint`).
+
+    The file is read once, weights only and its content hash verified
+    (:func:`pedpnp.core.checkpoint_file.load_checkpoint`); the same bytes then build the module,
+    so what was checked is what loads. A pickle that needs more than weights is a config error
+    (exit 2), a damaged file a data error (exit 4); both name the file."""
     try:
-        checkpoint = torch.load(ckpt_path, map_location="cpu", weights_only=False)  # our own file
-    except Exception as err:  # truncated, not a torch file, a pickle of something else
+        data = ckpt_path.read_bytes()
+        checkpoint = load_checkpoint(data)
+    except UnsafeCheckpointError as err:
+        raise EvaluateConfigError(str(err).replace("<bytes>", str(ckpt_path), 1)) from err
+    except CorruptCheckpointError as err:
+        raise DataFileError(str(err).replace("<bytes>", str(ckpt_path), 1)) from err
+    except Exception as err:  # truncated, not a torch file, unreadable
         text = " ".join(str(err).split())[:300]
         raise DataFileError(
             f"{ckpt_path}: not a readable checkpoint ({type(err).__name__}: {text}); pass a "
@@ -172,17 +186,17 @@ def current_checkpoint(
     if not isinstance(checkpoint, dict) or "state_dict" not in checkpoint:
         raise DataFileError(f"{ckpt_path}: not a Lightning checkpoint (no state_dict)")
     if not is_legacy(checkpoint):
-        return ckpt_path, checkpoint[HPARAMS_KEY]
+        return data, checkpoint[HPARAMS_KEY]
     if train_cfg is None:
         raise FileNotFoundError(
             f"evaluate: {ckpt_path} is a legacy checkpoint (no hyper-parameters) and no training "
             "config.yaml was found beside it or one folder up to upgrade it"
         )
-    out = work / f"upgraded-{ckpt_path.name}"
-    upgraded = upgrade_state(checkpoint, OmegaConf.load(train_cfg))
-    torch.save(upgraded, out)
+    upgraded = seal(upgrade_state(checkpoint, OmegaConf.load(train_cfg)))
+    buffer = io.BytesIO()
+    torch.save(upgraded, buffer)
     log.info("evaluate: upgraded legacy checkpoint %s with %s", ckpt_path, train_cfg)
-    return out, upgraded[HPARAMS_KEY]
+    return buffer.getvalue(), upgraded[HPARAMS_KEY]
 
 
 def evaluation_overrides(cfg: DictConfig, hparams: dict[str, Any]) -> dict[str, Any]:
@@ -257,9 +271,12 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
     out_dir.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as tmp:
         ckpt_path, run_id, train_cfg = resolve_checkpoint(cfg, Path(tmp))
-        local, hparams = current_checkpoint(ckpt_path, train_cfg, Path(tmp))
+        data, hparams = current_checkpoint(ckpt_path, train_cfg)
         module = PnPModule.load_from_checkpoint(
-            local, map_location="cpu", **evaluation_overrides(cfg, hparams)
+            io.BytesIO(data),
+            map_location="cpu",
+            weights_only=True,
+            **evaluation_overrides(cfg, hparams),
         )
     datamodule = instantiate(cfg.data)
     if hasattr(datamodule, "seed"):  # as pedpnp.train built it

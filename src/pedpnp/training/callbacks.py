@@ -37,6 +37,7 @@ import torch
 from lightning.fabric.plugins.io.torch_io import TorchCheckpointIO
 from lightning.fabric.utilities.apply_func import convert_tensors_to_scalars
 
+from pedpnp.core.checkpoint_file import load_checkpoint, seal
 from pedpnp.core.geometry import BEVGrid, world_to_actor
 from pedpnp.core.io import atomic_write
 
@@ -197,14 +198,26 @@ def _unlogged_step_metrics(trainer: L.Trainer) -> dict[str, Any] | None:
 
 
 class AtomicCheckpointIO(TorchCheckpointIO):
-    """``torch.save`` to a temporary file beside the target, fsync, then ``os.replace``
-    (:func:`pedpnp.core.io.atomic_write`): a kill
-    leaves the previous checkpoint or the new one, never part of one. Remote paths (``s3://``...)
-    fall back to Lightning's own writer."""
+    """Checkpoint files that are whole, sealed and read safely.
+
+    Writes: ``torch.save`` to a temporary file beside the target, fsync, then ``os.replace``
+    (:func:`pedpnp.core.io.atomic_write`): a kill leaves the previous checkpoint or the new one,
+    never part of one; every checkpoint carries its content hash
+    (:func:`pedpnp.core.checkpoint_file.seal`). Remote paths (``s3://``...) fall back to
+    Lightning's own writer (sealed too). Reads (resume, ``test(ckpt_path="best")``):
+    :func:`pedpnp.core.checkpoint_file.load_checkpoint`, weights only and the hash verified."""
+
+    def load_checkpoint(
+        self, path: str | os.PathLike[str], map_location: Any = None, weights_only: Any = None
+    ) -> dict[str, Any]:
+        if "://" in str(path):
+            return super().load_checkpoint(path, map_location=map_location, weights_only=True)
+        return load_checkpoint(path, map_location=map_location or "cpu")
 
     def save_checkpoint(
         self, checkpoint: dict[str, Any], path: str | os.PathLike[str], storage_options: Any = None
     ) -> None:
+        seal(checkpoint)
         if "://" in str(path):
             super().save_checkpoint(checkpoint, path, storage_options)
             return

@@ -16,11 +16,10 @@ import os
 from pathlib import Path
 from typing import Any
 
-import torch
 from omegaconf import DictConfig, OmegaConf
 
+from pedpnp.core.checkpoint_file import load_checkpoint, save_checkpoint
 from pedpnp.core.geometry import BEVGrid
-from pedpnp.core.io import atomic_write
 from pedpnp.training.factory import module_hparams
 
 log = logging.getLogger(__name__)
@@ -105,19 +104,20 @@ def upgrade_checkpoint(
 ) -> Path:
     """Write the current-format version of the legacy ``old_ckpt`` (whose run config is
     ``train_config_yaml``) to ``out_path``; returns ``out_path``."""
-    checkpoint = torch.load(old_ckpt, map_location="cpu", weights_only=False)  # our own file
+    checkpoint = load_checkpoint(old_ckpt)
     if not is_legacy(checkpoint):
         raise ValueError(f"upgrade_checkpoint: {old_ckpt} is already in the current format")
     new = upgrade_state(checkpoint, OmegaConf.load(train_config_yaml))
-    return atomic_write(out_path, lambda tmp: torch.save(new, tmp))
+    return save_checkpoint(new, out_path)
 
 
 def unreadable_reason(path: str | os.PathLike[str]) -> str | None:
     """Why ``path`` is no Lightning checkpoint to resume from (truncated, not a torch file, no
-    ``state_dict`` or ``global_step``), ``None`` when it loads."""
+    ``state_dict`` or ``global_step``, a pickle that needs more than weights, a content hash that
+    does not match), ``None`` when it loads."""
     try:
-        checkpoint = torch.load(path, map_location="cpu", weights_only=False)  # our own file
-    except Exception as err:  # truncated, not a torch file, a pickle of something else
+        checkpoint = load_checkpoint(path)
+    except Exception as err:  # truncated, not a torch file, unsafe, corrupt
         return f"{type(err).__name__}: {' '.join(str(err).split())[:200]}"
     if not isinstance(checkpoint, dict) or not {"state_dict", "global_step"} <= checkpoint.keys():
         return "not a Lightning checkpoint (no state_dict or global_step)"

@@ -21,6 +21,8 @@ from lightning.pytorch.strategies import DDPStrategy
 from lightning.pytorch.strategies.launchers.multiprocessing import _MultiProcessingLauncher
 from torchmetrics import Metric
 
+from pedpnp.core.checkpoint_file import load_checkpoint, seal
+
 _KEY = "pedpnp"
 _CKPT_FIELDS = ("best_model_score", "best_model_path", "last_model_path", "best_k_models")
 
@@ -38,11 +40,11 @@ class _ResultsLauncher(_MultiProcessingLauncher):
         # every worker exited, so a message over the pipe's buffer (64 kB) would block rank 0.
         fd, path = tempfile.mkstemp(suffix=".pt", prefix="pedpnp-results-")
         os.close(fd)
-        torch.save(state, path)
+        torch.save(seal(state), path)
         return {_KEY: path}
 
     def update_main_process_results(self, trainer: L.Trainer, extra: dict[str, Any]) -> None:
-        state = torch.load(extra[_KEY], map_location="cpu", weights_only=False)  # our own file
+        state = load_checkpoint(extra[_KEY])  # weights only: the file lies in a shared /tmp
         os.remove(extra[_KEY])
         super().update_main_process_results(trainer, state)
         if state.get("results") is not None:

@@ -105,7 +105,7 @@ def test_import_uploads_checkpoints_and_artifacts_and_is_idempotent(tmp_path, mo
         tracking_uri=uri,
     )  # fmt: skip
     assert Path(got).read_bytes() == (out / "checkpoints" / "last.ckpt").read_bytes()
-    assert torch.load(got, weights_only=False)["global_step"] == 6
+    assert torch.load(got, weights_only=True)["global_step"] == 6
     assert list((tmp_path / "ml" / "mlartifacts").rglob("last.ckpt"))
     assert not (tmp_path / "elsewhere" / "mlruns").exists()  # not MLflow's ./mlruns default
     # the folder's record now names the run: resume=true continues it in MLflow

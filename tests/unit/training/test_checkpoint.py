@@ -3,6 +3,7 @@ and evaluate's checks of a checkpoint against the configured data."""
 
 from __future__ import annotations
 
+import io
 import logging
 from pathlib import Path
 from types import SimpleNamespace
@@ -59,7 +60,7 @@ def trained(tmp_path_factory) -> tuple[Path, PnPModule]:
 
 def test_hyperparameters_are_plain_config_values(trained):
     path, module = trained
-    saved = torch.load(path, map_location="cpu", weights_only=False)
+    saved = torch.load(path, map_location="cpu", weights_only=True)
     hp = saved["hyper_parameters"]
     assert hp == dict(module.hparams) and hp["seed"] == 7
     assert yaml.safe_load(yaml.safe_dump(hp)) == hp  # dicts, lists, numbers, strings only
@@ -80,7 +81,7 @@ def test_load_from_checkpoint_rebuilds_the_module_bit_for_bit(trained):
 def legacy_files(path: Path, module: PnPModule, out: Path) -> tuple[Path, Path]:
     """An old-format checkpoint (no hyper-parameters, no ``net.`` prefix) of ``path`` and the
     ``config.yaml`` of its run, written with the targets of the old package layout."""
-    state = torch.load(path, map_location="cpu", weights_only=False)
+    state = torch.load(path, map_location="cpu", weights_only=True)
     old = {k: v for k, v in state.items() if k not in ("hyper_parameters", "hparams_name")}
     old["state_dict"] = {k.removeprefix("net."): v for k, v in state["state_dict"].items()}
     assert is_legacy(old)
@@ -136,18 +137,19 @@ def test_evaluate_upgrades_a_legacy_checkpoint_and_says_so(trained, tmp_path, ca
     found, _, train_cfg = ev.resolve_checkpoint(cfg, tmp_path)
     assert train_cfg == config.resolve()
     with caplog.at_level(logging.INFO):
-        local, hparams = ev.current_checkpoint(found, train_cfg, tmp_path)
+        data, hparams = ev.current_checkpoint(found, train_cfg)
     assert sum("upgraded legacy checkpoint" in r.message for r in caplog.records) == 1
-    assert hparams["seed"] == 7 and local != found
-    assert identical(outputs(PnPModule.load_from_checkpoint(local)), outputs(module))
+    assert hparams["seed"] == 7 and data != found.read_bytes()
+    upgraded = PnPModule.load_from_checkpoint(io.BytesIO(data), weights_only=True)
+    assert identical(outputs(upgraded), outputs(module))
     with pytest.raises(FileNotFoundError, match=r"no training config\.yaml"):
-        ev.current_checkpoint(found, None, tmp_path)
-    assert ev.current_checkpoint(path, None, tmp_path) == (path, dict(module.hparams))
+        ev.current_checkpoint(found, None)
+    assert ev.current_checkpoint(path, None) == (path.read_bytes(), dict(module.hparams))
 
 
 def test_a_checkpoint_without_the_operating_point_loads_with_nan(trained, tmp_path):
     path, _ = trained
-    state = torch.load(path, map_location="cpu", weights_only=False)
+    state = torch.load(path, map_location="cpu", weights_only=True)
     del state["state_dict"]["net.op_threshold"]
     torch.save(state, tmp_path / "old.ckpt")
     loaded = PnPModule.load_from_checkpoint(tmp_path / "old.ckpt")
@@ -192,3 +194,56 @@ def test_evaluate_refuses_data_the_checkpoint_does_not_fit(trained):
     assert f"input grid: checkpoint {net.input_grid}, data {wider}" in msg
     assert "number of future steps: checkpoint 2, data 6" in msg
     assert "channels" not in msg
+
+
+def test_pedpnp_checkpoints_are_sealed_weights_only_and_verified_on_resume(tmp_path):
+    """What the trainer of pedpnp.train writes (AtomicCheckpointIO) needs nothing beyond torch's
+    weights-only set, carries its content hash, and is read back through the same safe loader;
+    a flipped bit in its weights is refused where Lightning restores it."""
+    from tests.unit.core.test_checkpoint_file import flip_byte_in_tensor_data
+
+    from pedpnp.core.checkpoint_file import DIGEST_KEY, CorruptCheckpointError, content_digest
+    from pedpnp.training.callbacks import AtomicCheckpointIO
+
+    torch.manual_seed(0)
+    module = make_module(seed=1)
+    loader = torch.utils.data.DataLoader([make_batch()], batch_size=None)
+
+    def trainer(steps: int) -> L.Trainer:
+        return L.Trainer(
+            max_steps=steps, accelerator="cpu", logger=False, enable_checkpointing=False,
+            enable_progress_bar=False, enable_model_summary=False, limit_val_batches=0,
+            plugins=[AtomicCheckpointIO()],
+        )  # fmt: skip
+
+    first = trainer(1)
+    first.fit(module, train_dataloaders=loader)
+    path = tmp_path / "last.ckpt"
+    first.save_checkpoint(path)
+    assert torch.serialization.get_unsafe_globals_in_checkpoint(path) == []
+    saved = torch.load(path, map_location="cpu", weights_only=True)
+    assert saved[DIGEST_KEY] == content_digest(saved)
+    trainer(2).fit(make_module(seed=1), train_dataloaders=loader, ckpt_path=path)  # resumes
+    flip_byte_in_tensor_data(path)
+    with pytest.raises(CorruptCheckpointError, match=str(path)):
+        trainer(2).fit(make_module(seed=1), train_dataloaders=loader, ckpt_path=path)
+
+
+def test_evaluate_refuses_an_unsafe_and_a_damaged_checkpoint_before_building_anything(
+    trained, tmp_path
+):
+    from tests.unit.core.test_checkpoint_file import flip_byte_in_tensor_data, malicious
+
+    from pedpnp.core.checkpoint_file import save_checkpoint
+    from pedpnp.data.cache import DataFileError
+
+    evil, marker = malicious(tmp_path)
+    with pytest.raises(ev.EvaluateConfigError, match=f"{evil}: refused: .*io.open"):
+        ev.current_checkpoint(evil, None)
+    assert not marker.exists()
+    good = save_checkpoint(torch.load(trained[0], weights_only=True), tmp_path / "good.ckpt")
+    data, hparams = ev.current_checkpoint(good, None)
+    assert data == good.read_bytes() and hparams["seed"] == 7
+    flip_byte_in_tensor_data(good)
+    with pytest.raises(DataFileError, match=f"{good}: content hash mismatch"):
+        ev.current_checkpoint(good, None)

@@ -140,7 +140,7 @@ def test_mid_epoch_resume_is_exact(tmp_path, kill_at):
     with pytest.raises(KilledError):
         fit(tmp_path / "run", Interrupt(kill_at))
     last = tmp_path / "run" / "last.ckpt"
-    saved = torch.load(last, weights_only=False)
+    saved = torch.load(last, weights_only=True)
     assert saved["global_step"] == kill_at and saved["TinyData"]["batches"] == kill_at % 4
     torch.manual_seed(12345)  # a different global RNG state must not matter
     resumed = fit(tmp_path / "run", ckpt=str(last), module=tiny_module())
@@ -173,7 +173,7 @@ def test_resume_from_an_epoch_end_checkpoint_is_exact(tmp_path):
     with pytest.raises(KilledError):
         fit(tmp_path / "run", SaveAtEpochEnd(tmp_path / "run"), every=0)
     ckpt = tmp_path / "run" / "epoch_end.ckpt"
-    assert torch.load(ckpt, weights_only=False)["global_step"] == 4
+    assert torch.load(ckpt, weights_only=True)["global_step"] == 4
     torch.manual_seed(12345)
     resumed = fit(tmp_path / "run", ckpt=str(ckpt), module=tiny_module(), every=0)
     assert resumed.global_step == ref.global_step == 8
@@ -206,7 +206,7 @@ def test_nan_stop_names_term_and_step_and_saves_last_good_state(tmp_path, monkey
     msg = str(err.value)
     assert "term 'pred' = nan at global step 2" in msg and "nan_policy=stop" in msg
     assert "\n" not in msg
-    saved = torch.load(tmp_path / "nonfinite-step2.ckpt", weights_only=False)
+    saved = torch.load(tmp_path / "nonfinite-step2.ckpt", weights_only=True)
     assert saved["global_step"] == 2
     for key, value in snap.state.items():  # the weights before the bad step
         assert same(saved["state_dict"][key], value), key
@@ -242,7 +242,7 @@ def test_sigterm_saves_a_checkpoint_and_stops(tmp_path):
 
     with pytest.raises(SIGTERMException):
         fit(tmp_path, Term(), every=0)
-    saved = torch.load(tmp_path / "last.ckpt", weights_only=False)
+    saved = torch.load(tmp_path / "last.ckpt", weights_only=True)
     assert saved["global_step"] == 2  # the batch that was running finished, then it saved
     assert signal.getsignal(signal.SIGTERM) in (signal.SIG_DFL, signal.default_int_handler, None)
 
@@ -260,7 +260,7 @@ def test_checkpoint_writes_are_atomic(tmp_path, monkeypatch):
     with pytest.raises(KeyboardInterrupt):
         io.save_checkpoint({"global_step": 2, "w": torch.zeros(3)}, path)
     monkeypatch.undo()
-    assert torch.load(path, weights_only=False)["global_step"] == 1  # the old one, whole
+    assert torch.load(path, weights_only=True)["global_step"] == 1  # the old one, whole
     assert sorted(p.name for p in tmp_path.iterdir()) == ["last.ckpt"]  # no temp file left
     # and Lightning's trainer really writes through it
     assert isinstance(trainer(tmp_path).strategy.checkpoint_io, AtomicCheckpointIO)
@@ -424,7 +424,7 @@ def test_kill_between_checkpoint_and_logging_loses_no_metric(tmp_path, kill_at):
     before = {m.step for m in client.get_metric_history(run_id, "train/loss")}
     assert before == set(range(kill_at - 1))  # the kill's step never reached MLflow
     last = run / "last.ckpt"
-    assert torch.load(last, weights_only=False)["global_step"] == kill_at
+    assert torch.load(last, weights_only=True)["global_step"] == kill_at
     _fit_logging_to(run, uri, ResumeCheckpoint(run, 1), epochs=2, run_id=run_id, ckpt=str(last))
     for key in ("train/loss", "train/loss_pred", "epoch"):
         want = sorted((m.step, m.value) for m in client.get_metric_history(ref_id, key))
