@@ -9,3 +9,7 @@ hard_negative_ratio: 3.0
 # sum: each term summed over its samples per frame, as the paper (its λ were cross-validated on
 # sums); mean: each term divided by its sample count (every term O(1)). See pedpnp.training.losses.
 reduction: mean
+# Whether the scene BCE trains the actor forecasts through P_agg (every model alike: SA-GNN, its
+# ablations and the five baselines); false: P_agg enters the scene output detached, so the actor
+# head learns from the motion loss only. Measured both ways: docs/protocol.md.
+scene_grad_to_actors: true

@@ -12,4 +12,3 @@ actor_layers: 2
 flow_layers: 2
 init_std: 0.5         # m, initial categorical around the actor
 init_floor: -10.0
-scene_grad: false

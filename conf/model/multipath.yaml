@@ -14,4 +14,3 @@ anchor_batches: 16    # anchors: k-means over the futures of the first 16 traini
 kmeans_iters: 50
 subsample: 5
 min_std: 0.1
-scene_grad: false

@@ -13,4 +13,3 @@ txp_layers: 3
 temporal_kernel: 3
 subsample: 5
 min_std: 0.1
-scene_grad: false

@@ -13,4 +13,3 @@ neighbours: 6
 radius: 32.0
 subsample: 5          # sub-points per cell and axis when discretising the Gaussians
 min_std: 0.1          # m, floor of the predicted sigmas
-scene_grad: false     # true: the scene BCE on P_agg also trains the head

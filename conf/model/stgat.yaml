@@ -18,4 +18,3 @@ kde_min_std: 0.05     # m, added in quadrature to the kernel
 neighbours: 6
 radius: 32.0
 subsample: 5
-scene_grad: false

@@ -74,12 +74,14 @@ class PnPNet(nn.Module):
             with ``out_channels`` and ``stride`` (e.g.
             :class:`~pedpnp.models.backbone.TwoStreamBackbone`).
         head: node or callable, called as ``(in_channels=, scene_grid=, actor_grid=,
-            num_steps=)`` -> a module ``(context, boxes, batch_idx) -> HeadOutput``.
+            num_steps=, scene_grad=)`` -> a module ``(context, boxes, batch_idx) -> HeadOutput``.
         input_grid: the LiDAR/map grid; the scene grid is it down-sampled by the backbone stride.
         actor_grid: the RoI grid in the actor frame.
         lidar_channels, map_channels: input channels of the two streams.
         num_steps: future steps T.
         detection: :class:`~pedpnp.models.detection.DetectionConfig` or its keys.
+        scene_grad: whether the scene loss trains the actor forecasts through ``P_agg``
+            (``loss.scene_grad_to_actors``; the same rule for every head).
     """
 
     def __init__(
@@ -92,6 +94,7 @@ class PnPNet(nn.Module):
         map_channels: int,
         num_steps: int,
         detection: DetectionConfig | Mapping[str, Any] | None = None,
+        scene_grad: bool = True,
     ) -> None:
         super().__init__()
         if not isinstance(detection, DetectionConfig):
@@ -114,6 +117,7 @@ class PnPNet(nn.Module):
             scene_grid=self.scene_grid,
             actor_grid=actor_grid,
             num_steps=self.num_steps,
+            scene_grad=bool(scene_grad),
         )
 
     @property

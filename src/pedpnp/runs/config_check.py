@@ -247,6 +247,8 @@ def _check_model(model: DictConfig, choices: Mapping[str, Any]) -> None:
         value = model[name]
         if str(name).endswith("_channels") and isinstance(value, int) and value < 1:
             _fail(f"model.{name}", value, "must be >= 1")
+        if name == "scene_grad":  # set for every model at once, never per model
+            _fail("model.scene_grad", value, "not a model key; use loss.scene_grad_to_actors")
     option = choices.get("model")
     known = _model_switches()
     if option not in known:
@@ -444,16 +446,19 @@ def _check_groups(cfg: DictConfig) -> None:
             check_target(f"callbacks.{name}", node)
 
 
+#: the keys of the ``loss`` block
+LOSS_KEYS = ("weights", "hard_negative_ratio", "reduction", "scene_grad_to_actors")
+
+
 def _check_loss(loss: DictConfig) -> None:
     check_target("loss.weights", loss.weights)
     for name in loss:
-        if name not in ("weights", "hard_negative_ratio", "reduction"):
-            _fail(
-                f"loss.{name}",
-                loss[name],
-                "unknown key; allowed: weights, hard_negative_ratio, reduction",
-            )
+        if name not in LOSS_KEYS:
+            _fail(f"loss.{name}", loss[name], "unknown key; allowed: " + ", ".join(LOSS_KEYS))
     if loss.get("reduction", "mean") not in ("sum", "mean"):
         _fail("loss.reduction", loss.reduction, "allowed: sum (the paper's), mean")
     if loss.hard_negative_ratio <= 0:
         _fail("loss.hard_negative_ratio", loss.hard_negative_ratio, "must be > 0")
+    grad = loss.get("scene_grad_to_actors", True)
+    if not isinstance(grad, bool):
+        _fail("loss.scene_grad_to_actors", grad, "allowed: true, false")

@@ -149,6 +149,9 @@ class PnPModule(L.LightningModule):
         self.skipped_steps = 0
         self._skips_in_a_row = 0
         self.seed = int(seed)
+        self.scene_grad = bool(loss.get("scene_grad_to_actors", True))
+        # checkpoints written before loss.scene_grad_to_actors held a per-baseline model.scene_grad
+        model = {k: v for k, v in model.items() if k != "scene_grad"}
         self.net = PnPNet(
             backbone=backbone,
             head=model,
@@ -158,6 +161,7 @@ class PnPModule(L.LightningModule):
             map_channels=map_channels,
             num_steps=num_steps,
             detection=DetectionConfig(**detection),
+            scene_grad=self.scene_grad,
         )
         #: whether the loaded checkpoint lacked ``op_threshold`` (see :meth:`on_load_checkpoint`)
         self.op_missing = False

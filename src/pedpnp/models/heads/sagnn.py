@@ -21,7 +21,10 @@ node the scene occupancy is ``O_scene(h_S^K, P_agg)``, otherwise ``P_agg`` itsel
 ``[scene_floor, 1 - scene_floor]``) and training moves it only where the scene loss says: above
 P_agg where the detector missed a pedestrian, below it where a forecast was wrong. A scene node
 that starts from a default-initialised conv (sigmoid(0) = 0.5 everywhere) spends its budget
-unlearning that start and ranks worse than its own input.
+unlearning that start and ranks worse than its own input. ``scene_grad`` (from
+``loss.scene_grad_to_actors``, one rule for every head) decides whether the scene loss reaches the
+actor pmfs through ``P_agg``; when false ``P_agg`` enters ``O_scene`` (and, without a scene node, the
+scene output) detached, and the actor head learns from the motion loss only.
 
 The ablation ladder of the paper is this class with switches (``conf/model/*.yaml``):
 ``fcn`` (all off, no CoordConv), ``fcn_coordconv``, ``sagnn_no_scene`` (actor->actor only),
@@ -101,6 +104,7 @@ class SAGNNHead(nn.Module):
         actor_layers: int = 2,
         scene_floor: float = 1e-4,
         shared_receiver: bool = True,
+        scene_grad: bool = True,
     ) -> None:
         super().__init__()
         if actor_grid.height != actor_grid.width:
@@ -111,7 +115,7 @@ class SAGNNHead(nn.Module):
             raise ValueError(f"SAGNNHead: rounds must be >= 0, got {rounds}")
         if not 0.0 < scene_floor < 0.5:
             raise ValueError(f"SAGNNHead: scene_floor must lie in (0, 0.5), got {scene_floor}")
-        self.scene_floor = scene_floor
+        self.scene_floor, self.scene_grad = scene_floor, bool(scene_grad)
         self.shared_receiver = shared_receiver
         self.scene_grid, self.actor_grid, self.num_steps = scene_grid, actor_grid, num_steps
         self.rounds, self.neighbours, self.radius = rounds, neighbours, radius
@@ -220,8 +224,9 @@ class SAGNNHead(nn.Module):
         p_agg = aggregate_occupancy(
             motion.pmf(), self.actor_grid, poses, batch_idx, self.scene_grid, b
         )
+        p_in = p_agg if self.scene_grad else p_agg.detach()  # the scene loss's way to the pmfs
         if not self.actor_scene:
-            return HeadOutput(motion=motion, scene=p_agg, p_agg=p_agg)
-        residual = upcast(self.o_scene(torch.cat([h_s, p_agg.to(h_s.dtype)], 1)))
-        scene = torch.sigmoid(torch.logit(p_agg.float(), eps=self.scene_floor) + residual)
+            return HeadOutput(motion=motion, scene=p_in, p_agg=p_agg)
+        residual = upcast(self.o_scene(torch.cat([h_s, p_in.to(h_s.dtype)], 1)))
+        scene = torch.sigmoid(torch.logit(p_in.float(), eps=self.scene_floor) + residual)
         return HeadOutput(motion=motion, scene=scene, p_agg=p_agg)

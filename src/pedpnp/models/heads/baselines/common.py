@@ -23,11 +23,12 @@ RoI features as SA-GNN), CoordConv channels, a 1x1 conv-GN-ReLU to ``state_chann
 ==================  ==========================================================================
 
 Outputs: every head returns a motion object with ``pmf``/``nll``/``loss_world`` and, as scene
-occupancy, ``P_agg`` (:func:`~pedpnp.core.geometry.aggregate_occupancy`) of its pmf. With
-``scene_grad=False`` (default) the baselines train on their own motion loss only, as in their
-papers: ``P_agg`` is then computed without gradient during training (and at ``train_subsample``
-sub-points per cell, since it is only logged); the module's scene term is logged but trains
-nothing. ``scene_grad=True`` lets the scene BCE train through ``P_agg``, as the FCN ablation does.
+occupancy, ``P_agg`` (:func:`~pedpnp.core.geometry.aggregate_occupancy`) of its pmf.
+``scene_grad`` is ``loss.scene_grad_to_actors``, the one rule for every head (SA-GNN's included):
+true lets the scene BCE train the head through ``P_agg``; false trains it on its own motion loss
+only, as in the baselines' papers: ``P_agg`` is then computed without gradient during training (and
+at ``train_subsample`` sub-points per cell, since it is only logged), and the scene term is logged
+but trains nothing.
 """
 
 from __future__ import annotations
