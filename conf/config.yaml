@@ -62,6 +62,9 @@ metrics:
   num_panels: 2               # qualitative BEV frames per figure set
   dt: ${grid.dt}              # seconds per future step (figure labels)
   coverage_threshold: 0.5     # missed-pedestrian coverage: a true cell counts at >= this probability
+  max_recall_min_prob: 0.01   # scene/agg_max_recall: an occupied cell counts at >= this probability
+  # the occupancy target's disc radius (m): the missed-pedestrian AP rasterises the missed truths
+  occupancy_radius: ${data.occupancy_radius}
 
 hydra:
   run:

@@ -321,6 +321,53 @@ def rasterize_discs(
     return out
 
 
+def rasterize_discs_batched(
+    centres: Tensor,
+    valid: Tensor,
+    batch_idx: Tensor,
+    num_frames: int,
+    grid: BEVGrid,
+    radius: float,
+) -> Tensor:
+    """:func:`rasterize_discs` in torch for every actor of a batch at once: bool occupancy
+    ``(B, T, H, W)`` of the discs of ``radius`` at ``centres (N, T, 2)`` (``valid (N, T)``), each
+    actor drawn into its frame ``batch_idx (N,)`` in ``[0, B)``, ``B = num_frames``.
+
+    The same rule and the same arithmetic as the numpy version, so it gives the same cells (the
+    metrics rebuild parts of the occupancy target with it): the centroid's cell in the centres'
+    own dtype (:meth:`BEVGrid.pixel_index`), cell centres and squared distances in float64. A cell
+    is occupied when its centre lies within ``radius`` of a valid centroid, and the cell holding a
+    valid, in-grid centroid always is. Entries where ``valid`` is False are never read (NaN is
+    fine). One scatter over the ``N * T * (2 r + 1)^2`` candidate cells, ``r = ceil(radius / res) +
+    1``; no loop over actors.
+    """
+    T = int(centres.shape[1]) if centres.ndim == 3 else 0
+    H, W = grid.shape
+    dev = centres.device
+    out = torch.zeros(num_frames * T * H * W, dtype=torch.bool, device=dev)
+    if centres.shape[0] == 0 or T == 0:
+        return out.view(num_frames, T, H, W)
+    valid = valid.to(dev).bool()
+    xy = torch.where(valid[..., None], centres.detach(), torch.zeros_like(centres))
+    reach = math.ceil(radius / grid.resolution) + 1
+    offs = torch.arange(-reach, reach + 1, device=dev)
+    dr, dc = torch.meshgrid(offs, offs, indexing="ij")
+    rc = grid.pixel_index(xy)  # (N, T, 2), in the centres' dtype as numpy does
+    rows = rc[..., 0, None, None] + dr  # (N, T, K, K)
+    cols = rc[..., 1, None, None] + dc
+    cx = grid.x_min + (cols.double() + 0.5) * grid.resolution
+    cy = grid.y_min + (rows.double() + 0.5) * grid.resolution
+    x, y = xy[..., 0, None, None].double(), xy[..., 1, None, None].double()
+    d2 = (cx - x) ** 2 + (cy - y) ** 2
+    hit = (d2 <= radius**2) | ((dr == 0) & (dc == 0))
+    hit &= valid[..., None, None] & (rows >= 0) & (rows < H) & (cols >= 0) & (cols < W)
+    frame = batch_idx.to(dev).long()[:, None, None, None]
+    step = torch.arange(T, device=dev)[None, :, None, None]
+    flat = ((frame * T + step) * H + rows) * W + cols
+    out[flat[hit]] = True
+    return out.view(num_frames, T, H, W)
+
+
 def wrap_angle(a: np.ndarray | Tensor) -> np.ndarray | Tensor:
     """Angles wrapped to ``[-pi, pi)``."""
     return (a + math.pi) % (2 * math.pi) - math.pi

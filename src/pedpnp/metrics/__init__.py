@@ -8,6 +8,7 @@ from pedpnp.metrics.calibration import OccupancyCalibration, calibration_errors
 from pedpnp.metrics.coverage import MissedCoverage
 from pedpnp.metrics.detection import DetectionAP, interpolated_average_precision
 from pedpnp.metrics.matching import greedy_match
+from pedpnp.metrics.missed import MissedOccupancyAP, MissedRingControl
 from pedpnp.metrics.motion import MotionAtRecall, MotionNLL, motion_errors, recall_threshold
 from pedpnp.metrics.occupancy import OccupancyAP, binned_average_precision
 from pedpnp.metrics.operating_point import OperatingPoint
@@ -17,6 +18,8 @@ from pedpnp.metrics.undetected import UndetectedOccupancy, forecast_probability_
 __all__ = [
     "DetectionAP",
     "MissedCoverage",
+    "MissedOccupancyAP",
+    "MissedRingControl",
     "MotionAtRecall",
     "MotionNLL",
     "OccupancyAP",

@@ -12,6 +12,67 @@ from pedpnp.core.geometry import BEVGrid
 from pedpnp.metrics._checks import check_finite, check_probabilities
 
 
+def check_missed_inputs(
+    name: str,
+    num_steps: int,
+    scene_grid: BEVGrid,
+    probs: Tensor,
+    points: Tensor,
+    valid: Tensor,
+    point_batch: Tensor,
+) -> None:
+    """Raise ``ValueError`` (prefixed ``name``) unless ``probs`` is ``(B, T, H, W)`` on
+    ``scene_grid`` in ``[0, 1]``, ``points`` ``(M, T, 2)`` finite where ``valid`` (bool ``(M, T)``)
+    is True, and ``point_batch`` integer ``(M,)`` in ``[0, B)``: the missed pedestrians' inputs of
+    :class:`MissedCoverage` and of the metrics of :mod:`pedpnp.metrics.missed`."""
+    T, (H, W) = num_steps, scene_grid.shape
+    if probs.ndim != 4 or tuple(probs.shape[1:]) != (T, H, W):
+        raise ValueError(f"{name}: probs must be (B, {T}, {H}, {W}), got {tuple(probs.shape)}")
+    M = int(points.shape[0]) if points.ndim else -1
+    if points.ndim != 3 or tuple(points.shape[1:]) != (T, 2):
+        raise ValueError(f"{name}: points must be (M, {T}, 2), got {tuple(points.shape)}")
+    if tuple(valid.shape) != (M, T) or valid.dtype != torch.bool:
+        raise ValueError(
+            f"{name}: valid must be bool ({M}, {T}), got {valid.dtype} {tuple(valid.shape)}"
+        )
+    check_frame_index(f"{name}: point_batch", point_batch, M, probs.shape[0])
+    check_probabilities(f"{name} probs", probs)
+    check_finite(f"{name} points", points[valid.to(points.device)])
+
+
+def check_frame_index(name: str, index: Tensor, length: int, num_frames: int) -> None:
+    """Raise ``ValueError`` (prefixed ``name``) unless ``index`` is an integer ``(length,)``
+    tensor with values in ``[0, num_frames)``."""
+    if (
+        tuple(index.shape) != (length,)
+        or index.dtype.is_floating_point
+        or index.dtype.is_complex
+        or index.dtype == torch.bool
+    ):
+        raise ValueError(
+            f"{name} must be integer ({length},), got {index.dtype} {tuple(index.shape)}"
+        )
+    if length:
+        lo, hi = torch.aminmax(index)
+        if int(lo) < 0 or int(hi) >= num_frames:
+            raise ValueError(f"{name} must lie in [0, {num_frames}), got [{int(lo)}, {int(hi)}]")
+
+
+def counted_cells(grid: BEVGrid, points: Tensor, valid: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """The counted (pedestrian, step) pairs of ``points (M, T, 2)``, ``valid (M, T)`` and their
+    cells: ``counted (M, T)`` bool (valid and on ``grid``), ``rows``, ``cols`` ``(M, T)`` long
+    (clamped onto the grid; read only where counted), on ``valid``'s device.
+
+    The cell is that of the real coordinates (float64: float32 would round a point a hair below a
+    cell edge up into the next cell); invalid steps are zeroed, never read."""
+    H, W = grid.shape
+    dev = valid.device
+    xy = torch.where(valid[..., None], points.detach().to(dev, torch.float64), 0.0)
+    counted = valid & grid.contains(xy)
+    rc = grid.pixel_index(xy)
+    return counted, rc[..., 0].clamp(0, H - 1), rc[..., 1].clamp(0, W - 1)
+
+
 class MissedCoverage(Metric):
     """Scene-map occupancy probability at missed pedestrians' true future positions, per step.
 
@@ -72,39 +133,8 @@ class MissedCoverage(Metric):
         self.add_state("num_missed", torch.zeros((), dtype=torch.long), dist_reduce_fx="sum")
 
     def _check(self, probs: Tensor, points: Tensor, valid: Tensor, point_batch: Tensor) -> None:
-        T, (H, W) = self.num_steps, self.scene_grid.shape
-        if probs.ndim != 4 or tuple(probs.shape[1:]) != (T, H, W):
-            raise ValueError(
-                f"MissedCoverage: probs must be (B, {T}, {H}, {W}), got {tuple(probs.shape)}"
-            )
-        M = int(points.shape[0]) if points.ndim else -1
-        if points.ndim != 3 or tuple(points.shape[1:]) != (T, 2):
-            raise ValueError(
-                f"MissedCoverage: points must be (M, {T}, 2), got {tuple(points.shape)}"
-            )
-        if tuple(valid.shape) != (M, T) or valid.dtype != torch.bool:
-            raise ValueError(
-                f"MissedCoverage: valid must be bool ({M}, {T}), got {valid.dtype} {tuple(valid.shape)}"
-            )
-        if (
-            tuple(point_batch.shape) != (M,)
-            or point_batch.dtype.is_floating_point
-            or point_batch.dtype.is_complex
-            or point_batch.dtype == torch.bool
-        ):
-            raise ValueError(
-                f"MissedCoverage: point_batch must be integer ({M},), got "
-                f"{point_batch.dtype} {tuple(point_batch.shape)}"
-            )
-        if M:
-            lo, hi = torch.aminmax(point_batch)
-            if int(lo) < 0 or int(hi) >= probs.shape[0]:
-                raise ValueError(
-                    f"MissedCoverage: point_batch must lie in [0, {probs.shape[0]}), "
-                    f"got [{int(lo)}, {int(hi)}]"
-                )
-        check_probabilities("MissedCoverage probs", probs)
-        check_finite("MissedCoverage points", points[valid.to(points.device)])
+        check_missed_inputs("MissedCoverage", self.num_steps, self.scene_grid, probs, points,
+                            valid, point_batch)  # fmt: skip
 
     def update(self, probs: Tensor, points: Tensor, valid: Tensor, point_batch: Tensor) -> None:
         """Add one batch.
@@ -121,14 +151,10 @@ class MissedCoverage(Metric):
         non-finite valid point.
         """
         self._check(probs, points, valid, point_batch)
-        T, (H, W) = self.num_steps, self.scene_grid.shape
+        T = self.num_steps
         dev = probs.device
         valid = valid.to(dev)
-        # float64 so a point's cell is that of its real coordinates; invalid steps zeroed, not read
-        xy = torch.where(valid[..., None], points.detach().to(dev, torch.float64), 0.0)
-        counted = valid & self.scene_grid.contains(xy)
-        rc = self.scene_grid.pixel_index(xy)
-        rows, cols = rc[..., 0].clamp(0, H - 1), rc[..., 1].clamp(0, W - 1)
+        counted, rows, cols = counted_cells(self.scene_grid, points, valid)
         frames = point_batch.to(dev).long()[:, None].expand(-1, T)
         steps = torch.arange(T, device=dev)[None, :].expand(rows.shape[0], -1)
         p = probs.detach()[frames, steps, rows, cols].double()  # (M, T), one gather

@@ -37,6 +37,30 @@ def binned_average_precision(pos_hist: Tensor, neg_hist: Tensor) -> Tensor:
     return torch.where(num_pos[..., 0] > 0, ap, torch.full_like(ap, math.nan))
 
 
+def logit_histograms(
+    probs: Tensor,
+    target: Tensor,
+    num_bins: int,
+    logit_max: float,
+    valid_mask: Tensor | None = None,
+    device: torch.device | None = None,
+) -> Tensor:
+    """Counts ``(2, T, num_bins)`` long of the pixels of ``probs (B, T, H, W)`` per (label, step,
+    logit bin) (:func:`~pedpnp.metrics._checks.logit_bin_index`): ``[0]`` the pixels where
+    ``target`` (0/1, same shape) is 0, ``[1]`` where it is 1; pixels where ``valid_mask``
+    (broadcastable, optional) is False are left out. Inputs are checked by the caller. One
+    ``bincount`` over ``label * T * nb + step * nb + bin`` (int32), on ``device`` (default: that
+    of ``probs``)."""
+    T, nb = int(probs.shape[1]), int(num_bins)
+    dev = probs.device if device is None else device
+    idx = logit_bin_index(probs.detach().to(dev), nb, logit_max)
+    idx += (torch.arange(T, device=dev, dtype=torch.int32) * nb).view(1, T, 1, 1)
+    idx.add_(target.detach().to(dev).to(torch.int32), alpha=T * nb)
+    if valid_mask is not None:
+        idx = idx[torch.broadcast_to(valid_mask.detach().to(dev).bool(), probs.shape)]
+    return torch.bincount(idx.reshape(-1), minlength=2 * T * nb).view(2, T, nb)
+
+
 class OccupancyAP(Metric):
     """Per-step scene-occupancy AP over every valid pixel of every frame.
 
@@ -78,10 +102,19 @@ class OccupancyAP(Metric):
     the PR and recall-vs-threshold curves. NaN or probabilities outside [0, 1] raise
     ``ValueError``, and so do targets other than 0/1 (or bool). Nothing updated: every AP is NaN.
 
+    ``compute()`` also returns ``max_recall_per_step (T,)``, the share of the occupied pixels
+    whose probability is at least ``recall_min_prob`` (counted exactly, in float64, not from the
+    bins; NaN for a step without positives), and ``max_recall``, its mean over the steps with a
+    positive: the most recall a map gives at a threshold that still means something. (Reading it
+    at the lowest bin edge instead, ``p >= 1.1e-7``, gave a map with a constant 1e-4 floor recall
+    1.)
+
     Args:
         num_steps: future steps ``T``.
         num_bins: histogram bins per step (``metrics.ap_bins``).
         logit_max: ``L``, the logit range ``[-L, L]`` the bins cover, in ``(0, 30]``.
+        recall_min_prob: the probability a pixel needs to count towards ``max_recall``
+            (``metrics.max_recall_min_prob``), in ``(0, 1]``.
     """
 
     is_differentiable = False
@@ -90,24 +123,40 @@ class OccupancyAP(Metric):
 
     pos_hist: Tensor
     neg_hist: Tensor
+    pos_above: Tensor
 
     def __init__(
-        self, num_steps: int, num_bins: int = 10000, logit_max: float = 16.0, **kwargs
+        self,
+        num_steps: int,
+        num_bins: int = 10000,
+        logit_max: float = 16.0,
+        recall_min_prob: float = 0.01,
+        **kwargs,
     ) -> None:
         super().__init__(**kwargs)
         if num_steps < 1 or num_bins < 1:
             raise ValueError("OccupancyAP: num_steps and num_bins must be positive")
         if not 0.0 < logit_max <= 30.0:  # beyond ~36 the top edges round to p = 1 in float64
             raise ValueError(f"OccupancyAP: logit_max must lie in (0, 30], got {logit_max}")
+        if not 0.0 < float(recall_min_prob) <= 1.0:  # NaN fails too
+            raise ValueError(
+                f"OccupancyAP: recall_min_prob must lie in (0, 1], got {recall_min_prob}"
+            )
         self.num_steps = int(num_steps)
         self.num_bins = int(num_bins)
         self.logit_max = float(logit_max)
+        self.min_prob = float(recall_min_prob)
         shape = (self.num_steps, self.num_bins)
         self.add_state(
             "pos_hist", default=torch.zeros(shape, dtype=torch.long), dist_reduce_fx="sum"
         )
         self.add_state(
             "neg_hist", default=torch.zeros(shape, dtype=torch.long), dist_reduce_fx="sum"
+        )
+        self.add_state(
+            "pos_above",
+            default=torch.zeros(self.num_steps, dtype=torch.long),
+            dist_reduce_fx="sum",
         )
 
     def update(self, probs: Tensor, target: Tensor, valid_mask: Tensor | None = None) -> None:
@@ -128,22 +177,33 @@ class OccupancyAP(Metric):
             raise ValueError(f"OccupancyAP: target {tuple(target.shape)} != {tuple(probs.shape)}")
         check_probabilities("OccupancyAP", probs)
         check_binary("OccupancyAP", target)
-        T, nb = self.num_steps, self.num_bins
         dev = self.pos_hist.device
-        # One bincount over (label, step, bin): id = label * T * nb + step * nb + bin (int32).
-        idx = logit_bin_index(probs.detach().to(dev), nb, self.logit_max)
-        idx += (torch.arange(T, device=dev, dtype=torch.int32) * nb).view(1, T, 1, 1)
-        idx.add_(target.detach().to(dev).to(torch.int32), alpha=T * nb)
-        if valid_mask is not None:
-            idx = idx[torch.broadcast_to(valid_mask.detach().to(dev).bool(), probs.shape)]
-        hist = torch.bincount(idx.reshape(-1), minlength=2 * T * nb).view(2, T, nb)
+        hist = logit_histograms(probs, target, self.num_bins, self.logit_max, valid_mask, dev)
         self.neg_hist += hist[0]
         self.pos_hist += hist[1]
+        # exact, not binned: positives at or above recall_min_prob (float64 comparison)
+        above = target.detach().to(dev).bool() & (probs.detach().to(dev).double() >= self.min_prob)
+        if valid_mask is not None:
+            above &= torch.broadcast_to(valid_mask.detach().to(dev).bool(), probs.shape)
+        self.pos_above += above.sum((0, 2, 3))
 
     def compute(self) -> dict[str, Tensor]:
-        """``{"ap_per_step": (T,), "avg_map": (), "final_map": ()}``."""
+        """``{"ap_per_step": (T,), "avg_map": (), "final_map": (), "max_recall_per_step": (T,),
+        "max_recall": ()}`` (float64)."""
         ap = binned_average_precision(self.pos_hist, self.neg_hist)
-        return {"ap_per_step": ap, "avg_map": ap.nanmean(), "final_map": ap[-1]}
+        num_pos = self.pos_hist.sum(-1)
+        recall = torch.where(
+            num_pos > 0,
+            self.pos_above.double() / num_pos.clamp_min(1).double(),
+            torch.full_like(ap, math.nan),
+        )
+        return {
+            "ap_per_step": ap,
+            "avg_map": ap.nanmean(),
+            "final_map": ap[-1],
+            "max_recall_per_step": recall,
+            "max_recall": recall.nanmean(),
+        }
 
     def curves(self) -> dict[str, Tensor]:
         """Precision-recall and recall-vs-threshold curves per step, from the histograms.

@@ -19,6 +19,7 @@ from pedpnp.metrics.calibration import OccupancyCalibration
 from pedpnp.metrics.coverage import MissedCoverage
 from pedpnp.metrics.detection import DetectionAP
 from pedpnp.metrics.matching import greedy_match
+from pedpnp.metrics.missed import MissedOccupancyAP, MissedRingControl
 from pedpnp.metrics.motion import MotionAtRecall, MotionNLL, cell_nll
 from pedpnp.metrics.occupancy import OccupancyAP
 from pedpnp.metrics.operating_point import OperatingPoint
@@ -108,6 +109,10 @@ class PnPMetrics(nn.Module):
         ap_bins: score histogram bins of the scene AP.
         min_rmse_top_m: M of ``min_rmse@M``.
         coverage_threshold: missed-pedestrian coverage counts a cell at this probability.
+        max_recall_min_prob: ``scene_max_recall`` / ``agg_max_recall`` count an occupied cell at
+            this probability or more.
+        occupancy_radius: the occupancy target's disc radius (m, ``data.occupancy_radius``):
+            the missed-pedestrian AP rasterises the missed truths with it.
 
     The constant-velocity reference (``reference_cv_*``) is scored once :meth:`set_reference`
     gave it a sigma (fitted on the training split); until then, and on batches without
@@ -128,6 +133,8 @@ class PnPMetrics(nn.Module):
         ap_bins: int = 10000,
         min_rmse_top_m: int = 25,
         coverage_threshold: float = 0.5,
+        max_recall_min_prob: float = 0.01,
+        occupancy_radius: float = 0.3,
     ) -> None:
         super().__init__()
         self.num_steps, self.match_radius = int(num_steps), float(match_radius)
@@ -137,9 +144,9 @@ class PnPMetrics(nn.Module):
         self.parts = nn.ModuleDict(
             {
                 "det": DetectionAP(thresholds=tuple(ap_thresholds)),
-                "scene": OccupancyAP(num_steps=T, num_bins=ap_bins),
+                "scene": OccupancyAP(T, ap_bins, recall_min_prob=max_recall_min_prob),
                 # P_agg of the actor forecasts: the recall-vs-threshold comparison
-                "agg": OccupancyAP(num_steps=T, num_bins=ap_bins),
+                "agg": OccupancyAP(T, ap_bins, recall_min_prob=max_recall_min_prob),
                 "calib": OccupancyCalibration(T, calibration_bins),
                 "motion": MotionNLL(num_steps=T),
                 "motion_at_recall": MotionAtRecall(T, actor_grid, recall_point, self.top_m),
@@ -148,6 +155,12 @@ class PnPMetrics(nn.Module):
                 # scene output and P_agg on the pedestrians no kept detection matched
                 "missed_scene": MissedCoverage(T, scene_grid, float(coverage_threshold)),
                 "missed_agg": MissedCoverage(T, scene_grid, float(coverage_threshold)),
+                # the missed pedestrians' cells ranked against the empty ones (AP) ...
+                "missed_scene_ap": MissedOccupancyAP(T, scene_grid, occupancy_radius, ap_bins),
+                "missed_agg_ap": MissedOccupancyAP(T, scene_grid, occupancy_radius, ap_bins),
+                # ... and the missed mean probability read on empty cells (its control)
+                "missed_scene_ring": MissedRingControl(T, scene_grid),
+                "missed_agg_ring": MissedRingControl(T, scene_grid),
                 # share of occupied pixels: the AP of an uninformed predictor
                 "occupied": MeanMetric(),
                 "frames": SumMetric(),
@@ -175,8 +188,14 @@ class PnPMetrics(nn.Module):
         min_points: int,
     ) -> PnPMetrics:
         """From the config's ``metrics`` block (every key of ``METRIC_DEFAULTS`` present; the
-        figure keys are ignored)."""
+        figure keys are ignored). ``max_recall_min_prob`` and ``occupancy_radius`` may be absent
+        or None (a checkpoint saved before they existed): this class's defaults then."""
         keys = ("recall_point", "calibration_bins", "ap_bins", "min_rmse_top_m")
+        optional = {
+            k: float(cfg[k])
+            for k in ("max_recall_min_prob", "occupancy_radius")
+            if cfg.get(k) is not None
+        }
         return cls(
             num_steps,
             actor_grid,
@@ -185,6 +204,7 @@ class PnPMetrics(nn.Module):
             min_points=min_points,
             ap_thresholds=tuple(cfg["ap_thresholds"]),
             coverage_threshold=float(cfg["coverage_threshold"]),
+            **optional,
             **{k: cfg[k] for k in keys},
         )
 
@@ -303,16 +323,21 @@ class PnPMetrics(nn.Module):
     def _update_missed(
         self, batch: BatchLike, det: DetectionsLike, scene: Tensor, agg: Tensor, pmf: Tensor
     ) -> Tensor:
-        """Undetected occupancy and missed coverage on the truths (seen by LiDAR or not) that no
-        detection of ``det`` matched; returns that ``(N,)`` mask."""
+        """Undetected occupancy, missed coverage, its AP and its unoccupied-ring control on the
+        truths (seen by LiDAR or not) that no detection of ``det`` matched; returns that ``(N,)``
+        mask."""
         match_all = self._match(det, batch)
         matched = torch.zeros(batch.gt_boxes.shape[0], dtype=torch.bool, device=det.boxes.device)
         matched[match_all[match_all >= 0]] = True
         missed = ~matched
         future, valid = batch.gt_future[missed], batch.gt_future_valid[missed]
         frame = batch.batch_idx[missed]
+        occupancy, det_xy = batch.occupancy, det.boxes[:, :2]
         for name, probs in (("missed_scene", scene), ("missed_agg", agg)):
-            self[name].update(probs.clamp(0.0, 1.0), future, valid, frame)
+            p = probs.clamp(0.0, 1.0)
+            self[name].update(p, future, valid, frame)
+            self[f"{name}_ap"].update(p, occupancy, future, valid, frame)
+            self[f"{name}_ring"].update(p, occupancy, future, valid, frame, det_xy, det.batch_idx)
         self["undetected"].update(pmf, det.boxes[:, :3], det.batch_idx, future, valid, frame)
         return missed
 
@@ -347,8 +372,8 @@ class PnPMetrics(nn.Module):
             v[f"{name}_avg_map"] = float(res["avg_map"])
             v[f"{name}_final_map"] = float(res["final_map"])
             _per_step(v, f"{name}_ap", res["ap_per_step"])
-            # recall at the lowest threshold above the bottom bin (p >= ~1e-7), mean over steps
-            v[f"{name}_max_recall"] = float(curves[name]["recall"][:, 1].nanmean())
+            # share of occupied cells at p >= metrics.max_recall_min_prob, mean over steps
+            v[f"{name}_max_recall"] = float(res["max_recall"])
         v["scene_base_rate"] = float(self["occupied"].compute())
         calib = self["calib"].compute()
         for key in ("ace", "mce", "ace_final", "mce_final"):
@@ -423,13 +448,24 @@ class PnPMetrics(nn.Module):
         v["reference_cv_excluded"] = float(mr["reference_excluded"])
 
     def _missed(self, v: dict[str, float]) -> None:
-        """Scene output and P_agg coverage of the missed pedestrians into ``v``."""
+        """Scene output and P_agg coverage of the missed pedestrians, its unoccupied-ring control
+        and the missed-pedestrian AP into ``v``."""
         for name in ("scene", "agg"):
             cov = self[f"missed_{name}"].compute()
             for key, out_key in (("mean_prob", "prob"), ("recall", "recall")):
                 v[f"missed_{name}_{out_key}"] = float(cov[key])
                 v[f"missed_{name}_{out_key}_final"] = float(cov[f"{key}_final"])
                 _per_step(v, f"missed_{name}_{out_key}", cov[f"{key}_per_step"])
-        # the pairs and pedestrians are the same for both outputs
+            ring = self[f"missed_{name}_ring"].compute()
+            v[f"missed_{name}_prob_unoccupied"] = float(ring["mean_prob"])
+            v[f"missed_{name}_prob_unoccupied_final"] = float(ring["mean_prob_final"])
+            _per_step(v, f"missed_{name}_prob_unoccupied", ring["mean_prob_per_step"])
+            ap = self[f"missed_{name}_ap"].compute()
+            v[f"missed_{name}_ap"] = float(ap["avg_map"])
+            v[f"missed_{name}_ap_final"] = float(ap["final_map"])
+            _per_step(v, f"missed_{name}_ap", ap["ap_per_step"])
+        # the pairs, pedestrians, rings and AP cells are the same for both outputs
         v["missed_pairs"] = float(cov["count"])
         v["missed_pedestrians"] = float(cov["num_missed"])
+        v["missed_pairs_unoccupied"] = float(ring["count"])
+        v["missed_ap_base_rate"] = float(ap["base_rate"])

@@ -149,6 +149,19 @@ MISSED_AGG_RECALL = _c(
     100.0,
     True,
 )
+MISSED_SCENE_AP = _c(
+    "missed_scene_ap", "missed AP: scene", r"missed AP: scene$\uparrow$", "", 100.0, True
+)
+MISSED_AGG_AP = _c(
+    "missed_agg_ap", "missed AP: P_agg", r"missed AP: $P_{agg}\uparrow$", "", 100.0, True
+)
+#: the false-alarm control of the missed mean: the same mean on empty cells as far from a detection
+EMPTY_SCENE = _c(
+    "missed_scene_prob_unoccupied", "empty ring: scene p", r"empty ring: scene $p$", "", 100.0
+)
+EMPTY_AGG = _c(
+    "missed_agg_prob_unoccupied", "empty ring: P_agg p", r"empty ring: $P_{agg}$ $p$", "", 100.0
+)
 OP_RECALL = _c("op_recall", "det recall", r"det recall", "", 100.0, True)
 OP_PRECISION = _c("op_precision", "det precision", r"det precision", "", 100.0, True)
 OURS = Row("SA-GNN (Ours)", r"\textsc{SA-GNN} (Ours)", ("sagnn",), "sagnn")
@@ -245,8 +258,12 @@ MECHANISM = TableSpec(
     (
         SCENE_MAP,
         AGG_MAP,
+        MISSED_SCENE_AP,
+        MISSED_AGG_AP,
         MISSED_SCENE,
         MISSED_AGG,
+        EMPTY_SCENE,
+        EMPTY_AGG,
         MISSED_SCENE_RECALL,
         MISSED_AGG_RECALL,
         OP_RECALL,
@@ -256,7 +273,9 @@ MECHANISM = TableSpec(
     paper_note="none (the paper reports neither P_agg's AP nor the missed pedestrians' coverage)",
     pairs=(
         (SCENE_MAP, AGG_MAP),
+        (MISSED_SCENE_AP, MISSED_AGG_AP),
         (MISSED_SCENE, MISSED_AGG),
+        (EMPTY_SCENE, EMPTY_AGG),
         (MISSED_SCENE_RECALL, MISSED_AGG_RECALL),
     ),
 )

@@ -199,10 +199,28 @@ class MetricsConfig:
     num_panels: int
     dt: float
     coverage_threshold: float
+    max_recall_min_prob: float
+    occupancy_radius: float
 
     def __post_init__(self) -> None:
         if not 0.0 < self.recall_point < 1.0:
             fail("metrics.recall_point", self.recall_point, "must lie in (0, 1)")
+        if not 0.0 <= self.coverage_threshold <= 1.0:  # NaN fails too
+            fail("metrics.coverage_threshold", self.coverage_threshold, "must lie in [0, 1]")
+        if not 0.0 < self.max_recall_min_prob <= 1.0:
+            fail(
+                "metrics.max_recall_min_prob",
+                self.max_recall_min_prob,
+                "must lie in (0, 1] (the probability an occupied cell needs to count towards "
+                "scene_max_recall / agg_max_recall; default 0.01)",
+            )
+        if not self.occupancy_radius >= 0.0:
+            fail(
+                "metrics.occupancy_radius",
+                self.occupancy_radius,
+                "must be >= 0 metres (the occupancy target's disc radius: "
+                "${data.occupancy_radius})",
+            )
         if any(t <= 0 for t in self.ap_thresholds):
             fail("metrics.ap_thresholds", self.ap_thresholds, "every threshold must be > 0 m")
         _at_least_one("metrics.", self, ("calibration_bins", "min_rmse_top_m"))

@@ -68,6 +68,8 @@ METRIC_DEFAULTS: dict[str, Any] = {
     "num_panels": 2,  # qualitative BEV frames kept per figure epoch
     "dt": None,  # seconds per step, for figure labels (None: steps)
     "coverage_threshold": 0.5,  # missed-pedestrian coverage: a cell counts at this probability
+    "max_recall_min_prob": 0.01,  # scene/agg_max_recall: an occupied cell counts from here
+    "occupancy_radius": None,  # the target's disc radius (m; None: the data's default, 0.3)
 }
 
 

@@ -11,6 +11,7 @@ from pedpnp.core.geometry import (
     actor_to_scene,
     aggregate_occupancy,
     rasterize_discs,
+    rasterize_discs_batched,
     rotated_roi_align,
     se2_inverse,
     se2_matrix,
@@ -155,3 +156,59 @@ def test_rasterize_discs_marks_centroid_cells_and_radius():
     assert occ[1].sum() == 4 and occ[1, 1:3, 1:3].all()
     # the invalid step of actor 1 and the off-grid position mark nothing more
     assert occ[0, 0, 3] == 0
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("radius", [0.0, 0.3, 0.75, 1.6])
+def test_rasterize_discs_batched_equals_the_numpy_rasteriser(dtype, radius):
+    """Every frame of the batched torch raster is the numpy raster of that frame's actors, cell
+    for cell: random centres (some off the grid, some on cell edges and corners, NaN at invalid
+    steps), float32 as the batches hold them and float64."""
+    g = torch.Generator().manual_seed(int(radius * 10) + (dtype == torch.float64))
+    grid = BEVGrid(-3.2, 4.0, -2.4, 2.4, 0.8)  # 6 rows x 9 cols
+    N, T, B = 40, 3, 4
+    lo = torch.tensor([grid.x_min - 1.5, grid.y_min - 1.5], dtype=torch.float64)
+    span = torch.tensor([grid.x_max - grid.x_min + 3.0, grid.y_max - grid.y_min + 3.0]).double()
+    centres = lo + torch.rand(N, T, 2, generator=g, dtype=torch.float64) * span
+    on_edge = torch.rand(N, T, generator=g) < 0.2
+    snapped = torch.stack(
+        [
+            grid.x_min + torch.randint(-1, grid.width + 2, (N, T), generator=g) * grid.resolution,
+            grid.y_min + torch.randint(-1, grid.height + 2, (N, T), generator=g) * 0.8,
+        ],
+        -1,
+    ).double()
+    centres = torch.where(on_edge[..., None], snapped, centres).to(dtype)
+    valid = torch.rand(N, T, generator=g) < 0.8
+    centres[~valid] = float("nan")  # never read
+    batch_idx = torch.randint(0, B - 1, (N,), generator=g)  # frame B - 1 stays empty
+    out = rasterize_discs_batched(centres, valid, batch_idx, B, grid, radius)
+    assert out.shape == (B, T, *grid.shape) and out.dtype == torch.bool
+    for b in range(B):
+        sel = (batch_idx == b).numpy()
+        want = rasterize_discs(centres.numpy()[sel], valid.numpy()[sel], grid, radius)
+        np.testing.assert_array_equal(out[b].numpy(), want.astype(bool), err_msg=f"frame {b}")
+    assert not out[B - 1].any()  # the frame without actors stays empty
+    assert all(out[b].sum() >= 5 for b in range(B - 1))  # the others are drawn
+    if radius == 1.6:  # a disc of 1.6 m holds more than the centroid's cell
+        assert out.sum() > (valid & grid.contains(centres.double())).sum()
+
+
+def test_rasterize_discs_batched_of_no_actor_and_hand_made_discs():
+    grid = BEVGrid(0.0, 4.0, 0.0, 4.0, 1.0)
+    none = rasterize_discs_batched(
+        torch.zeros(0, 2, 2),
+        torch.zeros(0, 2, dtype=torch.bool),
+        torch.zeros(0).long(),
+        3,
+        grid,
+        0.5,
+    )
+    assert none.shape == (3, 2, 4, 4) and not none.any()
+    # the numpy test's hand-made case, actor 1 drawn into frame 1
+    centres = torch.tensor([[[0.5, 0.5], [2.0, 2.0]], [[3.9, 0.1], [9.0, 9.0]]])
+    valid = torch.tensor([[True, True], [False, True]])
+    occ = rasterize_discs_batched(centres, valid, torch.tensor([0, 1]), 2, grid, 0.75)
+    assert occ[0, 0].sum() == 1 and occ[0, 0, 0, 0]
+    assert occ[0, 1].sum() == 4 and occ[0, 1, 1:3, 1:3].all()  # a corner: four cells 0.71 m away
+    assert not occ[1].any()  # actor 1: invalid at step 0, off the grid at step 1

@@ -297,3 +297,52 @@ def test_target_must_be_zero_one(bad) -> None:
         m = OccupancyAP(2, 100)
         m.update(probs, ok)
         assert torch.equal(m.pos_hist, metric.pos_hist) and torch.equal(m.neg_hist, metric.neg_hist)
+
+
+def test_max_recall_counts_only_cells_at_or_above_the_stated_probability() -> None:
+    """A constant 1e-4 floor everywhere reaches recall 1 at the lowest bin edge (the former
+    ``max_recall``) but 0 at 0.01; occupied cells at 0.5 count by their share."""
+    g = torch.Generator().manual_seed(11)
+    target = torch.rand(2, 2, 16, 16, generator=g) < 0.2
+    floor = torch.full(target.shape, 1e-4)
+    metric = OccupancyAP(2, 1000)  # recall_min_prob defaults to 0.01
+    metric.update(floor, target)
+    out = metric.compute()
+    assert out["max_recall_per_step"].tolist() == [0.0, 0.0] and out["max_recall"].item() == 0.0
+    assert metric.curves()["recall"][:, 1].tolist() == [1.0, 1.0]  # the old reading: 100 %
+    # a share of the occupied cells at 0.5: a third at step 1, two thirds at step 2
+    probs = floor.clone()
+    lift = torch.rand(target.shape, generator=g)
+    probs[:, 0][target[:, 0] & (lift[:, 0] < 1 / 3)] = 0.5
+    probs[:, 1][target[:, 1] & (lift[:, 1] < 2 / 3)] = 0.5
+    probs[~target & (lift < 0.5)] = 0.9  # empty cells above the threshold do not count
+    share = [float((probs[:, t][target[:, t]] >= 0.01).double().mean()) for t in range(2)]
+    assert 0.2 < share[0] < 0.45 and 0.55 < share[1] < 0.8
+    m = OccupancyAP(2, 1000, recall_min_prob=0.01)
+    m.update(probs, target)
+    got = m.compute()
+    np.testing.assert_allclose(got["max_recall_per_step"].numpy(), share, rtol=0, atol=1e-12)
+    assert got["max_recall"].item() == pytest.approx(sum(share) / 2, abs=1e-12)
+
+
+def test_max_recall_threshold_is_inclusive_masked_and_nan_without_positives() -> None:
+    target = torch.zeros(1, 2, 1, 4, dtype=torch.bool)
+    target[0, 0] = True  # step 2 has no occupied cell
+    probs = torch.zeros(1, 2, 1, 4, dtype=torch.float64)
+    probs[0, 0, 0] = torch.tensor([0.01, math.nextafter(0.01, 0.0), 0.3, 0.0], dtype=torch.float64)
+    metric = OccupancyAP(2, 100, recall_min_prob=0.01)
+    metric.update(probs, target)
+    out = metric.compute()
+    assert out["max_recall_per_step"][0].item() == 0.5  # 0.01 counts, one ulp below does not
+    assert math.isnan(out["max_recall_per_step"][1].item()) and out["max_recall"].item() == 0.5
+    masked = OccupancyAP(2, 100, recall_min_prob=0.01)
+    mask = torch.tensor([True, True, False, True]).view(1, 1, 1, 4)
+    masked.update(probs, target, mask)  # the 0.3 cell is not counted at all
+    assert masked.compute()["max_recall_per_step"][0].item() == pytest.approx(1 / 3)
+    # compared in float64: float32(0.01) is a hair below 0.01 and does not count
+    single = OccupancyAP(2, 100, recall_min_prob=0.01)
+    single.update(probs.float(), target)
+    assert single.compute()["max_recall_per_step"][0].item() == 0.25
+    for bad in (0.0, -0.1, 1.5, float("nan")):
+        with pytest.raises(ValueError, match="recall_min_prob"):
+            OccupancyAP(2, 100, recall_min_prob=bad)

@@ -276,3 +276,100 @@ def test_reference_cv_excludes_actors_without_a_velocity_and_is_nan_without_sigm
     none.update(batch, det, det, _output(batch, det))
     w, _ = none.compute(0.05, op_found=True, motion_at_op=True)
     assert math.isnan(w["reference_cv_nll"]) and w["reference_cv_pairs"] == 0
+
+
+def _without_first(batch: Batch) -> Detections:
+    """Perfect detections but the one of truth 0: truth 0 is missed."""
+    full = _perfect(batch)
+    keep = torch.arange(full.scores.shape[0]) != 0
+    return Detections(full.boxes[keep], full.scores[keep], full.batch_idx[keep])
+
+
+def _run(suite: PnPMetrics, batch: Batch, det: Detections, out: HeadOutput) -> dict[str, float]:
+    suite.update(batch, det, det, out)
+    return suite.compute(0.05, op_found=True, motion_at_op=True)[0]
+
+
+def test_max_recall_counts_occupied_cells_at_the_stated_probability():
+    batch = _batch()
+    det = _perfect(batch)
+    occ = batch.occupancy.bool()
+    floor = torch.full(occ.shape, 1e-4)
+    agg = floor.clone()
+    agg[:, 0][occ[:, 0]] = 0.5  # every occupied cell at step 1, none at step 2
+    out = HeadOutput(_output(batch, det).motion, floor, agg)
+    v = _run(_suite(), batch, det, out)
+    assert v["scene_max_recall"] == 0.0  # the 1e-4 floor is no recall
+    assert v["agg_max_recall"] == pytest.approx(0.5)  # (1 + 0) / 2 steps
+    low = PnPMetrics(T, ACTOR, SCENE, match_radius=0.5, min_points=1, max_recall_min_prob=5e-5)
+    assert _run(low, batch, det, out)["scene_max_recall"] == 1.0  # the floor counts at 5e-5
+
+
+def test_missed_ap_and_ring_control_are_the_metrics_on_the_missed_truths():
+    from pedpnp.metrics import MissedOccupancyAP, MissedRingControl
+
+    batch = _batch()
+    det = _without_first(batch)
+    out = _output(batch, det)
+    suite = PnPMetrics(T, ACTOR, SCENE, match_radius=0.5, min_points=1, occupancy_radius=1.7)
+    v = _run(suite, batch, det, out)
+    missed = (batch.gt_future[:1], batch.gt_future_valid[:1], batch.batch_idx[:1])
+    for name, probs in (("scene", out.scene), ("agg", out.p_agg)):
+        ap = MissedOccupancyAP(T, SCENE, 1.7, 10000)
+        ap.update(probs, batch.occupancy, *missed)
+        want = ap.compute()
+        assert want["num_pos"].sum() > 0 and want["num_neg"].sum() > 0
+        for t in range(T):
+            assert v[f"missed_{name}_ap_step{t + 1}"] == pytest.approx(
+                float(want["ap_per_step"][t])
+            )
+        assert v[f"missed_{name}_ap"] == pytest.approx(float(want["avg_map"]))
+        assert v[f"missed_{name}_ap_final"] == v[f"missed_{name}_ap_step{T}"]
+        ring = MissedRingControl(T, SCENE)
+        ring.update(probs, batch.occupancy, *missed, det.boxes[:, :2], det.batch_idx)
+        r = ring.compute()
+        assert v[f"missed_{name}_prob_unoccupied"] == pytest.approx(float(r["mean_prob"]))
+        assert v[f"missed_{name}_prob_unoccupied_step1"] == pytest.approx(
+            float(r["mean_prob_per_step"][0])
+        )
+    assert v["missed_pairs_unoccupied"] == float(r["count"]) > 0
+    assert v["missed_ap_base_rate"] == pytest.approx(
+        float(want["num_pos"].sum() / (want["num_pos"].sum() + want["num_neg"].sum()))
+    )
+    # the radius reaches the rasteriser: 1.7 m discs hold more cells than the 0.3 m default
+    default = _run(_suite(), batch, det, out)
+    assert v["missed_ap_base_rate"] > default["missed_ap_base_rate"] > 0
+
+
+def test_a_shifted_scene_map_raises_the_missed_mean_and_its_control_alike():
+    batch = _batch()
+    det = _without_first(batch)
+    base = _output(batch, det)
+    scene = base.scene * 0.8
+    values = [
+        _run(_suite(), batch, det, HeadOutput(base.motion, scene + shift, base.p_agg))
+        for shift in (0.0, 0.1)
+    ]
+    for key in ("missed_scene_prob", "missed_scene_prob_unoccupied"):
+        assert values[1][key] - values[0][key] == pytest.approx(0.1, abs=1e-6), key
+    assert values[1]["missed_agg_prob_unoccupied"] == values[0]["missed_agg_prob_unoccupied"]
+
+
+def test_nothing_missed_leaves_the_missed_ap_and_control_undefined():
+    v, _, _ = _scored()  # perfect detections
+    for key in ("missed_scene_ap", "missed_agg_ap_final", "missed_scene_prob_unoccupied"):
+        assert math.isnan(v[key]), key
+    assert v["missed_pairs_unoccupied"] == 0.0 and v["missed_ap_base_rate"] == 0.0
+
+
+def test_from_config_reads_the_new_keys_and_defaults_without_them():
+    from pedpnp.training.module import METRIC_DEFAULTS
+
+    cfg = dict(METRIC_DEFAULTS, max_recall_min_prob=0.2, occupancy_radius=0.7)
+    suite = PnPMetrics.from_config(cfg, T, ACTOR, SCENE, match_radius=0.5, min_points=1)
+    assert suite["scene"].min_prob == 0.2 and suite["agg"].min_prob == 0.2
+    assert suite["missed_scene_ap"].radius == 0.7 and suite["missed_agg_ap"].radius == 0.7
+    old = {k: v for k, v in cfg.items() if k not in ("max_recall_min_prob", "occupancy_radius")}
+    old["occupancy_radius"] = None  # a checkpoint's hparams before the keys existed
+    legacy = PnPMetrics.from_config(old, T, ACTOR, SCENE, match_radius=0.5, min_points=1)
+    assert legacy["scene"].min_prob == 0.01 and legacy["missed_scene_ap"].radius == 0.3

@@ -63,8 +63,12 @@ BASE = {
     "det_ap_4": 0.86,
     # the mechanism table's columns
     "agg_avg_map": 0.05,
+    "missed_scene_ap": 0.04,
+    "missed_agg_ap": 0.03,
     "missed_scene_prob": 0.02,
     "missed_agg_prob": 0.01,
+    "missed_scene_prob_unoccupied": 0.005,
+    "missed_agg_prob_unoccupied": 0.004,
     "missed_scene_recall": 0.03,
     "missed_agg_recall": 0.0,
     "op_recall": 0.6,

@@ -1,5 +1,8 @@
 """The LightningModule on hand-made batches: overfitting, empty frames, evaluation path."""
 
+import math
+from pathlib import Path
+
 import pytest
 import torch
 from tests.helpers.factories import make_batch, make_module
@@ -48,7 +51,8 @@ def test_frames_without_pedestrians_train_and_evaluate():
         module.validation_step(batch, 0)
     module.on_validation_epoch_end = lambda: None  # no trainer to log into
     out = module.metrics["val"]["scene"].compute()
-    assert torch.isfinite(out["avg_map"]) or out["avg_map"].isnan()
+    # no occupied pixel: AP is undefined, reported as NaN (a 0 would read as "found nothing")
+    assert out["avg_map"].isnan() and out["ap_per_step"].isnan().all()
 
 
 def test_training_on_detections_uses_matched_targets():
@@ -200,11 +204,56 @@ def test_module_defaults_are_the_configs():
     conf = OmegaConf.load(CONF_DIR / "config.yaml")
     metrics = OmegaConf.to_container(conf.metrics)
     metrics.pop("dt")  # ${grid.dt}: the data's
+    metrics.pop("occupancy_radius")  # ${data.occupancy_radius}: the data's
     defaults = dict(METRIC_DEFAULTS, ap_thresholds=list(METRIC_DEFAULTS["ap_thresholds"]))
     assert defaults.pop("dt") is None  # no step length known: figure labels in steps
+    assert defaults.pop("occupancy_radius") is None  # the metrics' own default radius
     assert defaults == metrics
     params = inspect.signature(PnPModule).parameters
     assert params["lr"].default == conf.optim.lr
     assert params["match_radius"].default == conf.match_radius
     assert params["nan_policy"].default == conf.nan_policy
     assert params["seed"].default == conf.seed
+
+
+def test_the_best_checkpoint_holds_its_own_epochs_validation_threshold(tmp_path):
+    """Through Lightning's real hook order (the module's validation-epoch end, then
+    ModelCheckpoint): the best checkpoint's ``op_threshold`` is the recall-point threshold of the
+    validation pass that made it best, not a later pass's, and the test of it applies that one."""
+    import lightning as L
+    from lightning.pytorch.callbacks import ModelCheckpoint
+
+    class Record(L.Callback):
+        def __init__(self) -> None:
+            self.taus: list[float] = []
+            self.scores: list[float] = []
+
+        def on_validation_end(self, trainer, pl_module) -> None:
+            if not trainer.sanity_checking:
+                scalars = pl_module.results["val"]["scalars"]
+                self.taus.append(scalars["det_recall_point_threshold"])
+                self.scores.append(float(trainer.callback_metrics["val/scene_avg_map"]))
+
+    torch.manual_seed(0)
+    module = make_module(
+        Curriculum(warmup_steps=0, drop=0.0, start=0.5, floor=0.5),
+        detection={"score_threshold": 0.0},
+        metrics={"recall_point": 0.3},
+    )
+    batches = [make_batch(seed=s) for s in range(3)]
+    loader = torch.utils.data.DataLoader(batches, batch_size=None)
+    record = Record()
+    best = ModelCheckpoint(dirpath=tmp_path, monitor="val/scene_avg_map", mode="max", save_top_k=1)
+    trainer = L.Trainer(
+        max_epochs=4, accelerator="cpu", logger=False, enable_progress_bar=False,
+        enable_model_summary=False, callbacks=[record, best], num_sanity_val_steps=0,
+    )  # fmt: skip
+    trainer.fit(module, train_dataloaders=loader, val_dataloaders=loader)
+    assert len(record.taus) == 4 and all(math.isfinite(t) for t in record.taus)
+    assert len(set(record.taus)) == 4  # the passes differ, so the check below can tell them apart
+    epoch = max(range(4), key=lambda e: (record.scores[e], -e))  # ModelCheckpoint keeps the first
+    saved = PnPModule.load_from_checkpoint(best.best_model_path, weights_only=True)
+    assert saved.op_threshold.item() == pytest.approx(record.taus[epoch], abs=1e-7)
+    assert f"epoch={epoch}-" in Path(best.best_model_path).name
+    trainer.test(module, dataloaders=loader, ckpt_path="best", verbose=False)
+    assert module.results["test"]["scalars"]["op_threshold"] == pytest.approx(record.taus[epoch])
