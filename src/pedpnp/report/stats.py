@@ -8,6 +8,10 @@ difference has no t statistic); otherwise Welch's t-test
 ("n/a: one seed"). Seeds are the unit of replication: each is a full training run, so the test
 asks whether the difference is larger than seed-to-seed variation, not whether it is larger than
 test-set noise. With 2-3 seeds it has little power; "not significant" then means "not shown".
+
+A table runs many such tests; :func:`holm` adjusts the p-values of one family (Holm's step-down
+method, which controls the family-wise error rate at ``ALPHA`` under any dependence), and a
+:class:`Comparison` is significant by its adjusted p once one is set.
 """
 
 from __future__ import annotations
@@ -61,20 +65,45 @@ class Comparison:
     delta: float
     statistic: float
     p: float
+    #: the Holm-adjusted p within its family (:func:`holm`); NaN: not adjusted
+    p_holm: float = math.nan
+
+    @property
+    def p_used(self) -> float:
+        """The p the verdict uses: the Holm-adjusted one when set, else the raw one."""
+        return self.p_holm if math.isfinite(self.p_holm) else self.p
 
     @property
     def significant(self) -> bool:
-        """``p < ALPHA`` (False when no test was possible)."""
-        return math.isfinite(self.p) and self.p < ALPHA
+        """``p_used < ALPHA`` (False when no test was possible)."""
+        return math.isfinite(self.p_used) and self.p_used < ALPHA
 
     def format(self, scale: float = 1.0, digits: int = 2) -> str:
-        """``"Δ +1.23, p=0.012"``, or the reason there is no p-value."""
+        """``"Δ +1.23, p=0.012, Holm 0.048"``, or the reason there is no p-value."""
         if not math.isfinite(self.delta):
             return self.method
         text = f"Δ {self.delta * scale:+.{digits}f}"
         if not math.isfinite(self.p):
             return f"{text}, {self.method}"
-        return f"{text}, p={self.p:.3g}{'' if self.significant else ' (n.s.)'}"
+        text += f", p={self.p:.3g}"
+        if math.isfinite(self.p_holm):
+            text += f", Holm {self.p_holm:.3g}"
+        return text + ("" if self.significant else " (n.s.)")
+
+
+def holm(p: list[float]) -> list[float]:
+    """Holm's step-down adjustment of the family ``p`` (NaN entries are no test: they stay NaN and
+    do not count in the family's size): with the ``m`` finite values sorted ascending,
+    ``p_(i) * (m - i + 1)`` made non-decreasing by a running maximum and capped at 1, returned in
+    the input order."""
+    finite = [i for i, v in enumerate(p) if math.isfinite(v)]
+    m = len(finite)
+    out = [math.nan] * len(p)
+    running = 0.0
+    for rank, i in enumerate(sorted(finite, key=lambda i: p[i])):
+        running = max(running, min(1.0, p[i] * (m - rank)))
+        out[i] = running
+    return out
 
 
 def compare(row: dict[int, float], reference: dict[int, float]) -> Comparison:

@@ -30,6 +30,7 @@ one seed, p without a test) are left out. The CSV has the same numbers, one row 
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import json
 import math
@@ -42,7 +43,7 @@ from pedpnp.core.io import atomic_write_text
 from pedpnp.core.paths import paper_tables
 from pedpnp.report.evaldir import ReportError, discover, load_metrics, metric, progress
 from pedpnp.report.spec import FALLBACK_NOTES, TABLE_SETS, TABLES, Column, Row, TableSpec
-from pedpnp.report.stats import ALPHA, Comparison, Summary, compare, summarize
+from pedpnp.report.stats import ALPHA, Comparison, Summary, compare, holm, summarize
 
 #: The paper's reference numbers, packaged (``pedpnp/resources/paper/``, README there).
 DEFAULT_PAPER = paper_tables()
@@ -181,7 +182,19 @@ def build_table(
             r.pair_tests = {
                 _pair_key(a, b): compare(r.values[a.key], r.values[b.key]) for a, b in spec.pairs
             }
+    _adjust(rows, "tests")
+    _adjust(rows, "pair_tests")
     return TableResult(spec, rows)
+
+
+def _adjust(rows: list[RowResult], attr: str) -> None:
+    """Holm-adjust (:func:`~pedpnp.report.stats.holm`) one family in place: every test of
+    ``attr`` (``tests``: each row against the reference, every column; ``pair_tests``: the
+    within-row pairs) of the table's rows."""
+    where = [(r, k) for r in rows for k in (getattr(r, attr) or {})]
+    adjusted = holm([getattr(r, attr)[k].p for r, k in where])
+    for (r, k), p in zip(where, adjusted, strict=True):
+        getattr(r, attr)[k] = dataclasses.replace(getattr(r, attr)[k], p_holm=p)
 
 
 def _pair_key(a: Column, b: Column) -> str:
@@ -224,24 +237,34 @@ def notes(res: TableResult) -> list[str]:
         "per column: two-sided paired t-test over the seeds both rows have (scipy.stats."
         "ttest_rel), Welch's t-test (ttest_ind, equal_var=False) when they share fewer than two "
         "seeds, none with one seed; Δ = row - reference in the table's units; "
-        f"(n.s.) = not significant at α={ALPHA:g}, uncorrected for the number of comparisons.",
+        f"p is the test's own; Holm = Holm-adjusted within this table's family of "
+        f"{_family_size(res, 'tests')} row-vs-reference tests (every row and column with a p; the "
+        "CSV keeps both as _p and _p_holm); (n.s.) = not significant at "
+        f"α={ALPHA:g} after the adjustment.",
     ]
     tested = [(r, c) for r in _tested(res) for c in spec.columns]
     valid = [(r, c) for r, c in tested if math.isfinite(r.tests[c.key].p)]
-    sig = [(r, c) for r, c in valid if r.tests[c.key].significant]
+    sig = [(r, c) for r, c in valid if r.tests[c.key].significant]  # by the Holm-adjusted p
     if not tested:
         out.append("No comparison: the reference row or every other row lacks results.")
     elif not valid:
         out.append("No p-value: one seed per row, or no seed-to-seed variation.")
     elif not sig:
-        out.append(f"None of the {len(valid)} tested differences is significant at α={ALPHA:g}.")
+        out.append(
+            f"None of the {len(valid)} tested differences is significant at α={ALPHA:g} after Holm."
+        )
     else:
-        listed = "; ".join(f"{r.row.label} {c.header} (p={r.tests[c.key].p:.3g})" for r, c in sig)
-        out.append(f"Significant at α={ALPHA:g}: {len(sig)} of {len(valid)} tested: {listed}.")
+        listed = "; ".join(
+            f"{r.row.label} {c.header} (Holm p={r.tests[c.key].p_holm:.3g})" for r, c in sig
+        )
+        out.append(
+            f"Significant at α={ALPHA:g} after Holm: {len(sig)} of {len(valid)} tested: {listed}."
+        )
     if spec.pairs:
         out.append(
             "Within-row: first column minus second for each row, over the seeds that gave both "
-            "(paired t; Welch or none as above); positive means the scene output is above P_agg."
+            "(paired t; Welch or none as above); positive means the scene output is above P_agg; "
+            f"Holm-adjusted as a second family of {_family_size(res, 'pair_tests')} tests."
         )
     for r in res.rows:
         if r.variant and r.variant != r.row.experiments[0]:
@@ -255,6 +278,11 @@ def notes(res: TableResult) -> list[str]:
         names = ", ".join(f"{r.row.label} (`{'`/`'.join(r.row.experiments)}`)" for r in missing)
         out.append(f"Not evaluated (no eval/<variant>/seed<k>/metrics.json), shown as —: {names}.")
     return out
+
+
+def _family_size(res: TableResult, attr: str) -> int:
+    """The number of tests with a p in the family ``attr`` (see :func:`_adjust`)."""
+    return sum(math.isfinite(t.p) for r in res.rows for t in (getattr(r, attr) or {}).values())
 
 
 def _md_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
@@ -383,7 +411,7 @@ def render_latex(res: TableResult) -> str:
     return "\n".join(out) + "\n"
 
 
-CSV_FIELDS = ("mean", "std", "n", "paper", "delta", "p")
+CSV_FIELDS = ("mean", "std", "n", "paper", "delta", "p", "p_holm")
 
 
 def _row_numbers(res: TableResult, r: RowResult) -> dict[str, float]:
@@ -397,10 +425,12 @@ def _row_numbers(res: TableResult, r: RowResult) -> dict[str, float]:
         out[f"{c.key}_paper"] = r.paper[c.key]
         out[f"{c.key}_delta"] = t.delta * c.scale if t else math.nan
         out[f"{c.key}_p"] = t.p if t else math.nan
+        out[f"{c.key}_p_holm"] = t.p_holm if t else math.nan
     for a, b in res.spec.pairs:
         t = r.pair_tests.get(_pair_key(a, b))
         out[f"{_pair_key(a, b)}_delta"] = t.delta * a.scale if t else math.nan
         out[f"{_pair_key(a, b)}_p"] = t.p if t else math.nan
+        out[f"{_pair_key(a, b)}_p_holm"] = t.p_holm if t else math.nan
     return out
 
 
@@ -410,7 +440,9 @@ def render_csv(res: TableResult) -> str:
     lam = list(LAMBDA_COLUMNS) if res.spec.rows[0].lambdas else []
     fields = ["row", *lam, "variant", "n_seeds"]
     fields += [f"{c.key}_{f}" for c in res.spec.columns for f in CSV_FIELDS]
-    fields += [f"{_pair_key(a, b)}_{f}" for a, b in res.spec.pairs for f in ("delta", "p")]
+    fields += [
+        f"{_pair_key(a, b)}_{f}" for a, b in res.spec.pairs for f in ("delta", "p", "p_holm")
+    ]
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=fields, lineterminator="\n")
     w.writeheader()

@@ -49,3 +49,25 @@ def test_no_test_without_replication() -> None:
     flat = compare({0: 1.0, 1: 2.0}, {0: 0.5, 1: 1.5})  # the same difference at every seed
     assert flat.method.startswith("n/a: no seed-to-seed") and math.isnan(flat.p)
     assert compare({}, {0: 1.0}).format() == "n/a: no results"
+
+
+def test_holm_by_hand_and_nan_is_no_test() -> None:
+    from pedpnp.report.stats import holm
+
+    # sorted: 0.005*4 = 0.02, 0.01*3 = 0.03, 0.03*2 = 0.06, 0.04*1 = 0.04 -> running max 0.06
+    assert holm([0.01, 0.04, 0.03, 0.005]) == pytest.approx([0.03, 0.06, 0.06, 0.02])
+    out = holm([0.01, math.nan, 0.04])  # a family of 2
+    assert out[0] == pytest.approx(0.02) and math.isnan(out[1]) and out[2] == pytest.approx(0.04)
+    assert holm([0.6, 0.7]) == [1.0, 1.0]  # capped
+    assert holm([]) == []
+
+
+def test_a_comparison_is_judged_by_its_adjusted_p() -> None:
+    import dataclasses
+
+    from pedpnp.report.stats import Comparison
+
+    c = Comparison("paired t", 3, 0.1, 5.0, 0.01)
+    assert c.significant and c.format() == "Δ +0.10, p=0.01"
+    adjusted = dataclasses.replace(c, p_holm=0.08)
+    assert not adjusted.significant and adjusted.format() == "Δ +0.10, p=0.01, Holm 0.08 (n.s.)"

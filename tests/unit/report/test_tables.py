@@ -107,10 +107,33 @@ def test_p_values_are_scipys(built) -> None:
     assert "ablation/fcn_coordconv/scene_avg_map_p" not in flat  # one seed: no test
     md = (out / "ablation.md").read_text()
     assert f"Δ -5.00, p={paired:.3g}" in md and "n/a: one seed" in md
-    assert paired < 0.05 and f"FCN Avg. mAP (p={paired:.3g})" in md
+    # Holm within the table's family (every row-vs-reference p of the ablation table), computed
+    # here from the definition: the i-th smallest of m times (m - i + 1), running max, cap 1
+    family = {k: v for k, v in flat.items() if k.startswith("ablation/") and k.endswith("_p")}
+    ranked = sorted(family, key=family.get)
+    adjusted, top = {}, 0.0
+    for i, k in enumerate(ranked):
+        top = max(top, min(1.0, family[k] * (len(ranked) - i)))
+        adjusted[k] = top
+    for k, v in adjusted.items():
+        assert flat[k + "_holm"] == pytest.approx(v, rel=1e-12), k
+    holm_fcn = adjusted["ablation/fcn/scene_avg_map_p"]
+    assert len(family) > 1 and holm_fcn > paired  # the adjustment did something
+    assert f"Δ -5.00, p={paired:.3g}, Holm {holm_fcn:.3g}" in md
+    assert f"family of {len(family)} row-vs-reference tests" in md
+    if holm_fcn < 0.05:
+        assert f"FCN Avg. mAP (Holm p={holm_fcn:.3g})" in md
+    else:
+        assert "FCN Avg. mAP (Holm" not in md
     ss = stats.ttest_rel([0.36, 0.40], [0.30, 0.32]).pvalue  # sagnn_no_ss vs sagnn (with SS)
     assert ss > 0.05
-    assert f"Δ +7.00, p={ss:.3g} (n.s.)" in (out / "scheduled_sampling.md").read_text()
+    ss_family = [
+        v for k, v in flat.items() if k.startswith("scheduled_sampling/") and k.endswith("_p")
+    ]
+    ss_holm = flat["scheduled_sampling/sagnn_no_ss/scene_avg_map_p_holm"]
+    assert ss_holm >= ss and len(ss_family) > 1
+    text = (out / "scheduled_sampling.md").read_text()
+    assert f"Δ +7.00, p={ss:.3g}, Holm {ss_holm:.3g} (n.s.)" in text
 
 
 def test_flat_metrics_for_dvc(built) -> None:
