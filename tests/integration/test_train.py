@@ -1,5 +1,6 @@
 """End to end: `python -m pedpnp.train scale=smoke` leaves one complete MLflow run."""
 
+import math
 import subprocess
 import sys
 import time
@@ -16,7 +17,17 @@ def smoke_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, float]:
     env = run_env(root)
     t0 = time.perf_counter()
     proc = subprocess.run(
-        [sys.executable, "-m", "pedpnp.train", "scale=smoke", "trainer.max_epochs=2"],
+        # a recall point the smoke detector reaches (its max recall is about 8 % after 2 epochs),
+        # so the test below sees a real validation threshold, different in each epoch
+        [
+            sys.executable,
+            "-m",
+            "pedpnp.train",
+            "scale=smoke",
+            "trainer.max_epochs=2",
+            "metrics.recall_point=0.05",
+            "detection.score_threshold=0.0",
+        ],
         cwd=root,
         env=env,
         capture_output=True,
@@ -48,10 +59,23 @@ def test_smoke_training_logs_one_complete_mlflow_run(smoke_run):
         assert len(client.get_metric_history(run.info.run_id, key)) == 2, key  # one per epoch
     assert "test/scene_avg_map" in run.data.metrics
     assert 0.0 <= run.data.metrics["test/scene_avg_map"] <= 1.0
-    # the operating point the test ran at, and whether validation found one
+    # the test ran the best checkpoint at the recall-point threshold of the validation pass that
+    # made it best (ModelCheckpoint keeps the first of equal scores), not at the test split's own
     metrics = run.data.metrics
-    assert metrics["test/op_found"] in (0.0, 1.0)
-    assert metrics["test/op_threshold"] >= 0.1  # never below detection.score_threshold
+    history = {
+        key: [m.value for m in client.get_metric_history(run.info.run_id, key)]
+        for key in ("val/scene_avg_map", "val/det_recall_point_threshold")
+    }
+    scores = history["val/scene_avg_map"]
+    best = max(range(len(scores)), key=lambda e: (scores[e], -e))
+    tau = history["val/det_recall_point_threshold"][best]
+    if math.isfinite(tau):
+        assert metrics["test/op_found"] == 1.0
+        assert metrics["test/op_threshold"] == pytest.approx(tau, rel=1e-6)
+    else:  # the detector never reached the recall point: every detection >= score_threshold
+        assert metrics["test/op_found"] == 0.0
+        assert metrics["test/op_threshold"] == pytest.approx(0.0)
+    assert metrics["test/op_threshold"] != metrics["test/det_recall_point_threshold"]
     assert "test/op_recall" in metrics and "test/missed_scene_prob" in metrics
     assert len(client.get_metric_history(run.info.run_id, "val/op_threshold")) == 2
     artifacts = {a.path for a in client.list_artifacts(run.info.run_id)}
