@@ -218,6 +218,18 @@ def _nothing_ran(tmp: Path) -> None:
     assert not (tmp / "ran").exists()
 
 
+def _no_secret(tmp: Path) -> None:
+    """The password is in no file pedpnp wrote under ``tmp`` (Hydra's own ``.hydra/`` of an
+    evaluate run holds its command line, as any Hydra app's does)."""
+    for path in tmp.rglob("*"):
+        if (
+            path.is_file()
+            and ".hydra" not in path.parts
+            and path.suffix in (".yaml", ".json", ".log", ".jsonl")
+        ):
+            assert "s3cret" not in path.read_text(errors="replace"), path
+
+
 def _flipped_checkpoint(tmp: Path) -> None:
     import torch
     from tests.unit.core.test_checkpoint_file import flip_byte_in_tensor_data
@@ -425,6 +437,10 @@ CASES: list[Case] = [
     # checkpoints that are not what they seem (third pass)
     Case("z01", "evaluate", (*E, "ckpt={tmp}/evil.ckpt"), 2, (CFG + "{tmp}/evil.ckpt: refused: its pickle needs io.open", "nothing of it was run"), setup=_unsafe_checkpoint, after=_nothing_ran),
     Case("z02", "evaluate", (*E, "ckpt={tmp}/flip.ckpt"), 4, (DATA + "{tmp}/flip.ckpt: content hash mismatch",), setup=_flipped_checkpoint),
+    # paths, environment and secrets (third pass)
+    Case("z03", "train", T, 2, (CFG + "PEDPNP_MLFLOW_DIR = '': set but empty; unset it or name a folder",), env={"PEDPNP_MLFLOW_DIR": ""}),
+    Case("z04", "train", (*T, "logger.tracking_uri=http://ann:s3cret@localhost:5000"), 2, (CFG + "logger.tracking_uri = 'http://ann:***@localhost:5000': holds a password",), after=_no_secret),
+    Case("z05", "evaluate", (*E, "ckpt={tmp}/evil.ckpt", "logger.tracking_uri=http://ann:s3cret@localhost:5000"), 2, (CFG + "logger.tracking_uri = 'http://ann:***@localhost:5000': holds a password",), setup=_unsafe_checkpoint, after=_no_secret),
     # pedpnp.simulate
     Case("s01", "elsewhere", where="tests/integration/test_repeatable.py::test_generation_killed_mid_way_resumes_to_identical_files[1-3]"),
     Case("s02", "elsewhere", where="tests/integration/test_repeatable.py::test_generation_killed_mid_way_resumes_to_identical_files[2-6] (a pool of 2; no orphaned worker)"),

@@ -361,9 +361,15 @@ def _main(cfg: DictConfig) -> None:
     that does not fit the data), 4 a bad data or checkpoint file, 1 anything else (one
     paragraph; the traceback in the log file)."""
     from pedpnp.cli.train import _exit_failed
+    from pedpnp.runs.config_check import ConfigError, check_environment, check_tracking_uri
 
     if OmegaConf.is_missing(cfg, "ckpt"):
         exit_config_error("ckpt = ???: missing; allowed: ckpt=<checkpoint file or MLflow run id>")
+    try:
+        check_environment()
+        check_tracking_uri(cfg)
+    except ConfigError as err:
+        exit_config_error(str(err))
     try:
         with data_errors_exit():
             evaluate(cfg)

@@ -139,6 +139,7 @@ def check_config(cfg: DictConfig, choices: Mapping[str, Any] | None = None) -> N
 
     ``choices``: the config group options picked (default: ``cfg.hydra.runtime.choices``, else
     the running Hydra app's; none outside a Hydra run)."""
+    check_environment()
     _check_top_level(cfg)
     check_block("", cfg, RunConfig, only_fields=True)
     for key, cls in BLOCKS.items():
@@ -165,6 +166,44 @@ def check_config(cfg: DictConfig, choices: Mapping[str, Any] | None = None) -> N
     _check_model(cfg.model, _choices(cfg) if choices is None else choices)
     _check_trainer(cfg.trainer)
     _check_optimized_metric(cfg)
+    check_tracking_uri(cfg)
+
+
+#: environment variables naming folders; set but empty, a config would resolve them to ""
+PATH_VARIABLES = ("PEDPNP_MLFLOW_DIR", "PEDPNP_CACHE", "PEDPNP_NUSCENES_ROOT")
+
+
+def check_environment() -> None:
+    """Refuse a folder variable that is set but empty (``${oc.env:...}`` would put the MLflow
+    store or the cache at the file-system root, or in the working folder unasked)."""
+    import os
+
+    for name in PATH_VARIABLES:
+        if name in os.environ and not os.environ[name].strip():
+            raise ConfigError(f"{name} = '': set but empty; unset it or name a folder")
+
+
+def redact_uri(uri: str) -> str:
+    """``uri`` with the password of its user-info (``scheme://user:password@host``) replaced by
+    ``***``; other strings unchanged."""
+    import re
+
+    return re.sub(r"(://[^/@:\s]*):[^/@\s]*@", r"\1:***@", str(uri))
+
+
+def check_tracking_uri(cfg: DictConfig) -> None:
+    """Refuse a ``logger.tracking_uri`` that holds a password: pedpnp writes the URI into
+    ``config.yaml``, the run record, the offline log and the log, so a password there would land
+    on disk; MLflow reads the credentials from ``MLFLOW_TRACKING_USERNAME`` /
+    ``MLFLOW_TRACKING_PASSWORD`` instead."""
+    logger = cfg.get("logger") if isinstance(cfg, DictConfig) else None
+    uri = OmegaConf.select(logger, "tracking_uri", default=None) if logger else None
+    if isinstance(uri, str) and redact_uri(uri) != uri:
+        raise ConfigError(
+            f"logger.tracking_uri = {redact_uri(uri)!r}: holds a password, which would be "
+            "written to config.yaml, the run record and the logs; put the user in the URI or in "
+            "MLFLOW_TRACKING_USERNAME and the password in MLFLOW_TRACKING_PASSWORD"
+        )
 
 
 def _choices(cfg: DictConfig) -> Mapping[str, Any]:

@@ -215,3 +215,43 @@ def test_cli_exits_2_with_exactly_one_config_error_line_on_stderr(tmp_path, over
     assert "Traceback" not in proc.stdout + proc.stderr
     assert not (tmp_path / ".cache").exists()  # refused before any data was written
     assert not (tmp_path / "outputs").exists()  # and before Hydra started the run
+
+
+def test_a_password_in_the_tracking_uri_is_redacted_in_the_message():
+    from pedpnp.runs.config_check import redact_uri
+
+    assert (
+        redact_uri("https://ann:s3cret@mlflow.example.org/")
+        == "https://ann:***@mlflow.example.org/"
+    )
+    assert redact_uri("https://ann@mlflow.example.org/") == "https://ann@mlflow.example.org/"
+    assert redact_uri("sqlite:////tmp/a:b/mlflow.db") == "sqlite:////tmp/a:b/mlflow.db"
+    assert redact_uri("http://localhost:5000") == "http://localhost:5000"  # a port, not a password
+
+
+def test_mlflow_telemetry_is_off_unless_asked_for():
+    import subprocess
+    import sys
+
+    probe = "import os, pedpnp; print(os.environ.get('MLFLOW_DISABLE_TELEMETRY'))"
+
+    def run(**env: str) -> str:
+        import os
+
+        base = {
+            k: v
+            for k, v in os.environ.items()
+            if k not in ("MLFLOW_DISABLE_TELEMETRY", "PEDPNP_MLFLOW_TELEMETRY")
+        }
+        out = subprocess.run(
+            [sys.executable, "-c", probe],
+            env={**base, **env},
+            capture_output=True,
+            text=True,
+            check=True,
+        )
+        return out.stdout.strip()
+
+    assert run() == "true"
+    assert run(PEDPNP_MLFLOW_TELEMETRY="1") == "None"
+    assert run(MLFLOW_DISABLE_TELEMETRY="false") == "false"  # the user's own setting wins
