@@ -197,7 +197,12 @@ def check_tracking_uri(cfg: DictConfig) -> None:
     on disk; MLflow reads the credentials from ``MLFLOW_TRACKING_USERNAME`` /
     ``MLFLOW_TRACKING_PASSWORD`` instead."""
     logger = cfg.get("logger") if isinstance(cfg, DictConfig) else None
-    uri = OmegaConf.select(logger, "tracking_uri", default=None) if logger else None
+    if not isinstance(logger, DictConfig) or "tracking_uri" not in logger:
+        return
+    try:
+        uri = logger.tracking_uri
+    except Exception:  # an interpolation only a running Hydra app resolves: the raw text
+        uri = OmegaConf.to_container(logger, resolve=False)["tracking_uri"]
     if isinstance(uri, str) and redact_uri(uri) != uri:
         raise ConfigError(
             f"logger.tracking_uri = {redact_uri(uri)!r}: holds a password, which would be "
