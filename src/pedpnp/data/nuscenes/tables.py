@@ -144,7 +144,9 @@ def split_scene_names(spec: str | Sequence[str], version: str) -> list[str]:
 
 def read_table(folder: Path, name: str) -> list[dict[str, Any]]:
     """Rows of ``folder/<name>.json``; :class:`NuScenesError` naming the file when it is missing,
-    not JSON, not a list of records, or a record lacks a column of :data:`TABLES`."""
+    not JSON, not a list of records, a record lacks a column of :data:`TABLES`, or a token stands
+    in two records (the second would silently replace the first: a pedestrian moved, a frame
+    doubled)."""
     path = Path(folder) / f"{name}.json"
     if not path.is_file():
         raise NuScenesError(f"{path}: nuScenes table missing")
@@ -167,6 +169,17 @@ def read_table(folder: Path, name: str) -> list[dict[str, Any]]:
         raise NuScenesError(
             f"{path}: record {bad} lacks columns of {sorted(need)} ({tok}has {got})"
         )
+    first: dict[Any, int] = {}
+    for i, r in enumerate(rows):
+        token = r.get("token")
+        if token is None:
+            continue
+        if token in first:
+            raise NuScenesError(
+                f"{path}: duplicate token {token!r} (records {first[token]} and {i}); a nuScenes "
+                "table holds each token once"
+            )
+        first[token] = i
     return rows
 
 
@@ -182,6 +195,8 @@ def read_lidar(path: Path, record: str = "") -> np.ndarray:
         raise NuScenesError(
             f"{path}: LiDAR file missing{of} (is this version's blob extracted?)"
         ) from e
+    if size == 0:
+        raise NuScenesError(f"{path}: empty LiDAR file (0 bytes){of}; a sweep has points")
     if size % 20:
         raise NuScenesError(
             f"{path}: truncated LiDAR file: {size} bytes is not a whole number of points "

@@ -265,6 +265,30 @@ def test_truncated_and_missing_pcd_name_the_file(nuscenes_copy, tmp_path):
         make_dm(nuscenes_copy, tmp_path).prepare_data(progress=False)
 
 
+def test_duplicate_tokens_and_an_empty_pcd_are_refused(nuscenes_copy, tmp_path):
+    version = nuscenes_copy / "v1.0-mini"
+    for table in ("sample_annotation", "sample"):
+        path = version / f"{table}.json"
+        original = path.read_text()
+        rows = json.loads(original)
+        twin = dict(rows[0])
+        if "translation" in twin:  # the same token, moved 5 m
+            twin["translation"] = [twin["translation"][0] + 5.0, *twin["translation"][1:]]
+        path.write_text(json.dumps([*rows, twin]))
+        token = rows[0]["token"]
+        with pytest.raises(
+            NuScenesError,
+            match=rf"{table}\.json: duplicate token '{token}' \(records 0 and {len(rows)}\)",
+        ):
+            NuScenesDB(nuscenes_copy, "v1.0-mini")
+        path.write_text(original)
+    NuScenesDB(nuscenes_copy, "v1.0-mini")  # the restored tables read
+    pcd = nuscenes_copy / "samples" / "LIDAR_TOP" / "scene-0061_s2_lidar_0.pcd.bin"
+    pcd.write_bytes(b"")
+    with pytest.raises(NuScenesError, match=r"lidar_0\.pcd\.bin: empty LiDAR file \(0 bytes\)"):
+        make_dm(nuscenes_copy, tmp_path).prepare_data(progress=False)
+
+
 def test_wrong_version_and_missing_root(nuscenes_root, tmp_path):
     with pytest.raises(
         NuScenesError, match=r"v1\.0-trainval: no such nuScenes version folder.*found: v1\.0-mini"
