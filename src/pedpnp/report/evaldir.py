@@ -33,16 +33,49 @@ def discover(eval_dir: Path) -> dict[str, dict[int, Path]]:
         raise ReportError(f"evaluation folder {eval_dir} does not exist")
     found: dict[str, dict[int, Path]] = {}
     for variant in sorted(p for p in eval_dir.iterdir() if p.is_dir()):
-        seeds = {}
+        seeds: dict[int, Path] = {}
         for sub in sorted(variant.iterdir()):
             m = SEED_DIR.match(sub.name)
             if m and sub.is_dir():
                 if not (sub / "metrics.json").is_file():
                     raise ReportError(f"{sub / 'metrics.json'} is missing")
-                seeds[int(m.group(1))] = sub
+                seed = int(m.group(1))
+                if seed in seeds:
+                    raise ReportError(
+                        f"{seeds[seed]} and {sub} are both seed {seed}; keep one (seed{seed})"
+                    )
+                seeds[seed] = sub
         if seeds:
             found[variant.name] = dict(sorted(seeds.items()))
+    if not found:
+        raise ReportError(f"{eval_dir}: no evaluation in it (no <variant>/seed<k>/metrics.json)")
     return found
+
+
+#: meta fields every ``metrics.json`` of one report must share (None / absent: not recorded)
+SHARED_META = ("split", "num_steps", "dt", "data", "scale")
+
+
+def check_tree(metrics: dict[Path, dict[str, Any]], found: dict[str, dict[int, Path]]) -> None:
+    """Refuse a tree that mixes settings or files an evaluation under the wrong variant: every
+    :data:`SHARED_META` field one file records must be the same in all that record it, and a
+    recorded ``experiment`` must be its variant folder's name. Raises :class:`ReportError`
+    naming the files."""
+    for key in SHARED_META:
+        seen: dict[Any, Path] = {}
+        for d, m in metrics.items():
+            if m.get(key) is not None:
+                seen.setdefault(m[key], d / "metrics.json")
+        if len(seen) > 1:
+            listed = "; ".join(f"{v!r} in {p}" for v, p in seen.items())
+            raise ReportError(f"the evaluations disagree on {key}: {listed}; report one setting")
+    for variant, seeds in found.items():
+        for d in seeds.values():
+            exp = metrics[d].get("experiment")
+            if exp is not None and exp != variant:
+                raise ReportError(
+                    f"{d / 'metrics.json'}: evaluated as experiment {exp!r}, filed under {variant}"
+                )
 
 
 def load_metrics(path: Path) -> dict[str, Any]:

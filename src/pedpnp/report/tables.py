@@ -41,7 +41,14 @@ from typing import Any
 
 from pedpnp.core.io import atomic_write_text
 from pedpnp.core.paths import paper_tables
-from pedpnp.report.evaldir import ReportError, discover, load_metrics, metric, progress
+from pedpnp.report.evaldir import (
+    ReportError,
+    check_tree,
+    discover,
+    load_metrics,
+    metric,
+    progress,
+)
 from pedpnp.report.spec import FALLBACK_NOTES, TABLE_SETS, TABLES, Column, Row, TableSpec
 from pedpnp.report.stats import ALPHA, Comparison, Summary, compare, holm, summarize
 
@@ -503,6 +510,7 @@ def make_tables(
     metrics = {
         d: load_metrics(d / "metrics.json") for seeds in found.values() for d in seeds.values()
     }
+    check_tree(metrics, found)
     results = []
     for spec in specs:
         res = build_table(spec, found, metrics, papers[spec.paper_file], paths[spec.paper_file])

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import logging
 import math
+from pathlib import Path
 from typing import Any
 
 import lightning as L
@@ -518,11 +519,31 @@ class PnPModule(L.LightningModule):
 def metrics_meta(
     module: PnPModule, ckpt: str, run_id: str | None, num_frames: int | None = None
 ) -> dict[str, Any]:
-    """The meta fields of a test-split ``metrics.json`` (docs/metrics.md) for ``module``."""
+    """The meta fields of a test-split ``metrics.json`` (docs/metrics.md) for ``module``: what
+    was evaluated (model class, the run's ``experiment`` / ``data`` / ``scale`` options when a
+    Hydra app runs, the checkpoint file's sha256) and on what (split, frames, steps, dt), so
+    that a report can refuse a file filed under the wrong row or mixed with other settings."""
+    from pedpnp.core.io import file_sha256
+
     meta: dict[str, Any] = {"split": "test", "ckpt": ckpt, "run_id": run_id}
+    path = Path(ckpt) if ckpt else None
+    meta["ckpt_sha256"] = file_sha256(path) if path is not None and path.is_file() else None
+    meta["model"] = str(module.hparams.get("model", {}).get("_target_", "")) or None
+    meta |= _hydra_choices(("experiment", "data", "scale"))
     if num_frames is not None:
         meta["num_frames"] = num_frames
     meta["num_steps"] = module.num_steps
     meta["dt"] = module.metric_cfg.get("dt")
     meta["recall_point"] = module.metric_cfg["recall_point"]
     return meta
+
+
+def _hydra_choices(groups: tuple[str, ...]) -> dict[str, str | None]:
+    """``{group: option}`` the running Hydra app picked (None: not picked, or no Hydra app)."""
+    try:
+        from hydra.core.hydra_config import HydraConfig
+
+        choices = HydraConfig.get().runtime.choices
+    except (ImportError, ValueError):  # not under a Hydra app
+        return dict.fromkeys(groups)
+    return {g: (str(choices[g]) if choices.get(g) is not None else None) for g in groups}

@@ -6,6 +6,7 @@ import csv
 import dataclasses
 import json
 import re
+import shutil
 import statistics
 from pathlib import Path
 
@@ -233,6 +234,32 @@ def test_cli_errors_name_the_file(fake_eval, tmp_path, capsys) -> None:
     assert tables_cli.main([*args, "--paper", str(fake_eval.paper)]) == 2
     assert f"{bad} is missing" in capsys.readouterr().err
     assert not (tmp_path / "t").exists()
+
+
+def test_a_tree_that_mixes_runs_is_refused_naming_the_files(fake_eval, tmp_path, capsys) -> None:
+    args = ["--eval", str(fake_eval.root), "--out", str(tmp_path / "t")]
+    args += ["--paper", str(fake_eval.paper)]
+    twin = fake_eval.root / "fcn" / "seed00"  # read as seed 0 as well
+    shutil.copytree(fake_eval.root / "fcn" / "seed0", twin)
+    assert tables_cli.main(args) == 2
+    err = capsys.readouterr().err
+    assert f"{fake_eval.root / 'fcn' / 'seed0'} and {twin} are both seed 0" in err
+    shutil.rmtree(twin)
+    other = fake_eval.root / "sagnn" / "seed1" / "metrics.json"
+    m = json.loads(other.read_text())
+    other.write_text(json.dumps({**m, "dt": 0.4}))  # another step length
+    assert tables_cli.main(args) == 2
+    err = capsys.readouterr().err
+    assert "the evaluations disagree on dt: 0.5 in " in err and f"0.4 in {other}" in err
+    other.write_text(json.dumps({**m, "experiment": "fcn"}))  # filed under the wrong row
+    assert tables_cli.main(args) == 2
+    assert f"{other}: evaluated as experiment 'fcn', filed under sagnn" in capsys.readouterr().err
+    other.write_text(json.dumps({**m, "experiment": "sagnn"}))
+    assert tables_cli.main(args) == 0
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert tables_cli.main(["--eval", str(empty), *args[2:]]) == 2
+    assert f"{empty}: no evaluation in it" in capsys.readouterr().err
 
 
 def test_cli_writes_tables(shared_eval, tmp_path, capsys) -> None:
