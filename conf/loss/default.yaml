@@ -12,4 +12,4 @@ reduction: mean
 # Whether the scene BCE trains the actor forecasts through P_agg (every model alike: SA-GNN, its
 # ablations and the five baselines); false: P_agg enters the scene output detached, so the actor
 # head learns from the motion loss only. Measured both ways: docs/protocol.md.
-scene_grad_to_actors: true
+scene_grad_to_actors: false

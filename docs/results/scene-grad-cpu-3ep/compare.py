@@ -50,9 +50,11 @@ def mdd80(sd: float, n: int) -> float:
 
     def power(delta: float) -> float:
         nc = delta / (sd / math.sqrt(n))
-        return stats.nct.sf(crit, df, nc) + stats.nct.cdf(-crit, df, nc) - 0.8
+        lower = stats.nct.cdf(-crit, df, nc)  # the far tail: < 1e-3 here, NaN in scipy at times
+        return stats.nct.sf(crit, df, nc) + (0.0 if math.isnan(lower) else lower) - 0.8
 
-    return float(optimize.brentq(power, 1e-12 * sd, 100 * sd))
+    se = sd / math.sqrt(n)
+    return float(optimize.brentq(power, 1e-9 * se, 30 * se))  # nc from ~0 to 30
 
 
 def paired(x: list[float], y: list[float]) -> dict[str, float]:

@@ -94,7 +94,7 @@ class PnPNet(nn.Module):
         map_channels: int,
         num_steps: int,
         detection: DetectionConfig | Mapping[str, Any] | None = None,
-        scene_grad: bool = True,
+        scene_grad: bool = False,
     ) -> None:
         super().__init__()
         if not isinstance(detection, DetectionConfig):

@@ -503,6 +503,6 @@ def _check_loss(loss: DictConfig) -> None:
         _fail("loss.reduction", loss.reduction, "allowed: sum (the paper's), mean")
     if loss.hard_negative_ratio <= 0:
         _fail("loss.hard_negative_ratio", loss.hard_negative_ratio, "must be > 0")
-    grad = loss.get("scene_grad_to_actors", True)
+    grad = loss.get("scene_grad_to_actors", False)
     if not isinstance(grad, bool):
         _fail("loss.scene_grad_to_actors", grad, "allowed: true, false")

@@ -152,7 +152,7 @@ class PnPModule(L.LightningModule):
         self.skipped_steps = 0
         self._skips_in_a_row = 0
         self.seed = int(seed)
-        self.scene_grad = bool(loss.get("scene_grad_to_actors", True))
+        self.scene_grad = bool(loss.get("scene_grad_to_actors", False))
         # checkpoints written before loss.scene_grad_to_actors held a per-baseline model.scene_grad
         model = {k: v for k, v in model.items() if k != "scene_grad"}
         self.net = PnPNet(

@@ -53,7 +53,7 @@ def flip_byte_in_tensor_data(path: Path, at: int = 100) -> None:
 def test_the_payload_is_real_and_the_safe_load_runs_nothing(tmp_path):
     path, marker = malicious(tmp_path)
     # control: the unrestricted unpickler runs it (so the test below could fail)
-    torch.load(path, weights_only=True)
+    torch.load(path, weights_only=False)  # the point of the control
     assert marker.exists()
     marker.unlink()
     with pytest.raises(UnsafeCheckpointError) as err:

@@ -104,7 +104,7 @@ class SAGNNHead(nn.Module):
         actor_layers: int = 2,
         scene_floor: float = 1e-4,
         shared_receiver: bool = True,
-        scene_grad: bool = True,
+        scene_grad: bool = False,
     ) -> None:
         super().__init__()
         if actor_grid.height != actor_grid.width:
