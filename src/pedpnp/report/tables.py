@@ -194,6 +194,18 @@ def build_table(
     return TableResult(spec, rows)
 
 
+def _say_undefined(metrics: dict[Path, dict[str, Any]], keys: list[str]) -> None:
+    """One progress line per evaluation file naming the table columns it holds as NaN / null:
+    those seeds are left out of their cells (which then say ``(n=k)``), never silently."""
+    for d, m in sorted(metrics.items()):
+        bad = sorted({k for k in keys if k in m and not math.isfinite(float(m[k]))})
+        if bad:
+            progress(
+                f"tables: {d / 'metrics.json'}: {', '.join(bad)} undefined (NaN); this seed is "
+                "left out of those cells"
+            )
+
+
 def _adjust(rows: list[RowResult], attr: str) -> None:
     """Holm-adjust (:func:`~pedpnp.report.stats.holm`) one family in place: every test of
     ``attr`` (``tests``: each row against the reference, every column; ``pair_tests``: the
@@ -511,6 +523,7 @@ def make_tables(
         d: load_metrics(d / "metrics.json") for seeds in found.values() for d in seeds.values()
     }
     check_tree(metrics, found)
+    _say_undefined(metrics, [c.key for spec in specs for c in spec.columns])
     results = []
     for spec in specs:
         res = build_table(spec, found, metrics, papers[spec.paper_file], paths[spec.paper_file])

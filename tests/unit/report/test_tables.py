@@ -236,6 +236,14 @@ def test_cli_errors_name_the_file(fake_eval, tmp_path, capsys) -> None:
     assert not (tmp_path / "t").exists()
 
 
+def test_an_undefined_value_is_said_not_dropped(fake_eval, tmp_path, capsys) -> None:
+    tables.make_tables(fake_eval.root, tmp_path / "t", fake_eval.paper)
+    err = capsys.readouterr().err
+    bad = fake_eval.root / "drfnet" / "seed0" / "metrics.json"  # its motion_nll_final is null
+    assert f"tables: {bad}: motion_nll_final undefined (NaN)" in err
+    assert err.count("undefined (NaN)") == 1  # once per file, not once per table
+
+
 def test_a_tree_that_mixes_runs_is_refused_naming_the_files(fake_eval, tmp_path, capsys) -> None:
     args = ["--eval", str(fake_eval.root), "--out", str(tmp_path / "t")]
     args += ["--paper", str(fake_eval.paper)]
