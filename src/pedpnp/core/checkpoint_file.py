@@ -1,6 +1,6 @@
 """Reading and sealing checkpoint files: no code runs from a pickle, no changed weight loads.
 
-A ``.ckpt`` is a pickle, and ``torch.load(..., weights_only=False)`` runs whatever callable its
+A ``.ckpt`` is a pickle, and torch's unrestricted unpickler runs whatever callable its
 ``__reduce__`` names, so a checkpoint fetched from a shared MLflow store or a download could run
 commands. Every checkpoint pedpnp reads goes through :func:`load_checkpoint`: ``weights_only=True``
 (torch's restricted unpickler: tensors, their dtypes and storages, ``OrderedDict`` and the Python
