@@ -172,11 +172,11 @@ def current_checkpoint(ckpt_path: Path, train_cfg: Path | None) -> tuple[bytes, 
     (exit 2), a damaged file a data error (exit 4); both name the file."""
     try:
         data = ckpt_path.read_bytes()
-        checkpoint = load_checkpoint(data)
+        checkpoint = load_checkpoint(data, name=str(ckpt_path))
     except UnsafeCheckpointError as err:
-        raise EvaluateConfigError(str(err).replace("<bytes>", str(ckpt_path), 1)) from err
+        raise EvaluateConfigError(str(err)) from err
     except CorruptCheckpointError as err:
-        raise DataFileError(str(err).replace("<bytes>", str(ckpt_path), 1)) from err
+        raise DataFileError(str(err)) from err
     except Exception as err:  # truncated, not a torch file, unreadable
         text = " ".join(str(err).split())[:300]
         raise DataFileError(

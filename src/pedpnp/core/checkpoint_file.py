@@ -81,21 +81,24 @@ def seal(checkpoint: dict[str, Any]) -> dict[str, Any]:
     return checkpoint
 
 
-def _name(source: str | os.PathLike[str] | bytes) -> str:
-    return "<bytes>" if isinstance(source, bytes) else str(source)
-
-
 def load_checkpoint(
-    source: str | os.PathLike[str] | bytes, *, map_location: Any = "cpu", verify: bool = True
+    source: str | os.PathLike[str] | bytes,
+    *,
+    map_location: Any = "cpu",
+    verify: bool = True,
+    name: str | None = None,
 ) -> Any:
     """The unpickled content of the checkpoint file (or its bytes) ``source``, read with
-    ``weights_only=True`` and :data:`ALLOWED_GLOBALS`.
+    ``weights_only=True`` and :data:`ALLOWED_GLOBALS`; messages name ``name`` (default: the
+    path, ``<bytes>`` for bytes).
 
     Raises :class:`UnsafeCheckpointError` (naming the file and the refused globals) when the
     pickle needs anything else, :class:`CorruptCheckpointError` when ``verify`` and a stored
     :data:`DIGEST_KEY` disagrees with the content; other read errors (a truncated file, not a
     torch file) propagate as torch raises them."""
     data = source if isinstance(source, bytes) else Path(source).read_bytes()
+    if name is None:
+        name = "<bytes>" if isinstance(source, bytes) else str(source)
     try:
         with torch.serialization.safe_globals(list(ALLOWED_GLOBALS)):
             checkpoint = torch.load(io.BytesIO(data), map_location=map_location, weights_only=True)
@@ -106,16 +109,16 @@ def load_checkpoint(
             names = []
         what = ", ".join(names) if names else " ".join(str(err).split())[:200]
         raise UnsafeCheckpointError(
-            f"{_name(source)}: refused: its pickle needs {what}, which no pedpnp checkpoint "
+            f"{name}: refused: its pickle needs {what}, which no pedpnp checkpoint "
             "holds (nothing of it was run); pass a checkpoint written by pedpnp.train"
         ) from err
     if verify and isinstance(checkpoint, dict):
         stored = checkpoint.get(DIGEST_KEY)
         if stored is None:
-            log.warning("%s carries no content hash; loaded unverified", _name(source))
+            log.warning("%s carries no content hash; loaded unverified", name)
         elif stored != content_digest(checkpoint):
             raise CorruptCheckpointError(
-                f"{_name(source)}: content hash mismatch: its weights or states changed after it "
+                f"{name}: content hash mismatch: its weights or states changed after it "
                 "was written (a damaged or edited file); use another checkpoint of the run or "
                 "train again"
             )
