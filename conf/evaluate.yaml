@@ -14,6 +14,11 @@ out_dir: null
 # Log metrics and figures to MLflow (the given run, or a new "evaluate" run for a path).
 log_mlflow: true
 num_panels: 4
+# bootstrap.npz: every metrics.json scalar (per-step keys left out) on `replicates` resamples of the
+# test scenes, drawn with `seed`; one seed for every run pairs the resamples across runs. 0: none.
+bootstrap:
+  replicates: 200
+  seed: 0
 
 hydra:
   run:

@@ -7,6 +7,10 @@ Runs the test split through :class:`~pedpnp.training.module.PnPModule`'s evaluat
   scalar of :class:`~pedpnp.metrics.suite.PnPMetrics` (definitions and the key-by-key schema:
   ``docs/metrics.md``);
 * ``curves.npz``: the PR and reliability curves behind the figures (:func:`write_curves`);
+* ``bootstrap.npz``: the ``metrics.json`` scalars (per-step keys left out) on
+  ``bootstrap.replicates`` resamples of the test scenes drawn with ``bootstrap.seed``
+  (:mod:`pedpnp.metrics.bootstrap`; ``bootstrap.replicates=0``: not written). The tables' 95 %
+  intervals over test scenes come from it;
 * ``figures/``: ``pr_scene.png`` and ``pr_agg.png`` (precision-recall per future step of the scene
   occupancy and of the aggregated actor forecasts), ``reliability.png``,
   ``recall_vs_threshold.png`` and ``bev_00.png`` ... (qualitative BEV panels, see
@@ -63,9 +67,9 @@ from pedpnp.core.checkpoint_file import (
     seal,
 )
 from pedpnp.core.paths import CONF_DIR
-from pedpnp.core.results import write_curves, write_metrics
+from pedpnp.core.results import write_bootstrap, write_curves, write_metrics
 from pedpnp.data.cache import DataFileError
-from pedpnp.training.callbacks import FigureLogger, StepSeeds
+from pedpnp.training.callbacks import FigureLogger, SceneStateRecorder, StepSeeds
 from pedpnp.training.checkpoint import HPARAMS_KEY, is_legacy, upgrade_state
 from pedpnp.training.module import PnPModule, metrics_meta
 from pedpnp.viz.plots import evaluation_figures, save_figures
@@ -284,11 +288,14 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
     check_fits(module, datamodule)
     needs_op = module.op_missing and module.operating_point == "recall"
     panels = FigureLogger(every_n_epochs=-1, num_panels=int(cfg.num_panels), test=True)
+    replicates = int(cfg.bootstrap.replicates)
+    recorder = SceneStateRecorder(datamodule) if replicates > 0 else None
     trainer = L.Trainer(
         accelerator=cfg.trainer.get("accelerator", "auto"),
         devices=1,
         logger=False,
-        callbacks=[StepSeeds(module.seed), panels],  # the training seed
+        # the training seed; the recorder after the panels, which read nothing it changes
+        callbacks=[StepSeeds(module.seed), panels, *([recorder] if recorder else [])],
         deterministic=cfg.trainer.get("deterministic", "warn"),
         precision=cfg.trainer.get("precision", "32-true"),  # not adopted: fp32 unless asked
         enable_checkpointing=False,
@@ -308,9 +315,43 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
     write_curves(out_dir / "curves.npz", result["curves"])
     paths = save_figures(evaluation_figures(result, dt=meta["dt"]), out_dir / "figures")
     log.info("wrote %s and %d figures to %s", out_dir / "metrics.json", len(paths), out_dir)
+    if recorder is not None and recorder.states is not None:
+        write_scene_bootstrap(cfg, module, datamodule, recorder, result["scalars"], out_dir)
     if cfg.log_mlflow:
         log_or_warn(cfg, run_id, out_dir, result["scalars"])
     return written
+
+
+#: per-step keys: left out of ``bootstrap.npz`` (the tables read none of them)
+_PER_STEP = re.compile(r"_step\d+$")
+
+
+def write_scene_bootstrap(
+    cfg: DictConfig,
+    module: PnPModule,
+    datamodule: Any,
+    recorder: SceneStateRecorder,
+    scalars: dict[str, float],
+    out_dir: Path,
+) -> None:
+    """``bootstrap.npz``: the scalars but the per-step ones, recomputed on
+    ``cfg.bootstrap.replicates`` resamples of the recorded test scenes."""
+    states = recorder.states
+    assert states is not None
+    keys = [k for k in scalars if not _PER_STEP.search(k)]
+    num, seed = int(cfg.bootstrap.replicates), int(cfg.bootstrap.seed)
+    values = states.replicates(
+        lambda: module.summary("test", curves=False)[0],
+        keys,
+        num,
+        seed,
+        progress=bool(cfg.trainer.get("enable_progress_bar", True)),
+    )
+    names = datamodule.load("test").scene_names
+    scenes = [names[i] for i in states.scene_ids]
+    write_bootstrap(out_dir / "bootstrap.npz", keys, values, scenes, seed)
+    log.info("wrote %s: %d keys on %d resamples of %d test scenes (seed %d)",
+             out_dir / "bootstrap.npz", len(keys), num, len(scenes), seed)  # fmt: skip
 
 
 def log_or_warn(cfg: DictConfig, run_id: str | None, out_dir: Path, scalars: dict) -> str | None:

@@ -73,6 +73,55 @@ def read_curves(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
         raise ResultsError(f"{path}: cannot read curves: {err}") from err
 
 
+BOOTSTRAP_SCHEMA = "pedpnp.bootstrap/1"
+
+
+def write_bootstrap(
+    path: str | os.PathLike[str],
+    keys: list[str],
+    values: np.ndarray,
+    scenes: list[str],
+    seed: int,
+) -> None:
+    """Write ``bootstrap.npz``: ``values (B, K)`` (float32) the ``keys (K,)`` of ``metrics.json``
+    on ``B`` resamples of the test ``scenes (S,)`` drawn with ``seed``
+    (:mod:`pedpnp.metrics.bootstrap`)."""
+    values = np.asarray(values, dtype=np.float32)
+    if values.ndim != 2 or values.shape[1] != len(keys):
+        raise ValueError(f"bootstrap values {values.shape} for {len(keys)} keys")
+    arrays = {
+        "schema": np.array(BOOTSTRAP_SCHEMA),
+        "keys": np.array(keys, dtype=str),
+        "values": values,
+        "scenes": np.array(scenes, dtype=str),
+        "seed": np.array(int(seed)),
+    }
+    atomic_write(path, lambda tmp: np.savez_compressed(tmp, **arrays))
+
+
+def read_bootstrap(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """``bootstrap.npz`` as ``{"values": {key: (B,) float64}, "scenes": [...], "seed": int}``;
+    a file that is not one is a :class:`ResultsError` naming it."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if str(z["schema"]) != BOOTSTRAP_SCHEMA:
+                raise ResultsError(
+                    f"{path}: schema {str(z['schema'])!r}, expected {BOOTSTRAP_SCHEMA!r}"
+                )
+            keys, values = [str(k) for k in z["keys"]], z["values"].astype(np.float64)
+            if values.ndim != 2 or values.shape[1] != len(keys):
+                raise ResultsError(f"{path}: values {values.shape} for {len(keys)} keys")
+            return {
+                "values": {k: values[:, i] for i, k in enumerate(keys)},
+                "scenes": [str(s) for s in z["scenes"]],
+                "seed": int(z["seed"]),
+            }
+    except (OSError, ValueError, KeyError) as err:
+        if isinstance(err, ResultsError):
+            raise
+        raise ResultsError(f"{path}: cannot read the bootstrap: {err}") from err
+
+
 def _numpy(value: Any) -> np.ndarray:
     if hasattr(value, "detach"):
         value = value.detach().cpu().numpy()

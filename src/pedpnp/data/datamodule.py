@@ -31,6 +31,7 @@ class FrameDataset(Dataset):
     ``occupancy`` is ``(T, H_s, W_s)`` over ``scene_grid``: a cell is 1 at step t when its centre lies
     within ``occupancy_radius`` of a labelled pedestrian's centroid, or holds the centroid (see
     :func:`~pedpnp.core.geometry.rasterize_discs`). Every labelled pedestrian counts, seen or not.
+    ``scenes`` gives each frame's scene (an index into ``scene_names``); default: one scene.
     """
 
     def __init__(
@@ -39,10 +40,17 @@ class FrameDataset(Dataset):
         voxelizer: Voxelizer,
         scene_grid: BEVGrid,
         occupancy_radius: float = 0.3,
+        scenes: Sequence[int] | None = None,
+        scene_names: Sequence[str] | None = None,
     ) -> None:
         self.frames = list(frames)
         self.voxelizer, self.scene_grid = voxelizer, scene_grid
         self.occupancy_radius = occupancy_radius
+        self.scenes = [0] * len(self.frames) if scenes is None else [int(s) for s in scenes]
+        if len(self.scenes) != len(self.frames):
+            raise ValueError(f"{len(self.scenes)} scene indices for {len(self.frames)} frames")
+        names = [f"scene{i}" for i in range(max(self.scenes, default=-1) + 1)]
+        self.scene_names = list(scene_names) if scene_names is not None else names
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -131,6 +139,34 @@ class EpochSampler(DistributedSampler):
         yield from self.order(epoch)[skip:]
 
 
+class SceneBatchSampler(Sampler[list[int]]):
+    """Evaluation batches that never mix scenes: consecutive frames of one scene, at most
+    ``batch_size`` per batch, in dataset order. ``batch_scenes[i]`` is batch ``i``'s scene, which
+    the scene bootstrap (:mod:`pedpnp.metrics.bootstrap`) records its metric states under. The
+    metrics do not depend on how frames are batched; only the scene-aligned cut does."""
+
+    def __init__(self, scenes: Sequence[int], batch_size: int) -> None:
+        if batch_size < 1:
+            raise ValueError(f"data.batch_size must be >= 1, got {batch_size}")
+        self.batches: list[list[int]] = []
+        self.batch_scenes: list[int] = []
+        for i, scene in enumerate(scenes):
+            if (
+                not self.batches
+                or self.batch_scenes[-1] != scene
+                or (len(self.batches[-1]) == batch_size)
+            ):
+                self.batches.append([])
+                self.batch_scenes.append(int(scene))
+            self.batches[-1].append(i)
+
+    def __iter__(self) -> Iterator[list[int]]:
+        return iter([list(b) for b in self.batches])
+
+    def __len__(self) -> int:
+        return len(self.batches)
+
+
 class CachedDataModule(L.LightningDataModule):
     """Shared machinery: grids, voxelizer, in-memory splits and loaders over cached scene files.
 
@@ -164,6 +200,8 @@ class CachedDataModule(L.LightningDataModule):
         self.generate_workers = generate_workers
         self.datasets: dict[str, FrameDataset] = {}
         self.splits: dict[str, Any] = {}
+        #: the batches of the last single-process val / test loader made (scene bootstrap)
+        self.eval_batches: dict[str, SceneBatchSampler] = {}
         self.root = Path(".")
         #: seed of the training order (:class:`EpochSampler`); ``pedpnp.train`` sets ``cfg.seed``
         self.seed = 0
@@ -194,15 +232,24 @@ class CachedDataModule(L.LightningDataModule):
         frames raises :class:`~pedpnp.data.cache.DataFileError` naming :meth:`split_key`."""
         if split not in self.datasets:
             frames: list[RawFrame] = []
-            for path in self.scene_files(split):
-                frames.extend(load_scene(path))
+            scenes: list[int] = []
+            paths = self.scene_files(split)
+            for i, path in enumerate(paths):
+                loaded = load_scene(path)
+                frames.extend(loaded)
+                scenes.extend([i] * len(loaded))
             if not frames:
                 raise DataFileError(
                     f"{self.root / split}: the {split} split has no frames (check "
                     f"{self.split_key(split)}: train, val and test must not be empty)"
                 )
             self.datasets[split] = FrameDataset(
-                frames, self.voxelizer, self.scene_grid, self.occupancy_radius
+                frames,
+                self.voxelizer,
+                self.scene_grid,
+                self.occupancy_radius,
+                scenes=scenes,
+                scene_names=[p.stem for p in paths],
             )
         return self.datasets[split]
 
@@ -233,7 +280,18 @@ class CachedDataModule(L.LightningDataModule):
 
     def _loader(self, split: str, shuffle: bool) -> DataLoader:
         dataset, sampler = self.load(split), None
-        if not shuffle and torch.distributed.is_available() and torch.distributed.is_initialized():
+        distributed = torch.distributed.is_available() and torch.distributed.is_initialized()
+        if not shuffle and not distributed:  # evaluation on one process: scene-aligned batches
+            batches = SceneBatchSampler(dataset.scenes, self.batch_size)
+            self.eval_batches[split] = batches
+            return DataLoader(
+                dataset,
+                batch_sampler=batches,
+                num_workers=self.num_workers,
+                collate_fn=collate,
+                persistent_workers=self.num_workers > 0,
+            )
+        if not shuffle and distributed:
             # Evaluation under DDP: every frame once over the ranks. Lightning's default
             # DistributedSampler pads with repeated frames, which the metrics would count twice.
             from lightning.pytorch.overrides.distributed import UnrepeatedDistributedSampler

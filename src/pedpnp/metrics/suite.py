@@ -343,10 +343,11 @@ class PnPMetrics(nn.Module):
 
     # -- compute -----------------------------------------------------------------------------
     def compute(
-        self, op_threshold: float, *, op_found: bool, motion_at_op: bool
+        self, op_threshold: float, *, op_found: bool, motion_at_op: bool, curves: bool = True
     ) -> tuple[dict[str, float], dict[str, Any]]:
         """The flat scalars (docs/metrics.md, without a stage prefix) and the curves
-        (``scene``/``agg``: PR curves per step, ``calibration``: reliability bins).
+        (``scene``/``agg``: PR curves per step, ``calibration``: reliability bins; ``curves=False``:
+        an empty dict, for the scene bootstrap, which needs the scalars alone).
 
         ``op_threshold`` is the score the pass cut the head's detections at and ``op_found``
         whether it came from a validation recall point; ``motion_at_op`` (``operating_point =
@@ -355,18 +356,19 @@ class PnPMetrics(nn.Module):
         v: dict[str, float] = {}
         for key, val in self["det"].compute().items():  # MLflow refuses "@" in names
             v[f"det_{key.replace('@', '_')}"] = float(val)
-        curves = self._occupancy(v)
+        drawn = self._occupancy(v, curves)
         self._operating_point(v, op_threshold, op_found)
         self._motion(v, op_threshold if motion_at_op else None)
         self._missed(v)
-        return v, curves
+        return v, drawn
 
-    def _occupancy(self, v: dict[str, float]) -> dict[str, Any]:
-        """Scene and P_agg AP, base rate and calibration into ``v``; returns the curves."""
+    def _occupancy(self, v: dict[str, float], want_curves: bool = True) -> dict[str, Any]:
+        """Scene and P_agg AP, base rate and calibration into ``v``; returns the curves (empty
+        unless ``want_curves``)."""
         results = {name: self[name].compute() for name in ("scene", "agg")}
         curves: dict[str, Any] = {}
-        for name in ("scene", "agg"):  # curves() is no compute(): reduce its states explicitly
-            with self[name].sync_context():  # a no-op without a process group
+        for name in ("scene", "agg") if want_curves else ():  # curves() is no compute():
+            with self[name].sync_context():  # reduce its states explicitly (no-op without DDP)
                 curves[name] = self[name].curves()
         for name, res in results.items():
             v[f"{name}_avg_map"] = float(res["avg_map"])
@@ -378,9 +380,10 @@ class PnPMetrics(nn.Module):
         calib = self["calib"].compute()
         for key in ("ace", "mce", "ace_final", "mce_final"):
             v[f"scene_{key}"] = float(calib[key])
-        curves["calibration"] = {
-            k: calib[k] for k in ("bin_accuracy", "bin_confidence", "bin_count")
-        }
+        if want_curves:
+            curves["calibration"] = {
+                k: calib[k] for k in ("bin_accuracy", "bin_confidence", "bin_count")
+            }
         return curves
 
     def _operating_point(self, v: dict[str, float], applied: float, found: bool) -> None:

@@ -40,6 +40,7 @@ from lightning.fabric.utilities.apply_func import convert_tensors_to_scalars
 from pedpnp.core.checkpoint_file import load_checkpoint, seal
 from pedpnp.core.geometry import BEVGrid, world_to_actor
 from pedpnp.core.io import atomic_write
+from pedpnp.metrics.bootstrap import SceneStates
 
 log = logging.getLogger(__name__)
 
@@ -423,6 +424,37 @@ def off_grid_share(
     last = valid[:, -1]
     final = float(off[:, -1].sum() / last.sum()) if last.any() else float("nan")
     return float(off.sum() / valid.sum()), final, int(valid.sum())
+
+
+class SceneStateRecorder(L.Callback):
+    """Records, per test scene, what each test batch added to the module's test metrics: the
+    input of the bootstrap over scenes (:class:`pedpnp.metrics.bootstrap.SceneStates`, in
+    :attr:`states` after the test). Needs the scene-aligned test batches a single-process
+    :class:`~pedpnp.data.datamodule.CachedDataModule` makes (``eval_batches["test"]``)."""
+
+    def __init__(self, datamodule: Any) -> None:
+        self.datamodule = datamodule
+        self.states: SceneStates | None = None
+
+    def on_test_epoch_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        self.states = SceneStates(pl_module.metrics["test"])
+
+    def on_test_batch_end(
+        self,
+        trainer: L.Trainer,
+        pl_module: L.LightningModule,
+        outputs: Any,
+        batch: Any,
+        batch_idx: int,
+        dataloader_idx: int = 0,
+    ) -> None:
+        batches = getattr(self.datamodule, "eval_batches", {}).get("test")
+        if batches is None or self.states is None:
+            raise RuntimeError(
+                "bootstrap: the test loader holds no scene-aligned batches (a single-process "
+                "CachedDataModule makes them); set bootstrap.replicates=0 to evaluate without"
+            )
+        self.states.record(batches.batch_scenes[batch_idx])
 
 
 class ActorGridCheck(L.Callback):

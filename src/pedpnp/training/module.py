@@ -435,14 +435,16 @@ class PnPModule(L.LightningModule):
     def test_step(self, batch: Batch, batch_idx: int) -> dict[str, Any]:
         return self._eval_step(batch, "test")
 
-    def summary(self, stage: str) -> tuple[dict[str, float], dict[str, Any]]:
+    def summary(self, stage: str, curves: bool = True) -> tuple[dict[str, float], dict[str, Any]]:
         """Compute every metric of ``stage``: flat scalars (the logged keys, without the stage
-        prefix; schema: docs/metrics.md) and the curves for the figures."""
+        prefix; schema: docs/metrics.md) and the curves for the figures (``curves=False``:
+        none)."""
         recall = self.operating_point == "recall"
         return self.metrics[stage].compute(
             self.operating_threshold(),
             op_found=recall and not bool(self.op_threshold.isnan()),
             motion_at_op=recall,
+            curves=curves,
         )
 
     def _log_epoch(self, stage: str) -> None:
