@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from pedpnp.core.results import ResultsError, read_curves, read_metrics
+from pedpnp.core.results import ResultsError, read_bootstrap, read_curves, read_metrics
 
 SEED_DIR = re.compile(r"^seed(\d+)$")
 
@@ -91,6 +91,36 @@ def metric(metrics: dict[str, Any], key: str, path: Path) -> float:
     if key not in metrics:
         raise ReportError(f"{path}: no key {key!r}")
     return float(metrics[key])
+
+
+def load_bootstraps(folders: list[Path]) -> dict[Path, dict[str, np.ndarray]]:
+    """``{folder: {key: (B,) replicates}}`` of the folders that hold a ``bootstrap.npz``
+    (:func:`pedpnp.core.results.read_bootstrap`). Their draws must be the same: one scene list,
+    one draw seed and one number of draws in all, else a :class:`ReportError` names two files
+    that differ (their intervals would not average draw by draw)."""
+    out: dict[Path, dict[str, np.ndarray]] = {}
+    first: tuple[Path, tuple] | None = None
+    for d in folders:
+        path = d / "bootstrap.npz"
+        if not path.is_file():
+            continue
+        try:
+            boot = read_bootstrap(path)
+        except ResultsError as err:
+            raise ReportError(str(err)) from err
+        draws = next(iter(boot["values"].values()), np.empty(0)).shape[0]
+        sig = (tuple(boot["scenes"]), boot["seed"], draws)
+        if first is None:
+            first = (path, sig)
+        elif sig != first[1]:
+            what = ["test scenes", "draw seed", "number of draws"]
+            bad = next(w for w, a, b in zip(what, sig, first[1], strict=True) if a != b)
+            raise ReportError(
+                f"{path} and {first[0]} differ in their {bad}; rerun evaluate with one "
+                "bootstrap.seed and bootstrap.replicates on one test split"
+            )
+        out[d] = boot["values"]
+    return out
 
 
 def load_curves(path: Path) -> dict[str, np.ndarray]:

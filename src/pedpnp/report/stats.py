@@ -9,6 +9,12 @@ difference has no t statistic); otherwise Welch's t-test
 asks whether the difference is larger than seed-to-seed variation, not whether it is larger than
 test-set noise. With 2-3 seeds it has little power; "not significant" then means "not shown".
 
+Test-scene sampling is the other source of noise: :func:`bootstrap_interval` gives the 95 %
+percentile interval of a cell's seed mean over resamples of the test scenes
+(:mod:`pedpnp.metrics.bootstrap`; the same draws for every seed, so the seeds' replicates
+average draw by draw). It says how much the number would move on another test set of the same
+size, for these trained networks.
+
 A table runs many such tests; :func:`holm` adjusts the p-values of one family (Holm's step-down
 method, which controls the family-wise error rate at ``ALPHA`` under any dependence), and a
 :class:`Comparison` is significant by its adjusted p once one is set.
@@ -89,6 +95,43 @@ class Comparison:
         if math.isfinite(self.p_holm):
             text += f", Holm {self.p_holm:.3g}"
         return text + ("" if self.significant else " (n.s.)")
+
+
+@dataclass(frozen=True)
+class Interval:
+    """A bootstrap interval of a cell's seed mean; ``draws``: the resamples it used."""
+
+    low: float
+    high: float
+    draws: int
+
+    def format(self, scale: float = 1.0, digits: int = 2) -> str:
+        """``"[lo, hi]"``, or ``""`` when undefined."""
+        if not (math.isfinite(self.low) and math.isfinite(self.high)):
+            return ""
+        return f"[{self.low * scale:.{digits}f}, {self.high * scale:.{digits}f}]"
+
+
+NO_INTERVAL = Interval(math.nan, math.nan, 0)
+
+
+def bootstrap_interval(
+    replicates: dict[int, np.ndarray], level: float = 0.95, min_share: float = 0.95
+) -> Interval:
+    """The percentile interval at ``level`` of the mean over seeds, from ``{seed: (B,)}``
+    replicates drawn with the same scene resamples: draw ``b`` of the mean is the mean of the
+    seeds' draw ``b``. A draw where some seed is NaN (the metric undefined on that resample) is
+    left out; with fewer than ``min_share`` of the draws left, or no seeds, there is none."""
+    if not replicates:
+        return NO_INTERVAL
+    stacked = np.stack([np.asarray(v, dtype=float) for _, v in sorted(replicates.items())])
+    ok = np.isfinite(stacked).all(0)
+    if ok.sum() < min_share * stacked.shape[1] or not ok.any():
+        return NO_INTERVAL
+    means = stacked[:, ok].mean(0)
+    tail = 100.0 * (1.0 - level) / 2.0
+    low, high = np.percentile(means, [tail, 100.0 - tail])
+    return Interval(float(low), float(high), int(ok.sum()))
 
 
 def holm(p: list[float]) -> list[float]:

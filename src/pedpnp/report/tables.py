@@ -10,7 +10,9 @@ metrics file for ``dvc metrics show`` (``--metrics PATH``, default ``<out>/metri
 ``<out>`` when ``<out>`` is itself a DVC output).
 
 Each table has the paper's rows in the paper's order. A cell is the mean ± sample std (ddof=1)
-over the seeds found (one seed: the mean alone; the ``n`` column says how many), in the paper's
+over the seeds found (one seed: the mean alone; the ``n`` column says how many), followed by
+``[lo, hi]``, the 95 % bootstrap interval of that mean over the test scenes, when every seed
+folder of the cell holds a ``bootstrap.npz`` (``pedpnp.evaluate``), in the paper's
 units: APs in percent, ACE / MCE in percent, NLL in nats, RMSE in metres. Beside our columns is
 the paper's block from ``paper_tables.csv`` (ATG4D for SimTown, a different dataset than ours:
 compare trends, not values; nuScenes rows for nuScenes) or, for the nuScenes detection table,
@@ -21,7 +23,7 @@ a table with ``pairs`` also compares two of its columns within each row (``mecha
 output minus P_agg), paired over the row's seeds (``<a>-<b>_delta`` / ``_p`` in the CSV and the
 flat metrics).
 
-``metrics.json`` is flat: ``<table>/<variant>/<key>_mean``, ``_std``, ``_n``, ``_delta``, ``_p``
+``metrics.json`` is flat: ``<table>/<variant>/<key>_mean``, ``_std``, ``_n``, ``_ci_low``, ``_ci_high``, ``_delta``, ``_p``, ``_p_holm``
 and ``<table>/<variant>/n_seeds`` (``<variant>_reference_cv`` for the constant-velocity row), in
 the tables' units (AP in percent); undefined values (std of
 one seed, p without a test) are left out. The CSV has the same numbers, one row per paper row.
@@ -45,12 +47,23 @@ from pedpnp.report.evaldir import (
     ReportError,
     check_tree,
     discover,
+    load_bootstraps,
     load_metrics,
     metric,
     progress,
 )
 from pedpnp.report.spec import FALLBACK_NOTES, TABLE_SETS, TABLES, Column, Row, TableSpec
-from pedpnp.report.stats import ALPHA, Comparison, Summary, compare, holm, summarize
+from pedpnp.report.stats import (
+    ALPHA,
+    NO_INTERVAL,
+    Comparison,
+    Interval,
+    Summary,
+    bootstrap_interval,
+    compare,
+    holm,
+    summarize,
+)
 
 #: The paper's reference numbers, packaged (``pedpnp/resources/paper/``, README there).
 DEFAULT_PAPER = paper_tables()
@@ -73,6 +86,9 @@ class RowResult:
     tests: dict[str, Comparison] | None = None
     #: ``{"<a>-<b>": column a against column b of this row, over its seeds}`` (``spec.pairs``)
     pair_tests: dict[str, Comparison] = field(default_factory=dict)
+    #: per column, the 95 % bootstrap interval over test scenes of the seed mean (every seed of
+    #: the cell needs a ``bootstrap.npz`` holding the key, else none)
+    intervals: dict[str, Interval] = field(default_factory=dict)
 
     @property
     def name(self) -> str | None:
@@ -156,16 +172,30 @@ def paper_values(paper: list[dict[str, str]], spec: TableSpec, row: Row, path: P
     return {c.key: _float(hits[0][c.paper]) if c.paper else math.nan for c in spec.columns}
 
 
+def _interval(
+    seeds: dict[int, Path], key: str | None, boots: dict[Path, dict[str, Any]], values: dict
+) -> Interval:
+    """The cell's bootstrap interval: over the seeds with a finite value, each needing ``key``
+    in its ``bootstrap.npz``; none when one lacks it."""
+    used = {s: d for s, d in seeds.items() if math.isfinite(values.get(s, math.nan))}
+    if key is None or not used or any(key not in boots.get(d, {}) for d in used.values()):
+        return NO_INTERVAL
+    return bootstrap_interval({s: boots[d][key] for s, d in used.items()})
+
+
 def build_table(
     spec: TableSpec,
     found: dict[str, dict[int, Path]],
     metrics: dict[Path, dict[str, Any]],
     paper: list[dict[str, str]],
     paper_path: Path,
+    boots: dict[Path, dict[str, Any]] | None = None,
 ) -> TableResult:
     """Fill ``spec`` from the evaluations ``found`` (:func:`~pedpnp.report.evaldir.discover`),
-    whose ``metrics.json`` contents are ``metrics[seed folder]``, and test each row against the
-    reference row, column by column."""
+    whose ``metrics.json`` contents are ``metrics[seed folder]`` (and bootstrap replicates
+    ``boots[seed folder]``, :func:`~pedpnp.report.evaldir.load_bootstraps`), and test each row
+    against the reference row, column by column."""
+    boots = boots or {}
     rows = []
     for row in spec.rows:
         variant = next((v for v in row.experiments if v in found), None)
@@ -178,9 +208,9 @@ def build_table(
             for col, key in keys.items()
         }
         summaries = {k: summarize(v) for k, v in values.items()}
-        rows.append(
-            RowResult(row, variant, values, summaries, paper_values(paper, spec, row, paper_path))
-        )
+        intervals = {c: _interval(seeds, keys[c], boots, values[c]) for c in keys}
+        paper_row = paper_values(paper, spec, row, paper_path)
+        rows.append(RowResult(row, variant, values, summaries, paper_row, intervals=intervals))
     ref = rows[spec.reference]
     for i, r in enumerate(rows):
         if i != spec.reference:
@@ -231,9 +261,16 @@ def _key_cells(r: RowResult) -> list[str]:
     return [f"{x:g}" for x in r.row.lambdas] if r.row.lambdas else [r.row.label]
 
 
+def _cell(r: RowResult, c: Column) -> str:
+    """``"mean ± std [lo, hi]"`` (:meth:`Summary.format` and the bootstrap interval, if any)."""
+    text = r.summaries[c.key].format(c.scale)
+    ci = r.intervals.get(c.key, NO_INTERVAL).format(c.scale)
+    return f"{text} {ci}" if ci else text
+
+
 def _cells(res: TableResult, r: RowResult) -> list[str]:
     """Key cells, variant, n, ours, paper: the cells of one row of the main table."""
-    ours = [r.summaries[c.key].format(c.scale) for c in res.spec.columns]
+    ours = [_cell(r, c) for c in res.spec.columns]
     ref = [_num(r.paper[c.key]) for c in res.spec.columns] if res.spec.has_paper else []
     n = str(r.n_seeds) if r.variant else "—"
     return [*_key_cells(r), r.variant or "—", n, *ours, *ref]
@@ -252,6 +289,7 @@ def notes(res: TableResult) -> list[str]:
         "step, ACE/MCE pooled over steps; (n=k): k seeds gave a number, n/a: none did (the motion "
         "metrics are undefined when the 70 % recall point is never reached). Paper: "
         f"{spec.paper_note}.",
+        *_interval_note(res),
         f"Significance: each row vs {ref.row.label} (`{ref.variant or ref.row.experiments[0]}`), "
         "per column: two-sided paired t-test over the seeds both rows have (scipy.stats."
         "ttest_rel), Welch's t-test (ttest_ind, equal_var=False) when they share fewer than two "
@@ -297,6 +335,21 @@ def notes(res: TableResult) -> list[str]:
         names = ", ".join(f"{r.row.label} (`{'`/`'.join(r.row.experiments)}`)" for r in missing)
         out.append(f"Not evaluated (no eval/<variant>/seed<k>/metrics.json), shown as —: {names}.")
     return out
+
+
+def _interval_note(res: TableResult) -> list[str]:
+    """The footnote on the ``[lo, hi]`` intervals, when the table has any."""
+    draws = {i.draws for r in res.rows for i in r.intervals.values() if i.draws}
+    if not draws:
+        return []
+    used = f"{min(draws)}" if len(draws) == 1 else f"{min(draws)} to {max(draws)}"
+    return [
+        "[lo, hi]: 95 % percentile bootstrap interval of the seed mean over the test scenes "
+        f"({used} resamples of the scenes with replacement, the same draws for every row and "
+        "seed; a draw on which a seed's metric is undefined is left out): how far the cell "
+        "would move on another test set of the same size, for these trained networks. It does "
+        "not include seed-to-seed variation (the ± and the tests do)."
+    ]
 
 
 def _family_size(res: TableResult, attr: str) -> int:
@@ -430,7 +483,7 @@ def render_latex(res: TableResult) -> str:
     return "\n".join(out) + "\n"
 
 
-CSV_FIELDS = ("mean", "std", "n", "paper", "delta", "p", "p_holm")
+CSV_FIELDS = ("mean", "std", "n", "ci_low", "ci_high", "paper", "delta", "p", "p_holm")
 
 
 def _row_numbers(res: TableResult, r: RowResult) -> dict[str, float]:
@@ -441,6 +494,9 @@ def _row_numbers(res: TableResult, r: RowResult) -> dict[str, float]:
         out[f"{c.key}_mean"] = s.mean * c.scale
         out[f"{c.key}_std"] = s.std * c.scale
         out[f"{c.key}_n"] = float(s.n)
+        ci = r.intervals.get(c.key, NO_INTERVAL)
+        out[f"{c.key}_ci_low"] = ci.low * c.scale
+        out[f"{c.key}_ci_high"] = ci.high * c.scale
         out[f"{c.key}_paper"] = r.paper[c.key]
         out[f"{c.key}_delta"] = t.delta * c.scale if t else math.nan
         out[f"{c.key}_p"] = t.p if t else math.nan
@@ -455,7 +511,8 @@ def _row_numbers(res: TableResult, r: RowResult) -> dict[str, float]:
 
 def render_csv(res: TableResult) -> str:
     """One line per paper row: label, λ (loss table), variant, n_seeds, then per column
-    ``<key>_mean, _std, _n, _paper, _delta, _p`` (empty: undefined or not evaluated)."""
+    ``<key>_mean, _std, _n, _ci_low, _ci_high, _paper, _delta, _p, _p_holm`` (empty: undefined
+    or not evaluated)."""
     lam = list(LAMBDA_COLUMNS) if res.spec.rows[0].lambdas else []
     fields = ["row", *lam, "variant", "n_seeds"]
     fields += [f"{c.key}_{f}" for c in res.spec.columns for f in CSV_FIELDS]
@@ -523,10 +580,15 @@ def make_tables(
         d: load_metrics(d / "metrics.json") for seeds in found.values() for d in seeds.values()
     }
     check_tree(metrics, found)
+    boots = load_bootstraps(sorted(metrics))
+    if boots:
+        progress(f"tables: {len(boots)} of {len(metrics)} seed folders hold a bootstrap.npz")
     _say_undefined(metrics, [c.key for spec in specs for c in spec.columns])
     results = []
     for spec in specs:
-        res = build_table(spec, found, metrics, papers[spec.paper_file], paths[spec.paper_file])
+        res = build_table(
+            spec, found, metrics, papers[spec.paper_file], paths[spec.paper_file], boots
+        )
         for suffix, text in (
             ("md", render_markdown(res)),
             ("tex", render_latex(res)),

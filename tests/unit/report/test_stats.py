@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from scipy import stats as sps
 
+from pedpnp.report import stats as stats_mod
 from pedpnp.report.stats import compare, summarize
 
 
@@ -71,3 +72,16 @@ def test_a_comparison_is_judged_by_its_adjusted_p() -> None:
     assert c.significant and c.format() == "Δ +0.10, p=0.01"
     adjusted = dataclasses.replace(c, p_holm=0.08)
     assert not adjusted.significant and adjusted.format() == "Δ +0.10, p=0.01, Holm 0.08 (n.s.)"
+
+
+def test_bootstrap_interval_averages_seeds_draw_by_draw() -> None:
+    a, b = np.arange(100.0), np.arange(100.0)[::-1].copy()  # means are all 49.5
+    ci = stats_mod.bootstrap_interval({0: a, 1: b})
+    assert (ci.low, ci.high, ci.draws) == (49.5, 49.5, 100)
+    alone = stats_mod.bootstrap_interval({0: a})
+    assert (alone.low, alone.high) == pytest.approx(tuple(np.percentile(a, [2.5, 97.5])))
+    a[:3] = np.nan  # undefined on 3 draws: those draws go, the rest stay
+    assert stats_mod.bootstrap_interval({0: a, 1: b}).draws == 97
+    a[:10] = np.nan  # 10 % undefined: below the 95 % needed, no interval
+    assert stats_mod.bootstrap_interval({0: a, 1: b}).format() == ""
+    assert stats_mod.bootstrap_interval({}).draws == 0

@@ -10,12 +10,14 @@ import shutil
 import statistics
 from pathlib import Path
 
+import numpy as np
 import pytest
 from scipy import stats
 from tests.helpers.paths import PAPER
 from tests.unit.report.conftest import metrics_for
 
 from pedpnp.cli import tables as tables_cli
+from pedpnp.core.results import write_bootstrap
 from pedpnp.report import tables
 from pedpnp.report.spec import TABLE_SETS, TABLES
 
@@ -365,3 +367,45 @@ def test_constant_velocity_row_reads_the_reference_on_ours_pairs(built) -> None:
     assert flat["main/sagnn/motion_nll_final_mean"] == pytest.approx(statistics.mean(ours))
     # nuScenes has no velocities: no such row there
     assert all(r.motion_from is None for s in TABLE_SETS["nuscenes"] for r in s.rows)
+
+
+def _add_bootstrap(folder: Path, avg_map: np.ndarray, scenes=("a", "b", "c"), seed=0) -> None:
+    write_bootstrap(
+        folder / "bootstrap.npz", ["scene_avg_map"], avg_map[:, None], list(scenes), seed
+    )
+
+
+def test_cells_carry_the_bootstrap_interval_of_the_seed_mean(fake_eval, tmp_path) -> None:
+    rng = np.random.default_rng(0)
+    reps = {s: 0.30 + 0.02 * s + 0.01 * rng.standard_normal(400) for s in range(3)}
+    for s, r in reps.items():
+        _add_bootstrap(fake_eval.root / "sagnn" / f"seed{s}", r)
+    _add_bootstrap(fake_eval.root / "fcn" / "seed0", reps[0])  # fcn seeds 1, 2 have none
+    out = tmp_path / "t"
+    tables.make_tables(fake_eval.root, out, fake_eval.paper)
+    rows = md_rows(out / "ablation.md")
+    col = rows["header"].index("Avg. mAP")
+    mean = np.mean([reps[s] for s in range(3)], axis=0)  # draw by draw over the seeds
+    lo, hi = np.percentile(mean, [2.5, 97.5]) * 100
+    assert rows["SA-GNN (Ours)"][col] == f"32.00 ± 2.00 [{lo:.2f}, {hi:.2f}]"
+    assert rows["FCN"][col] == "27.00 ± 2.65"  # not every seed has draws: no interval
+    final = rows["header"].index("Final mAP")
+    assert "[" not in rows["SA-GNN (Ours)"][final]  # a key the draws do not hold
+    text = (out / "ablation.md").read_text()
+    assert "95 % percentile bootstrap interval of the seed mean over the test scenes (400" in text
+    line = next(r for r in csv.DictReader((out / "ablation.csv").open()) if r["variant"] == "sagnn")
+    assert float(line["scene_avg_map_ci_low"]) == pytest.approx(lo)
+    assert float(line["scene_avg_map_ci_high"]) == pytest.approx(hi)
+    assert line["scene_final_map_ci_low"] == ""
+
+
+def test_bootstraps_of_other_draws_are_refused(fake_eval, tmp_path, capsys) -> None:
+    r = np.linspace(0.2, 0.4, 50)
+    _add_bootstrap(fake_eval.root / "sagnn" / "seed0", r)
+    _add_bootstrap(fake_eval.root / "sagnn" / "seed1", r, scenes=("a", "b", "d"))
+    args = ["--eval", str(fake_eval.root), "--out", str(tmp_path / "t")]
+    assert tables_cli.main([*args, "--paper", str(fake_eval.paper)]) == 2
+    assert "differ in their test scenes; rerun evaluate" in capsys.readouterr().err
+    _add_bootstrap(fake_eval.root / "sagnn" / "seed1", r, seed=1)
+    assert tables_cli.main([*args, "--paper", str(fake_eval.paper)]) == 2
+    assert "differ in their draw seed" in capsys.readouterr().err
