@@ -9,7 +9,7 @@ import mlflow
 import pytest
 from tests.helpers.runs import run_env
 
-from pedpnp.core.results import SCHEMA
+from pedpnp.core.results import SCHEMA, read_bootstrap
 
 
 @pytest.mark.slow
@@ -39,6 +39,11 @@ def test_evaluate_smoke_checkpoint_by_run_id_and_path(tmp_path: Path) -> None:
         assert 0.0 <= metrics["scene_avg_map"] <= 1.0
         figs = {p.name for p in (tmp_path / out / "figures").glob("*.png")}
         assert {"pr_scene.png", "reliability.png", "recall_vs_threshold.png", "bev_00.png"} <= figs
+        boot = read_bootstrap(tmp_path / out / "bootstrap.npz")  # smoke: 1 test scene
+        assert boot["scenes"] == ["scene_200000"] and boot["seed"] == 0
+        assert boot["values"]["scene_avg_map"].shape == (200,)  # one scene: every draw is it
+        assert boot["values"]["scene_avg_map"] == pytest.approx(metrics["scene_avg_map"], rel=1e-5)
+        assert not (tmp_path / out / ".partial").exists()  # the staged set was published
 
     # the run id's evaluation went into that run; the path's into a new "evaluate" run
     def walk(rid, path=None):

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import re
+import signal
 import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -28,6 +29,42 @@ log = logging.getLogger(__name__)
 DATA_ERROR_EXIT = 4
 #: Exit status of a bad config value (docs/reliability.md).
 CONFIG_ERROR_EXIT = 2
+#: The signals :func:`stop_signals` turns into one line and exit status ``128 + signum``.
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGHUP)
+
+
+class Stopped(BaseException):
+    """A stop signal arrived (SIGTERM, SIGHUP; :func:`stop_signals`). A ``BaseException``, so
+    that no ``except Exception`` on the way up mistakes it for a failure."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = int(signum)
+
+
+def _raise_stopped(signum: int, frame: Any) -> None:
+    raise Stopped(signum)
+
+
+@contextmanager
+def stop_signals(what: str, after: str) -> Iterator[None]:
+    """Run the block with SIGTERM and SIGHUP raising :class:`Stopped`; that, or Ctrl-C, ends the
+    process with one line on stderr and in the log, ``<SIGNAL>: stopped <what>; <after>``, and
+    exit status ``128 + signum`` (Ctrl-C: 130). ``after`` says what is on disk and what to run.
+    The previous handlers come back after the block."""
+    previous = {sig: signal.signal(sig, _raise_stopped) for sig in STOP_SIGNALS}
+    try:
+        yield
+    except (Stopped, KeyboardInterrupt) as err:
+        signum = err.signum if isinstance(err, Stopped) else int(signal.SIGINT)
+        name = "Ctrl-C" if signum == signal.SIGINT else signal.Signals(signum).name
+        line = f"{name}: stopped {what}; {after}"
+        _to_log_file(line, logging.WARNING)
+        print(line, file=sys.stderr, flush=True)
+        sys.exit(128 + signum)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 def data_error(err: BaseException) -> DataFileError | CorruptCheckpointError | None:

@@ -11,10 +11,15 @@ Runs the test split through :class:`~pedpnp.training.module.PnPModule`'s evaluat
   ``bootstrap.replicates`` resamples of the test scenes drawn with ``bootstrap.seed``
   (:mod:`pedpnp.metrics.bootstrap`; ``bootstrap.replicates=0``: not written). The tables' 95 %
   intervals over test scenes come from it;
-* ``figures/``: ``pr_scene.png`` and ``pr_agg.png`` (precision-recall per future step of the scene
+* ``figures/``: ``pr_scene.png and ``pr_agg.png`` (precision-recall per future step of the scene
   occupancy and of the aggregated actor forecasts), ``reliability.png``,
   ``recall_vs_threshold.png`` and ``bev_00.png`` ... (qualitative BEV panels, see
   :func:`pedpnp.viz.plots.bev_panel`).
+
+The files are written into ``out_dir/.partial/`` and moved into ``out_dir`` once all are
+written, ``metrics.json`` last (:func:`pedpnp.core.results.publish`): an interrupted evaluation
+leaves the folder's earlier result set as it was, never a ``metrics.json`` beside files of
+another run.
 
 With a run id, the run's checkpoint (``ckpt_select=best|last``) and its ``config.yaml`` are
 fetched from MLflow, metrics are logged to that run as ``eval/<key>`` and the files as artifacts
@@ -59,7 +64,7 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
-from pedpnp.cli._errors import data_errors_exit, exit_config_error
+from pedpnp.cli._errors import data_errors_exit, exit_config_error, stop_signals
 from pedpnp.core.checkpoint_file import (
     CorruptCheckpointError,
     UnsafeCheckpointError,
@@ -67,7 +72,7 @@ from pedpnp.core.checkpoint_file import (
     seal,
 )
 from pedpnp.core.paths import CONF_DIR
-from pedpnp.core.results import write_bootstrap, write_curves, write_metrics
+from pedpnp.core.results import publish, staging, write_bootstrap, write_curves, write_metrics
 from pedpnp.data.cache import DataFileError
 from pedpnp.training.callbacks import FigureLogger, SceneStateRecorder, StepSeeds
 from pedpnp.training.checkpoint import HPARAMS_KEY, is_legacy, upgrade_state
@@ -311,12 +316,14 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
     trainer.test(module, datamodule=datamodule, verbose=False)
     result = panels.result(module, "test")
     meta = metrics_meta(module, str(cfg.ckpt), run_id, num_frames=len(datamodule.load("test")))
-    written = write_metrics(out_dir / "metrics.json", meta, result["scalars"])
-    write_curves(out_dir / "curves.npz", result["curves"])
-    paths = save_figures(evaluation_figures(result, dt=meta["dt"]), out_dir / "figures")
-    log.info("wrote %s and %d figures to %s", out_dir / "metrics.json", len(paths), out_dir)
+    stage = staging(out_dir)  # the set appears in out_dir only once complete
+    written = write_metrics(stage / "metrics.json", meta, result["scalars"])
+    write_curves(stage / "curves.npz", result["curves"])
+    paths = save_figures(evaluation_figures(result, dt=meta["dt"]), stage / "figures")
     if recorder is not None and recorder.states is not None:
-        write_scene_bootstrap(cfg, module, datamodule, recorder, result["scalars"], out_dir)
+        write_scene_bootstrap(cfg, module, datamodule, recorder, result["scalars"], stage)
+    publish(stage)
+    log.info("wrote %s and %d figures to %s", out_dir / "metrics.json", len(paths), out_dir)
     if cfg.log_mlflow:
         log_or_warn(cfg, run_id, out_dir, result["scalars"])
     return written
@@ -350,8 +357,8 @@ def write_scene_bootstrap(
     names = datamodule.load("test").scene_names
     scenes = [names[i] for i in states.scene_ids]
     write_bootstrap(out_dir / "bootstrap.npz", keys, values, scenes, seed)
-    log.info("wrote %s: %d keys on %d resamples of %d test scenes (seed %d)",
-             out_dir / "bootstrap.npz", len(keys), num, len(scenes), seed)  # fmt: skip
+    log.info("bootstrap.npz: %d keys on %d resamples of %d test scenes (seed %d)",
+             len(keys), num, len(scenes), seed)  # fmt: skip
 
 
 def log_or_warn(cfg: DictConfig, run_id: str | None, out_dir: Path, scalars: dict) -> str | None:
@@ -399,7 +406,8 @@ def quote_ckpt_arg(argv: list[str]) -> list[str]:
 @hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="evaluate")
 def _main(cfg: DictConfig) -> None:
     """Exit statuses: 2 a config error (no ``ckpt=``, one that names no checkpoint, a checkpoint
-    that does not fit the data), 4 a bad data or checkpoint file, 1 anything else (one
+    that does not fit the data), 4 a bad data or checkpoint file, 143 / 129 / 130 SIGTERM /
+    SIGHUP / Ctrl-C (one line; ``out_dir`` keeps its earlier result set), 1 anything else (one
     paragraph; the traceback in the log file)."""
     from pedpnp.cli.train import _exit_failed
     from pedpnp.runs.config_check import ConfigError, check_environment, check_tracking_uri
@@ -411,8 +419,10 @@ def _main(cfg: DictConfig) -> None:
         check_tracking_uri(cfg)
     except ConfigError as err:
         exit_config_error(str(err))
+    out = cfg.out_dir or HydraConfig.get().runtime.output_dir
+    after = f"nothing new was published into {out} (rerun the same command)"
     try:
-        with data_errors_exit():
+        with stop_signals("evaluate", after), data_errors_exit():
             evaluate(cfg)
     except EvaluateConfigError as err:
         exit_config_error(str(err))

@@ -35,7 +35,12 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
-from pedpnp.cli._errors import constructor_errors_exit, data_errors_exit, exit_config_error
+from pedpnp.cli._errors import (
+    constructor_errors_exit,
+    data_errors_exit,
+    exit_config_error,
+    stop_signals,
+)
 from pedpnp.core.paths import CONF_DIR
 
 _EXTRA = ("report", "png", "workers")
@@ -74,7 +79,8 @@ def run(cfg: DictConfig) -> dict:
 @hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="config")
 def _main(cfg: DictConfig) -> None:
     OmegaConf.set_struct(cfg, False)
-    with data_errors_exit(), constructor_errors_exit(cfg):
+    after = "the scene files written are complete; rerun the same command to generate the rest"
+    with stop_signals("simulate", after), data_errors_exit(), constructor_errors_exit(cfg):
         run(cfg)
 
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -71,6 +72,39 @@ def read_curves(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
             return {k: z[k] for k in z.files}
     except (OSError, ValueError) as err:
         raise ResultsError(f"{path}: cannot read curves: {err}") from err
+
+
+#: The folder inside a result folder where a writer stages its files (:func:`staging`).
+STAGING = ".partial"
+
+
+def staging(out_dir: str | os.PathLike[str]) -> Path:
+    """An empty ``out_dir/.partial/`` to write a result set into; what an interrupted writer left
+    there before is removed. :func:`publish` moves the set into ``out_dir``."""
+    stage = Path(out_dir) / STAGING
+    shutil.rmtree(stage, ignore_errors=True)
+    stage.mkdir(parents=True)
+    return stage
+
+
+def publish(stage: str | os.PathLike[str], last: str = "metrics.json") -> list[Path]:
+    """Move every entry of ``stage`` (:func:`staging`) into its parent, replacing what is there,
+    ``last`` after all others, and remove ``stage``; returns the published paths. The old ``last``
+    goes first, so a reader that finds ``last`` finds a complete set from one run: a writer killed
+    before this call leaves the parent as it was, one killed during it leaves no ``last``."""
+    stage = Path(stage)
+    out_dir = stage.parent
+    (out_dir / last).unlink(missing_ok=True)
+    entries = sorted(stage.iterdir(), key=lambda p: (p.name == last, p.name))
+    published = []
+    for entry in entries:
+        target = out_dir / entry.name
+        if target.is_dir() and not target.is_symlink():
+            shutil.rmtree(target)
+        os.replace(entry, target)
+        published.append(target)
+    stage.rmdir()
+    return published
 
 
 BOOTSTRAP_SCHEMA = "pedpnp.bootstrap/1"

@@ -1,0 +1,64 @@
+"""Result sets appear whole: staged in ``.partial/``, published with ``metrics.json`` last."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pedpnp.core.results import (
+    ResultsError,
+    publish,
+    read_bootstrap,
+    staging,
+    write_bootstrap,
+)
+
+
+def test_a_staged_set_replaces_the_old_one_metrics_last(tmp_path: Path, monkeypatch) -> None:
+    out = tmp_path / "eval"
+    (out / "figures").mkdir(parents=True)
+    (out / "figures" / "old.png").write_text("old")
+    (out / "metrics.json").write_text("old")
+    (out / "evaluate.log").write_text("log")  # not part of the set: left alone
+    stage = staging(out)
+    (stage / "figures").mkdir()
+    (stage / "figures" / "new.png").write_text("new")
+    (stage / "curves.npz").write_text("new")
+    (stage / "metrics.json").write_text("new")
+    order = []
+    real = __import__("os").replace
+    monkeypatch.setattr(
+        "pedpnp.core.results.os.replace", lambda a, b: (order.append(Path(b).name), real(a, b))
+    )
+    publish(stage)
+    assert order[-1] == "metrics.json" and set(order) == {"figures", "curves.npz", "metrics.json"}
+    assert [p.name for p in (out / "figures").iterdir()] == ["new.png"]
+    assert (out / "metrics.json").read_text() == "new" and (
+        out / "evaluate.log"
+    ).read_text() == "log"
+    assert not stage.exists()
+
+
+def test_an_interrupted_writer_leaves_the_old_set_and_its_leftovers_go(tmp_path: Path) -> None:
+    out = tmp_path / "eval"
+    out.mkdir()
+    (out / "metrics.json").write_text("old")
+    stage = staging(out)
+    (stage / "metrics.json").write_text("half")  # killed before publish
+    assert (out / "metrics.json").read_text() == "old"
+    assert list(staging(out).iterdir()) == []  # the next writer starts from an empty stage
+
+
+def test_bootstrap_round_trip_and_a_bad_file(tmp_path: Path) -> None:
+    path = tmp_path / "bootstrap.npz"
+    write_bootstrap(path, ["a", "b"], np.arange(6.0).reshape(3, 2), ["s0", "s1"], seed=7)
+    boot = read_bootstrap(path)
+    np.testing.assert_array_equal(boot["values"]["b"], [1.0, 3.0, 5.0])
+    assert boot["scenes"] == ["s0", "s1"] and boot["seed"] == 7
+    with pytest.raises(ValueError, match="for 3 keys"):
+        write_bootstrap(path, ["a", "b", "c"], np.zeros((3, 2)), ["s0"], 0)
+    path.write_bytes(b"not a zip")
+    with pytest.raises(ResultsError, match="cannot read the bootstrap"):
+        read_bootstrap(path)
