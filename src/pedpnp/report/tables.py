@@ -89,6 +89,8 @@ class RowResult:
     #: per column, the 95 % bootstrap interval over test scenes of the seed mean (every seed of
     #: the cell needs a ``bootstrap.npz`` holding the key, else none)
     intervals: dict[str, Interval] = field(default_factory=dict)
+    #: per ``spec.pairs`` key, the same interval of the within-row difference (column a − b)
+    pair_intervals: dict[str, Interval] = field(default_factory=dict)
 
     @property
     def name(self) -> str | None:
@@ -183,6 +185,27 @@ def _interval(
     return bootstrap_interval({s: boots[d][key] for s, d in used.items()})
 
 
+def _pair_interval(
+    seeds: dict[int, Path],
+    keys: tuple[str | None, str | None],
+    boots: dict[Path, dict[str, Any]],
+    values: tuple[dict, dict],
+) -> Interval:
+    """The bootstrap interval of the seed mean of column a − column b, draw by draw, over the
+    seeds where both are finite (each needing both keys in its ``bootstrap.npz``)."""
+    ka, kb = keys
+    used = {
+        s: d
+        for s, d in seeds.items()
+        if math.isfinite(values[0].get(s, math.nan)) and math.isfinite(values[1].get(s, math.nan))
+    }
+    if ka is None or kb is None or not used:
+        return NO_INTERVAL
+    if any(ka not in boots.get(d, {}) or kb not in boots.get(d, {}) for d in used.values()):
+        return NO_INTERVAL
+    return bootstrap_interval({s: boots[d][ka] - boots[d][kb] for s, d in used.items()})
+
+
 def build_table(
     spec: TableSpec,
     found: dict[str, dict[int, Path]],
@@ -209,8 +232,24 @@ def build_table(
         }
         summaries = {k: summarize(v) for k, v in values.items()}
         intervals = {c: _interval(seeds, keys[c], boots, values[c]) for c in keys}
+        pair_intervals = {
+            _pair_key(a, b): _pair_interval(
+                seeds, (keys[a.key], keys[b.key]), boots, (values[a.key], values[b.key])
+            )
+            for a, b in spec.pairs
+        }
         paper_row = paper_values(paper, spec, row, paper_path)
-        rows.append(RowResult(row, variant, values, summaries, paper_row, intervals=intervals))
+        rows.append(
+            RowResult(
+                row,
+                variant,
+                values,
+                summaries,
+                paper_row,
+                intervals=intervals,
+                pair_intervals=pair_intervals,
+            )
+        )
     ref = rows[spec.reference]
     for i, r in enumerate(rows):
         if i != spec.reference:
@@ -268,6 +307,14 @@ def _cell(r: RowResult, c: Column) -> str:
     return f"{text} {ci}" if ci else text
 
 
+def _pair_cell(r: RowResult, a: Column, b: Column) -> str:
+    """The within-row test (:meth:`Comparison.format`) and, if any, the difference's interval."""
+    key = _pair_key(a, b)
+    ci = r.pair_intervals.get(key, NO_INTERVAL).format(a.scale)
+    text = r.pair_tests[key].format(a.scale)
+    return f"{text} {ci}" if ci else text
+
+
 def _cells(res: TableResult, r: RowResult) -> list[str]:
     """Key cells, variant, n, ours, paper: the cells of one row of the main table."""
     ours = [_cell(r, c) for c in res.spec.columns]
@@ -320,7 +367,9 @@ def notes(res: TableResult) -> list[str]:
     if spec.pairs:
         out.append(
             "Within-row: first column minus second for each row, over the seeds that gave both "
-            "(paired t; Welch or none as above); positive means the scene output is above P_agg; "
+            "(paired t; Welch or none as above), and [lo, hi] its 95 % bootstrap interval over "
+            "the test scenes (the difference taken draw by draw); positive means the scene "
+            "output is above P_agg; "
             f"Holm-adjusted as a second family of {_family_size(res, 'pair_tests')} tests."
         )
     for r in res.rows:
@@ -382,10 +431,7 @@ def render_markdown(res: TableResult) -> str:
         ]
         parts += [""]
         head = ["row", *(f"{a.header} − {b.header}" for a, b in spec.pairs)]
-        cells = [
-            [r.row.label, *(r.pair_tests[_pair_key(a, b)].format(a.scale) for a, b in spec.pairs)]
-            for r in paired
-        ]
+        cells = [[r.row.label, *(_pair_cell(r, a, b) for a, b in spec.pairs)] for r in paired]
         parts.append(_md_table(head, cells))
     tested = _tested(res)
     if tested:
@@ -506,6 +552,9 @@ def _row_numbers(res: TableResult, r: RowResult) -> dict[str, float]:
         out[f"{_pair_key(a, b)}_delta"] = t.delta * a.scale if t else math.nan
         out[f"{_pair_key(a, b)}_p"] = t.p if t else math.nan
         out[f"{_pair_key(a, b)}_p_holm"] = t.p_holm if t else math.nan
+        ci = r.pair_intervals.get(_pair_key(a, b), NO_INTERVAL)
+        out[f"{_pair_key(a, b)}_ci_low"] = ci.low * a.scale
+        out[f"{_pair_key(a, b)}_ci_high"] = ci.high * a.scale
     return out
 
 
@@ -517,7 +566,9 @@ def render_csv(res: TableResult) -> str:
     fields = ["row", *lam, "variant", "n_seeds"]
     fields += [f"{c.key}_{f}" for c in res.spec.columns for f in CSV_FIELDS]
     fields += [
-        f"{_pair_key(a, b)}_{f}" for a, b in res.spec.pairs for f in ("delta", "p", "p_holm")
+        f"{_pair_key(a, b)}_{f}"
+        for a, b in res.spec.pairs
+        for f in ("delta", "p", "p_holm", "ci_low", "ci_high")
     ]
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=fields, lineterminator="\n")

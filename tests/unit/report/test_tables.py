@@ -409,3 +409,25 @@ def test_bootstraps_of_other_draws_are_refused(fake_eval, tmp_path, capsys) -> N
     _add_bootstrap(fake_eval.root / "sagnn" / "seed1", r, seed=1)
     assert tables_cli.main([*args, "--paper", str(fake_eval.paper)]) == 2
     assert "differ in their draw seed" in capsys.readouterr().err
+
+
+def test_within_row_differences_get_their_own_interval(fake_eval, tmp_path) -> None:
+    """The mechanism table's scene − P_agg interval is taken draw by draw (paired draws), not
+    from the two columns' intervals."""
+    rng = np.random.default_rng(1)
+    diffs = []
+    for s in range(3):
+        agg = 0.2 + 0.03 * rng.standard_normal(300)
+        scene = agg + 0.01 + 0.002 * rng.standard_normal(300)  # tightly paired with agg
+        keys = ["scene_avg_map", "agg_avg_map"]
+        folder = fake_eval.root / "sagnn" / f"seed{s}"
+        write_bootstrap(folder / "bootstrap.npz", keys, np.stack([scene, agg], 1), ["a"], 0)
+        diffs.append(scene - agg)
+    out = tmp_path / "t"
+    tables.make_tables(fake_eval.root, out, fake_eval.paper)
+    lo, hi = np.percentile(np.mean(diffs, axis=0), [2.5, 97.5]) * 100
+    flat = json.loads((out / "metrics.json").read_text())
+    key = "mechanism/sagnn/scene_avg_map-agg_avg_map"
+    assert (flat[f"{key}_ci_low"], flat[f"{key}_ci_high"]) == pytest.approx((lo, hi))
+    assert hi - lo < 0.5  # far narrower than either column's own interval (about 3.4 points)
+    assert f"[{lo:.2f}, {hi:.2f}]" in (out / "mechanism.md").read_text()
