@@ -140,7 +140,9 @@ class ResumeCheckpoint(L.Callback):
         if (trainer.received_sigterm or due) and step != self._saved_at:
             self._pending = _unlogged_step_metrics(trainer)
             try:
-                trainer.save_checkpoint(self.last_path)
+                trainer.save_checkpoint(
+                    self.last_path, weights_only=False
+                )  # weights, optimiser, loops
             finally:
                 self._pending = None
             self._saved_at = step
@@ -170,7 +172,7 @@ class ResumeCheckpoint(L.Callback):
     def on_exception(self, trainer: L.Trainer, pl_module: Any, exception: BaseException) -> None:
         if isinstance(exception, NonFiniteLossError):
             path = self.dirpath / f"nonfinite-step{exception.global_step}.ckpt"
-            trainer.save_checkpoint(path)
+            trainer.save_checkpoint(path, weights_only=False)
             log.error(
                 "%s (before global step %d) saved to %s",
                 "last good state" if exception.weights_ok else "state",

@@ -431,3 +431,14 @@ def test_kill_between_checkpoint_and_logging_loses_no_metric(tmp_path, kill_at):
         got = sorted((m.step, m.value) for m in client.get_metric_history(run_id, key))
         assert [s for s, _ in want] == list(range(8))
         assert got == want, key  # every step once, with the uninterrupted run's value
+
+
+def test_step_checkpoints_hold_the_full_state_and_say_nothing(tmp_path, caplog):
+    """ResumeCheckpoint saves weights, optimiser and loops, and names that, so Lightning does not
+    log "`weights_only` was not set" at every save (14 lines in a `make train`)."""
+    caplog.set_level(logging.INFO, logger="lightning.pytorch")
+    with pytest.raises(KilledError):
+        fit(tmp_path, Interrupt(3))
+    saved = torch.load(tmp_path / "last.ckpt", weights_only=True)
+    assert saved["global_step"] == 3 and saved["optimizer_states"] and "loops" in saved
+    assert "weights_only" not in caplog.text
