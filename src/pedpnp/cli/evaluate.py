@@ -72,7 +72,14 @@ from pedpnp.core.checkpoint_file import (
     seal,
 )
 from pedpnp.core.paths import CONF_DIR
-from pedpnp.core.results import publish, staging, write_bootstrap, write_curves, write_metrics
+from pedpnp.core.results import (
+    headline,
+    publish,
+    staging,
+    write_bootstrap,
+    write_curves,
+    write_metrics,
+)
 from pedpnp.data.cache import DataFileError
 from pedpnp.training.callbacks import FigureLogger, SceneStateRecorder, StepSeeds
 from pedpnp.training.checkpoint import HPARAMS_KEY, is_legacy, upgrade_state
@@ -323,7 +330,10 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
     if recorder is not None and recorder.states is not None:
         write_scene_bootstrap(cfg, module, datamodule, recorder, result["scalars"], stage)
     publish(stage)
-    log.info("wrote %s and %d figures to %s", out_dir / "metrics.json", len(paths), out_dir)
+    for line in headline(result["scalars"]):
+        log.info("test: %s", line)
+    log.info("wrote %s (every metric, docs/metrics.md) and %d figures to %s",
+             out_dir / "metrics.json", len(paths), out_dir / "figures")  # fmt: skip
     if cfg.log_mlflow:
         log_or_warn(cfg, run_id, out_dir, result["scalars"])
     return written

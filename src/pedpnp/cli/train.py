@@ -61,7 +61,7 @@ from pedpnp.cli._errors import (
 )
 from pedpnp.core.io import atomic_write
 from pedpnp.core.paths import CONF_DIR
-from pedpnp.core.results import write_metrics
+from pedpnp.core.results import headline, write_metrics
 from pedpnp.data.cache import DataFileError
 from pedpnp.runs.config_check import ConfigError, check_config, parameters
 from pedpnp.runs.logger import OFFLINE_LOG, ResilientMLFlowLogger
@@ -640,7 +640,7 @@ def _run_logged(
     best = getattr(checkpoint, "best_model_score", None)
     ckpt = "best" if getattr(checkpoint, "best_model_path", "") else None
     try:
-        trainer.test(module, datamodule=datamodule, ckpt_path=ckpt)
+        trainer.test(module, datamodule=datamodule, ckpt_path=ckpt, verbose=False)
     except SIGTERMException:
         log.warning("SIGTERM during test; rerun with resume=true to test again")
         sys.exit(SIGTERM_EXIT)
@@ -657,6 +657,13 @@ def _run_logged(
         update_record(out_dir, status=FINISHED, best=best_value, exit_status=0, error=None)
     if isinstance(logger, ResilientMLFlowLogger):
         logger.finish()
+    test = module.results.get("test")
+    if trainer.is_global_zero and test is not None:
+        for line in headline(test["scalars"]):
+            log.info("test: %s", line)
+        log.info("every test metric (docs/metrics.md): %s; figures: the MLflow run's "
+                 "artifacts (mlflow ui), or python -m pedpnp.evaluate ckpt=%s for PNGs",
+                 out_dir / "metrics.json", out_dir / "model.ckpt")  # fmt: skip
     log.info("%s = %.4f (run %s)", cfg.optimized_metric, value, _run_id(logger))
     return value
 

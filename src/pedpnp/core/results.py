@@ -74,6 +74,40 @@ def read_curves(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
         raise ResultsError(f"{path}: cannot read curves: {err}") from err
 
 
+def _pct(v: Any) -> str:
+    return f"{100 * float(v):.2f} %" if _finite(v) else "n/a"
+
+
+def _num(v: Any, unit: str = "") -> str:
+    return f"{float(v):.2f}{unit}" if _finite(v) else "n/a"
+
+
+def _finite(v: Any) -> bool:
+    return isinstance(v, (int, float)) and math.isfinite(float(v))
+
+
+def headline(scalars: dict[str, Any]) -> list[str]:
+    """The few numbers a person reads first, from test scalars: the operating point, scene
+    occupancy (and its P_agg), motion at the final step against the stationary forecast and the
+    constant-velocity reference, detection AP; ``n/a`` where undefined or absent."""
+    g = scalars.get
+    ade_fde = "{}/{} m".format
+    return [
+        f"operating point: detections cut at {_num(g('op_threshold'))} "
+        f"(test recall {_pct(g('op_recall'))}, precision {_pct(g('op_precision'))})",
+        f"scene occupancy: Avg. mAP {_pct(g('scene_avg_map'))}, Final mAP "
+        f"{_pct(g('scene_final_map'))}, ACE {_num(g('scene_ace'), ' %')}; its P_agg Avg. mAP "
+        f"{_pct(g('agg_avg_map'))}",
+        f"motion: NLL (final step) {_num(g('motion_nll_final'))}, ADE/FDE "
+        + ade_fde(_num(g("motion_ade_argmax")), _num(g("motion_fde_argmax")))
+        + "; stationary "
+        + ade_fde(_num(g("motion_ade_stationary")), _num(g("motion_fde_stationary")))
+        + ", constant velocity (oracle) "
+        + ade_fde(_num(g("reference_cv_ade_argmax")), _num(g("reference_cv_fde_argmax"))),
+        f"detection: AP@0.5 m {_pct(g('det_ap_0.5'))}",
+    ]
+
+
 #: The folder inside a result folder where a writer stages its files (:func:`staging`).
 STAGING = ".partial"
 

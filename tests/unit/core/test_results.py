@@ -9,6 +9,7 @@ import pytest
 
 from pedpnp.core.results import (
     ResultsError,
+    headline,
     publish,
     read_bootstrap,
     staging,
@@ -62,3 +63,19 @@ def test_bootstrap_round_trip_and_a_bad_file(tmp_path: Path) -> None:
     path.write_bytes(b"not a zip")
     with pytest.raises(ResultsError, match="cannot read the bootstrap"):
         read_bootstrap(path)
+
+
+def test_headline_reads_the_numbers_a_person_looks_at_first() -> None:
+    scalars = {
+        "op_threshold": 0.6218, "op_recall": 0.701, "op_precision": 0.742,
+        "scene_avg_map": 0.1918, "scene_final_map": 0.1301, "scene_ace": 7.22, "agg_avg_map": 0.19,
+        "motion_nll_final": 5.01, "motion_ade_argmax": 1.234, "motion_fde_argmax": 2.1,
+        "motion_ade_stationary": 1.5, "motion_fde_stationary": 2.6,
+        "reference_cv_ade_argmax": float("nan"), "det_ap_0.5": 0.845,
+    }  # fmt: skip
+    text = "\n".join(headline(scalars))
+    assert "cut at 0.62 (test recall 70.10 %, precision 74.20 %)" in text
+    assert "Avg. mAP 19.18 %, Final mAP 13.01 %, ACE 7.22 %; its P_agg Avg. mAP 19.00 %" in text
+    assert "ADE/FDE 1.23/2.10 m; stationary 1.50/2.60 m" in text
+    assert "constant velocity (oracle) n/a/n/a m" in text  # NaN and absent alike
+    assert "AP@0.5 m 84.50 %" in text
