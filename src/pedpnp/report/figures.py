@@ -39,7 +39,15 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from pedpnp.core.io import atomic_write, atomic_write_text
-from pedpnp.report.evaldir import ReportError, discover, load_curves, load_metrics, metric, progress
+from pedpnp.report.evaldir import (
+    ReportError,
+    check_tree,
+    discover,
+    load_curves,
+    load_metrics,
+    metric,
+    progress,
+)
 from pedpnp.report.spec import table
 from pedpnp.viz.plots import reliability_diagram
 
@@ -275,6 +283,10 @@ def make_figures(
     """Write every group's figures and CSVs into ``out_dir``; returns the paths written."""
     found = discover(eval_dir)
     progress(f"figures: {len(found)} variants in {eval_dir}")
+    metrics = {
+        d: load_metrics(d / "metrics.json") for seeds in found.values() for d in seeds.values()
+    }
+    check_tree(metrics, found)  # one setting, each file under its own variant
     written = []
     for group in GROUPS:
         figs, csvs = build_group(group, found, step, scenarios)

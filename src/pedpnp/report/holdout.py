@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from pedpnp.core.io import atomic_write_text
-from pedpnp.report.evaldir import ReportError, load_metrics, metric, progress
+from pedpnp.report.evaldir import ReportError, check_tree, load_metrics, metric, progress
 from pedpnp.report.stats import ALPHA, compare, summarize
 
 
@@ -114,6 +114,8 @@ class Holdout:
 def build_holdout(eval_dir: Path) -> Holdout:
     """Read every fold of every experiment under ``eval_dir``."""
     found = discover_holdout(eval_dir)
+    metrics = {d: load_metrics(d / "metrics.json") for per in found.values() for d in per.values()}
+    check_tree(metrics, found)  # one horizon, step, split and scale; each file under its model
     folds = sorted({f for per in found.values() for f in per})
     values: dict[str, dict[str, dict[str, dict[str, float]]]] = {s: {} for s, _ in SOURCES}
     for exp, per in found.items():
@@ -121,7 +123,7 @@ def build_holdout(eval_dir: Path) -> Holdout:
             values[source][exp] = {}
         for fold, folder in per.items():
             path = folder / "metrics.json"
-            m = load_metrics(path)
+            m = metrics[folder]
             for source, _ in SOURCES:
                 values[source][exp][fold] = _values(m, source, path)
     return Holdout(folds, _ordered(list(found)), values)

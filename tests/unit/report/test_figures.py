@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 
 import matplotlib.pyplot as plt
 import numpy as np
@@ -134,3 +135,13 @@ def test_thin_keeps_ends_and_drops_repeats() -> None:
     np.testing.assert_array_equal(xy[[0, -1]], [[1, 0.1], [0, 1]])
     flat = figures.thin(np.array([1.0, 1.0, 1.0, 0.5]), np.array([0.2, 0.2, 0.2, 0.4]))
     np.testing.assert_array_equal(flat, [[1.0, 0.2], [0.5, 0.4]])
+
+
+def test_a_tree_of_mixed_settings_is_refused(fake_eval, tmp_path, capsys) -> None:
+    path = fake_eval.root / "stgat" / "seed0" / "metrics.json"
+    path.write_text(json.dumps({**json.loads(path.read_text()), "dt": 0.4}))
+    argv = ["--eval", str(fake_eval.root), "--out", str(tmp_path / "f")]
+    assert figures_cli.main(argv) == 2
+    err = capsys.readouterr().err
+    assert "the evaluations disagree on dt" in err and f"0.4 in {path}" in err
+    assert not (tmp_path / "f").exists()  # refused before anything is drawn

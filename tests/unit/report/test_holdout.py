@@ -88,3 +88,17 @@ def test_errors_name_the_file(tree: Path, tmp_path: Path, capsys) -> None:
     assert holdout_cli.main(["--eval", str(tree), "--out", str(tmp_path / "o")]) == 2
     assert "metrics.json is missing" in capsys.readouterr().err
     assert holdout_cli.main(["--eval", str(tmp_path / "none"), "--out", str(tmp_path)]) == 2
+
+
+def test_a_fold_of_another_model_or_horizon_is_refused(tree: Path, tmp_path: Path, capsys) -> None:
+    argv = ["--eval", str(tree), "--out", str(tmp_path / "o")]
+    path = next(tree.glob("sagnn/*/metrics.json"))
+    m = json.loads(path.read_text())
+    path.write_text(json.dumps({**m, "experiment": "fcn"}))
+    assert holdout_cli.main(argv) == 2
+    assert f"{path}: evaluated as experiment 'fcn', filed under sagnn" in capsys.readouterr().err
+    for other in tree.glob("*/*/metrics.json"):  # every fold: 12 steps
+        other.write_text(json.dumps({**json.loads(other.read_text()), "num_steps": 12}))
+    path.write_text(json.dumps({**m, "num_steps": 6}))
+    assert holdout_cli.main(argv) == 2
+    assert "the evaluations disagree on num_steps" in capsys.readouterr().err
