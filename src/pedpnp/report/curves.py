@@ -32,7 +32,7 @@ import matplotlib.pyplot as plt
 from matplotlib.figure import Figure
 
 from pedpnp.core.io import atomic_write, atomic_write_text
-from pedpnp.report.evaldir import ReportError
+from pedpnp.report.evaldir import ReportError, existing_store
 
 #: ``(panel title, [(metric key, line style)], scale)``
 PANELS: tuple[tuple[str, tuple[tuple[str, str], ...], float], ...] = (
@@ -57,7 +57,7 @@ def histories(tracking_uri: str, experiment: str) -> dict[str, dict[str, Any]]:
     each variant."""
     from pedpnp.core.mlflow_store import open_client
 
-    client = open_client(tracking_uri)
+    client = open_client(existing_store(tracking_uri))
     exp = client.get_experiment_by_name(experiment)
     if exp is None:
         names = [e.name for e in client.search_experiments()]

@@ -56,6 +56,20 @@ def discover(eval_dir: Path) -> dict[str, dict[int, Path]]:
 SHARED_META = ("split", "num_steps", "dt", "data", "scale")
 
 
+def existing_store(tracking_uri: str) -> str:
+    """``tracking_uri`` when it names a store that exists; a ``sqlite:///<file>`` whose file is
+    missing is a :class:`ReportError` (opening it would create an empty database there, and the
+    report would say only that the experiment is not in it). Servers are not checked here."""
+    if tracking_uri.startswith("sqlite:///"):
+        path = Path(tracking_uri.removeprefix("sqlite:///"))
+        if not path.is_file():
+            raise ReportError(
+                f"no MLflow store at {path} ({tracking_uri}); check --tracking-uri "
+                "(pedpnp.train writes sqlite:///<PEDPNP_MLFLOW_DIR or the checkout>/mlflow.db)"
+            )
+    return tracking_uri
+
+
 def check_tree(metrics: dict[Path, dict[str, Any]], found: dict[str, dict[int, Path]]) -> None:
     """Refuse a tree that mixes settings or files an evaluation under the wrong variant: every
     :data:`SHARED_META` field one file records must be the same in all that record it, and a

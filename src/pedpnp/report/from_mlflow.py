@@ -23,7 +23,7 @@ from typing import Any
 
 from pedpnp.core.io import atomic_write_text
 from pedpnp.core.results import SCHEMA
-from pedpnp.report.evaldir import ReportError, progress
+from pedpnp.report.evaldir import ReportError, existing_store, progress
 
 PREFIX = "test/"
 
@@ -57,7 +57,7 @@ def export(tracking_uri: str, experiment: str, out: Path, latest: bool = False) 
     """Write the tree; returns the ``metrics.json`` paths written."""
     from pedpnp.core.mlflow_store import open_client
 
-    client = open_client(tracking_uri)
+    client = open_client(existing_store(tracking_uri))
     exp = client.get_experiment_by_name(experiment)
     if exp is None:
         names = [e.name for e in client.search_experiments()]

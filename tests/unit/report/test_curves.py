@@ -48,5 +48,13 @@ def test_curves_read_every_variant_and_write_csv_and_png(tmp_path: Path) -> None
 
 def test_missing_experiment_is_one_clear_error(tmp_path: Path) -> None:
     uri = f"sqlite:///{tmp_path}/mlflow.db"
+    mlflow.MlflowClient(tracking_uri=uri).search_experiments()  # the store exists
     with pytest.raises(curves.ReportError, match="no experiment 'nope'"):
         curves.histories(uri, "nope")
+
+
+def test_a_mistyped_store_is_refused_not_created(tmp_path: Path) -> None:
+    uri = f"sqlite:///{tmp_path}/mlfow.db"
+    with pytest.raises(curves.ReportError, match=r"no MLflow store at .*mlfow\.db"):
+        curves.histories(uri, "curves")
+    assert not (tmp_path / "mlfow.db").exists()
