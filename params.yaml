@@ -3,8 +3,9 @@
 #
 # scale: a conf/scale option. `cpu` trains each run for `epochs` on a 2-core CPU; `smoke` is the
 # same pipeline in minutes (the test suite runs it with two experiments and two seeds).
-# The default (40 runs of 1 epoch, 80 optimiser steps each) is sized for 2 CPU cores (wall time:
-# docs/results.md); raise `epochs` for better-trained rows.
+# The default is 40 runs of 1 epoch, 80 optimiser steps each; on 2 CPU cores it takes more than
+# 2.5 h (measured stage times: docs/results/pipeline-simtown-cpu-1ep); raise `epochs` for
+# better-trained rows.
 scale: cpu
 epochs: 1
 # Scheduled sampling (curriculum=paper, every row but sagnn_no_ss): the ground-truth share is fitted
