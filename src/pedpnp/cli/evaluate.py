@@ -11,7 +11,7 @@ Runs the test split through :class:`~pedpnp.training.module.PnPModule`'s evaluat
   ``bootstrap.replicates`` resamples of the test scenes drawn with ``bootstrap.seed``
   (:mod:`pedpnp.metrics.bootstrap`; ``bootstrap.replicates=0``: not written). The tables' 95 %
   intervals over test scenes come from it;
-* ``figures/``: ``pr_scene.png and ``pr_agg.png`` (precision-recall per future step of the scene
+* ``figures/``: ``pr_scene.png`` and ``pr_agg.png`` (precision-recall per future step of the scene
   occupancy and of the aggregated actor forecasts), ``reliability.png``,
   ``recall_vs_threshold.png`` and ``bev_00.png`` ... (qualitative BEV panels, see
   :func:`pedpnp.viz.plots.bev_panel`).

@@ -184,9 +184,9 @@ def read_bootstrap(path: str | os.PathLike[str]) -> dict[str, Any]:
                 "scenes": [str(s) for s in z["scenes"]],
                 "seed": int(z["seed"]),
             }
+    except ResultsError:
+        raise
     except (OSError, ValueError, KeyError) as err:
-        if isinstance(err, ResultsError):
-            raise
         raise ResultsError(f"{path}: cannot read the bootstrap: {err}") from err
 
 

@@ -111,6 +111,13 @@ class StepSeeds(L.Callback):
         seed_all(step_seed(self.seed, "test", 0, batch_idx, trainer.global_rank))
 
 
+def _save_full_state(trainer: L.Trainer, path: Path) -> None:
+    """Write a resumable checkpoint (weights, optimiser, loops, callbacks) to ``path``. This is a
+    write, not a read (reads go through :func:`pedpnp.core.checkpoint_file.load_checkpoint`);
+    naming the full state keeps Lightning from logging that it defaulted to it at every save."""
+    trainer.save_checkpoint(path, weights_only=False)
+
+
 class ResumeCheckpoint(L.Callback):
     """``dirpath/last.ckpt`` every ``every_n_steps`` optimiser steps (0: never) and on SIGTERM;
     ``dirpath/nonfinite-step<k>.ckpt`` when a :class:`NonFiniteLossError` stops the run."""
@@ -140,9 +147,7 @@ class ResumeCheckpoint(L.Callback):
         if (trainer.received_sigterm or due) and step != self._saved_at:
             self._pending = _unlogged_step_metrics(trainer)
             try:
-                trainer.save_checkpoint(
-                    self.last_path, weights_only=False
-                )  # weights, optimiser, loops
+                _save_full_state(trainer, self.last_path)
             finally:
                 self._pending = None
             self._saved_at = step
@@ -172,7 +177,7 @@ class ResumeCheckpoint(L.Callback):
     def on_exception(self, trainer: L.Trainer, pl_module: Any, exception: BaseException) -> None:
         if isinstance(exception, NonFiniteLossError):
             path = self.dirpath / f"nonfinite-step{exception.global_step}.ckpt"
-            trainer.save_checkpoint(path, weights_only=False)
+            _save_full_state(trainer, path)
             log.error(
                 "%s (before global step %d) saved to %s",
                 "last good state" if exception.weights_ok else "state",
