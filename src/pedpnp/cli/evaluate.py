@@ -281,10 +281,9 @@ def log_to_mlflow(cfg: DictConfig, run_id: str | None, out_dir: Path, scalars: d
     return run_id
 
 
-def evaluate(cfg: DictConfig) -> dict[str, Any]:
-    """Evaluate ``cfg.ckpt`` on the test split; returns the ``metrics.json`` content."""
-    out_dir = Path(cfg.out_dir) if cfg.out_dir else Path(HydraConfig.get().runtime.output_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+def load_for_evaluation(cfg: DictConfig) -> tuple[PnPModule, Any, Path, str | None]:
+    """``(module, datamodule, checkpoint file, run id or None)`` for ``cfg.ckpt``: the network as
+    trained (its seed and operating point), the data as ``cfg.data`` says, checked to fit."""
     with tempfile.TemporaryDirectory() as tmp:
         ckpt_path, run_id, train_cfg = resolve_checkpoint(cfg, Path(tmp))
         data, hparams = current_checkpoint(ckpt_path, train_cfg)
@@ -298,6 +297,14 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
     if hasattr(datamodule, "seed"):  # as pedpnp.train built it
         datamodule.seed = module.seed
     check_fits(module, datamodule)
+    return module, datamodule, ckpt_path, run_id
+
+
+def evaluate(cfg: DictConfig) -> dict[str, Any]:
+    """Evaluate ``cfg.ckpt`` on the test split; returns the ``metrics.json`` content."""
+    out_dir = Path(cfg.out_dir) if cfg.out_dir else Path(HydraConfig.get().runtime.output_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    module, datamodule, ckpt_path, run_id = load_for_evaluation(cfg)
     needs_op = module.op_missing and module.operating_point == "recall"
     panels = FigureLogger(every_n_epochs=-1, num_panels=int(cfg.num_panels), test=True)
     replicates = int(cfg.bootstrap.replicates)

@@ -59,11 +59,14 @@ def build_module(spec: Spec, **kwargs: Any) -> nn.Module:
 class Prediction:
     """One batch through :class:`PnPNet`: ``detections_all`` every decoded detection (what
     detection AP and the operating point are scored on), ``detections`` those at the operating
-    point (the head's input), ``output`` the head's forecasts for ``detections``."""
+    point (the head's input), ``output`` the head's forecasts for ``detections``, ``logits`` the
+    detection header's score logits ``(B, Hs, Ws)`` before decoding (what the operating point
+    cuts; :mod:`pedpnp.models.evidence` reads what it drops)."""
 
     detections_all: Detections
     detections: Detections
     output: HeadOutput
+    logits: Tensor | None = None
 
 
 class PnPNet(nn.Module):
@@ -162,7 +165,7 @@ class PnPNet(nn.Module):
         scores, offsets = self.detector(context)
         det_all = self.detect(scores, offsets)
         det = self.cut(det_all, self.operating_threshold())
-        return Prediction(det_all, det, self.head(context, det.boxes, det.batch_idx))
+        return Prediction(det_all, det, self.head(context, det.boxes, det.batch_idx), scores)
 
     def predict(self, batch: Batch) -> Prediction:
         """Run a :class:`~pedpnp.data.types.Batch`; reads no ``gt_*`` field."""
