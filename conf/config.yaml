@@ -60,7 +60,7 @@ metrics:
   min_rmse_top_m: 25          # M of min_rmse@M
   figures_every_n_epochs: 0   # figures to MLflow every N val epochs; 0: last epoch only; -1: never
   num_panels: 2               # qualitative BEV frames per figure set
-  dt: ${grid.dt}              # seconds per future step (figure labels)
+  dt: ${data.spec.dt}         # seconds per future step: the data's frame spec (metrics.json, figures)
   coverage_threshold: 0.5     # missed-pedestrian coverage: a true cell counts at >= this probability
   max_recall_min_prob: 0.01   # scene/agg_max_recall: an occupied cell counts at >= this probability
   # the occupancy target's disc radius (m): the missed-pedestrian AP rasterises the missed truths

@@ -15,13 +15,11 @@ paired sd detects with 80 % power at α = 0.05 (noncentral t).
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 
 import numpy as np
-from scipy import optimize, stats
 
-from pedpnp.report.stats import holm
+from pedpnp.report.stats import holm, paired_difference
 
 HERE = Path(__file__).resolve().parent
 MODELS = ("sagnn", "multipath")
@@ -42,31 +40,6 @@ def load(model: str, grad: str) -> dict[int, dict]:
     return out
 
 
-def mdd80(sd: float, n: int) -> float:
-    """The paired mean difference detected with 80 % power (two-sided α = 0.05) at ``n`` pairs."""
-    if n < 2 or not sd > 0:
-        return math.nan
-    df, crit = n - 1, stats.t.ppf(0.975, n - 1)
-
-    def power(delta: float) -> float:
-        nc = delta / (sd / math.sqrt(n))
-        lower = stats.nct.cdf(-crit, df, nc)  # the far tail: < 1e-3 here, NaN in scipy at times
-        return stats.nct.sf(crit, df, nc) + (0.0 if math.isnan(lower) else lower) - 0.8
-
-    se = sd / math.sqrt(n)
-    return float(optimize.brentq(power, 1e-9 * se, 30 * se))  # nc from ~0 to 30
-
-
-def paired(x: list[float], y: list[float]) -> dict[str, float]:
-    d = np.array(x) - np.array(y)
-    n = d.size
-    sd = float(d.std(ddof=1)) if n > 1 else math.nan
-    half = stats.t.ppf(0.975, n - 1) * sd / math.sqrt(n) if n > 1 else math.nan
-    p = float(stats.ttest_rel(x, y).pvalue) if n > 1 and sd > 0 else math.nan
-    return {"n": n, "mean": float(d.mean()), "lo": d.mean() - half, "hi": d.mean() + half,
-            "p": p, "mdd80": mdd80(sd, n)}  # fmt: skip
-
-
 def main() -> None:
     arms = {(m, g): load(m, g) for m in MODELS for g in ("true", "false")}
     rows = []  # (endpoint, group, true values, false values)
@@ -80,7 +53,7 @@ def main() -> None:
             pooled_t += t
             pooled_f += f
         rows.append((label, "pooled", pooled_t, pooled_f))
-    tests = [paired(t, f) for _, _, t, f in rows]
+    tests = [paired_difference(t, f) for _, _, t, f in rows]
     adjusted = holm([r["p"] for r in tests])
     lines = [
         "| endpoint | model | n | true: mean ± sd | false: mean ± sd | Δ true − false [95 % CI] "
@@ -95,7 +68,9 @@ def main() -> None:
         )
     lines += ["", "Within SA-GNN runs, scene − P_agg Avg. mAP (points), per seed:", ""]
     for g in ("true", "false"):
-        per = {s: 100 * (v["scene_avg_map"] - v["agg_avg_map"]) for s, v in arms["sagnn", g].items()}
+        per = {
+            s: 100 * (v["scene_avg_map"] - v["agg_avg_map"]) for s, v in arms["sagnn", g].items()
+        }
         cells = ", ".join(f"seed {s}: {d:+.2f}" for s, d in sorted(per.items()))
         lines.append(f"- `scene_grad_to_actors={g}`: {cells}")
     (HERE / "table.md").write_text("\n".join(lines) + "\n")

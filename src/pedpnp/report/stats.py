@@ -26,7 +26,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import stats
+from scipy import optimize, stats
 
 ALPHA = 0.05
 
@@ -171,3 +171,31 @@ def compare(row: dict[int, float], reference: dict[int, float]) -> Comparison:
             "Welch t", len(a) + len(b), delta, float(res.statistic), float(res.pvalue)
         )
     return Comparison("n/a: one seed", len(a) + len(b), delta, math.nan, math.nan)
+
+
+def mdd80(sd: float, n: int) -> float:
+    """The paired mean difference a two-sided paired t-test (α = 0.05) of ``n`` pairs with paired
+    sd ``sd`` detects with 80 % power (noncentral t); NaN when ``n < 2`` or ``sd`` is not > 0."""
+    if n < 2 or not sd > 0:
+        return math.nan
+    df, crit = n - 1, stats.t.ppf(0.975, n - 1)
+
+    def power(delta: float) -> float:
+        nc = delta / (sd / math.sqrt(n))
+        lower = stats.nct.cdf(-crit, df, nc)  # the far tail: < 1e-3 here, NaN in scipy at times
+        return stats.nct.sf(crit, df, nc) + (0.0 if math.isnan(lower) else lower) - 0.8
+
+    se = sd / math.sqrt(n)
+    return float(optimize.brentq(power, 1e-9 * se, 30 * se))  # nc from ~0 to 30
+
+
+def paired_difference(x: list[float], y: list[float]) -> dict[str, float]:
+    """``x - y`` paired: ``n``, ``mean``, its 95 % t interval ``lo``/``hi``, the paired t-test's
+    two-sided ``p`` (NaN below two pairs or without variation) and :func:`mdd80`."""
+    d = np.array(x, dtype=float) - np.array(y, dtype=float)
+    n = d.size
+    sd = float(d.std(ddof=1)) if n > 1 else math.nan
+    half = stats.t.ppf(0.975, n - 1) * sd / math.sqrt(n) if n > 1 else math.nan
+    p = float(stats.ttest_rel(x, y).pvalue) if n > 1 and sd > 0 else math.nan
+    return {"n": n, "mean": float(d.mean()), "lo": d.mean() - half, "hi": d.mean() + half,
+            "p": p, "mdd80": mdd80(sd, n)}  # fmt: skip

@@ -85,3 +85,33 @@ def test_bootstrap_interval_averages_seeds_draw_by_draw() -> None:
     a[:10] = np.nan  # 10 % undefined: below the 95 % needed, no interval
     assert stats_mod.bootstrap_interval({0: a, 1: b}).format() == ""
     assert stats_mod.bootstrap_interval({}).draws == 0
+
+
+def test_paired_difference_matches_scipy_and_its_t_interval() -> None:
+    from scipy import stats as sps
+
+    from pedpnp.report.stats import paired_difference
+
+    x, y = [1.0, 2.5, 3.0, 4.2], [0.5, 2.0, 3.3, 3.0]
+    r = paired_difference(x, y)
+    d = np.array(x) - np.array(y)
+    assert r["n"] == 4 and r["mean"] == pytest.approx(d.mean())
+    assert r["p"] == pytest.approx(sps.ttest_rel(x, y).pvalue)
+    lo, hi = sps.t.interval(0.95, 3, loc=d.mean(), scale=sps.sem(d))
+    assert (r["lo"], r["hi"]) == pytest.approx((lo, hi))
+    assert math.isnan(paired_difference([1.0], [0.0])["p"])
+
+
+def test_mdd80_is_the_effect_a_simulated_paired_t_test_detects_80_percent_of_the_time() -> None:
+    from scipy import stats as sps
+
+    from pedpnp.report.stats import mdd80
+
+    n, sd = 5, 1.0
+    delta = mdd80(sd, n)
+    rng = np.random.default_rng(0)
+    d = rng.normal(delta, sd, size=(40000, n))
+    t = d.mean(1) / (d.std(1, ddof=1) / math.sqrt(n))
+    power = float((np.abs(t) > sps.t.ppf(0.975, n - 1)).mean())
+    assert power == pytest.approx(0.8, abs=0.01)
+    assert math.isnan(mdd80(1.0, 1)) and math.isnan(mdd80(0.0, 5))

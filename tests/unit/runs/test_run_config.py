@@ -63,3 +63,12 @@ def test_blocks_are_typed_by_the_schema(tmp_path: Path, what: str) -> None:
     cls = schema.BLOCKS[what]
     assert set(node) == {f.name for f in cls.__dataclass_fields__.values()}
     cls(**OmegaConf.to_container(node, resolve=True))  # the shipped values pass the ranges
+
+
+@pytest.mark.parametrize(("data", "dt"), [("simtown", 0.5), ("ucy", 0.4), ("nuscenes", 0.5)])
+def test_the_metrics_step_length_is_the_datas_frame_spec(data: str, dt: float) -> None:
+    """metrics.json's dt, the figures' time axis and the MLflow param come from data.spec.dt:
+    UCY's 0.4 s annotation step, not the scale's 0.5 s."""
+    cfg = compose_config("scale=cpu", f"data={data}")
+    assert cfg.metrics.dt == cfg.data.spec.dt == pytest.approx(dt)
+    assert compose_config("scale=cpu", f"data={data}", "data.spec.dt=0.3").metrics.dt == 0.3
