@@ -1,5 +1,6 @@
 # The paper's tables and figures from nothing: `dvc repro` (params in params.yaml).
 # simulate -> train (experiment x seed) -> evaluate (experiment x seed) -> tables, figures.
+# A train stage fits only (test=false); its evaluate stage tests the checkpoint, once.
 # `train_more` / `evaluate_more` are the same stages over `more_experiments` x `more_seeds`.
 stages:
   simulate:  # data=nuscenes reads your copy: set PEDPNP_NUSCENES_ROOT (README, nuScenes)
@@ -25,7 +26,7 @@ stages:
       trainer.max_epochs=${epochs} curriculum.fit_fraction=${ss_fit_fraction}
       data.cache_dir=data/${data}-${scale}
       experiment_name=pipeline-${data}-${scale} hydra.run.dir=runs/${item.experiment}/seed${item.seed}
-      resume=auto
+      resume=auto test=false
     deps:
       - data/${data}-${scale}
       - src/pedpnp

@@ -29,6 +29,10 @@ experiment_name: pedpnp
 resume: false
 ckpt_every_n_steps: 50
 nan_policy: stop
+# Test the best checkpoint after fit (metrics.json beside model.ckpt, the run's test metrics).
+# false: fit only; `python -m pedpnp.evaluate ckpt=<out>/model.ckpt` tests it (DVC's train stage:
+# its evaluate stage does, so each checkpoint is tested once).
+test: true
 # What `train` returns (for sweepers) and what ModelCheckpoint keeps the best of.
 optimized_metric: val/scene_avg_map
 optimized_mode: max

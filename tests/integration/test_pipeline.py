@@ -185,7 +185,9 @@ def test_dvc_repro_after_a_killed_train_stage_resumes_it(tmp_path: Path) -> None
     client = mlflow.MlflowClient(tracking_uri=f"sqlite:///{work / 'mlflow.db'}")
     exp = client.get_experiment_by_name("pipeline-simtown-smoke")
     (only,) = client.search_runs([exp.experiment_id])
-    assert only.info.status == "FINISHED" and (run / "metrics.json").is_file()
+    assert only.info.status == "FINISHED" and (run / "model.ckpt").is_file()
+    assert not (run / "metrics.json").exists()  # test=false: the evaluate stage tests it
+    assert json.loads((run / "pedpnp_run.json").read_text())["tested"] is False
     losses = client.get_metric_history(only.info.run_id, "train/loss")
     by_step: dict[int, set[float]] = {}
     for m in losses:

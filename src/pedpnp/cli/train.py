@@ -566,9 +566,13 @@ def _finished(resumed: _Resumed) -> float:
     out, record = resumed.out_dir, resumed.record or {}
     run_id = record.get("run_id") or resumed.run_id
     which = f" (MLflow run {run_id})" if run_id and record.get("tracking_uri") else ""
+    if record.get("tested", True):
+        where = f"its test metrics are in {out / 'metrics.json'}, its tested checkpoint is"
+    else:
+        where = "it was not tested (test=false), its checkpoint is"
     _say(
-        f"resume={resumed.mode}: the run in {out}{which} is finished, nothing to resume; its test "
-        f"metrics are in {out / 'metrics.json'}, its tested checkpoint is {out / 'model.ckpt'}"
+        f"resume={resumed.mode}: the run in {out}{which} is finished, nothing to resume; "
+        f"{where} {out / 'model.ckpt'}"
     )
     best = record.get("best")
     return float(best) if isinstance(best, int | float) else float("nan")
@@ -639,8 +643,10 @@ def _run_logged(
     checkpoint = trainer.checkpoint_callback
     best = getattr(checkpoint, "best_model_score", None)
     ckpt = "best" if getattr(checkpoint, "best_model_path", "") else None
+    tested = bool(cfg.get("test", True))
     try:
-        trainer.test(module, datamodule=datamodule, ckpt_path=ckpt, verbose=False)
+        if tested:
+            trainer.test(module, datamodule=datamodule, ckpt_path=ckpt, verbose=False)
     except SIGTERMException:
         log.warning("SIGTERM during test; rerun with resume=true to test again")
         sys.exit(SIGTERM_EXIT)
@@ -654,10 +660,15 @@ def _run_logged(
     if trainer.is_global_zero:
         write_outputs(out_dir, checkpoint, module, _run_id(logger))
         best_value = None if math.isnan(value) else value
-        update_record(out_dir, status=FINISHED, best=best_value, exit_status=0, error=None)
+        update_record(
+            out_dir, status=FINISHED, best=best_value, exit_status=0, error=None, tested=tested
+        )
     if isinstance(logger, ResilientMLFlowLogger):
         logger.finish()
     test = module.results.get("test")
+    if trainer.is_global_zero and not tested:
+        log.info("not tested (test=false); its checkpoint is %s: python -m pedpnp.evaluate "
+                 "ckpt=%s tests it", out_dir / "model.ckpt", out_dir / "model.ckpt")  # fmt: skip
     if trainer.is_global_zero and test is not None:
         for line in headline(test["scalars"]):
             log.info("test: %s", line)

@@ -36,7 +36,8 @@ OUT_DIR_TAG = "pedpnp.out_dir"
 RUN_RECORD = "pedpnp_run.json"
 #: Held (created exclusively, holding the owner's PID) while a process trains in the folder.
 RUN_LOCK = "pedpnp_run.lock"
-#: The run record's ``status`` once ``model.ckpt`` and ``metrics.json`` are written.
+#: The run record's ``status`` once ``model.ckpt`` and ``metrics.json`` (``test=false``: no
+#: ``metrics.json``, the record's ``tested`` is false) are written.
 FINISHED = "finished"
 #: Keys left out of the config hash: they say how to run (and where), not what is trained; a
 #: dotted key drops one key of a block.
@@ -89,11 +90,14 @@ def update_record(folder: str | os.PathLike[str], **fields: Any) -> dict[str, An
 
 
 def is_finished(folder: str | os.PathLike[str], record: dict[str, Any] | None) -> bool:
-    """Whether the run in ``folder`` was tested to the end: ``model.ckpt`` and ``metrics.json``
-    are there and the record says ``finished`` (a record written before records had a status:
+    """Whether the run in ``folder`` ran to the end: ``model.ckpt`` and ``metrics.json`` are
+    there (``metrics.json`` only if the record does not say ``tested: false``, a ``test=false``
+    run) and the record says ``finished`` (a record written before records had a status:
     ``metrics.json`` is newer than the resume checkpoint)."""
     folder = Path(folder)
     metrics, model = folder / "metrics.json", folder / "model.ckpt"
+    if record is not None and record.get("tested") is False:
+        return model.is_file() and record.get("status") == FINISHED
     if record is None or not (metrics.is_file() and model.is_file()):
         return False
     if "status" in record:

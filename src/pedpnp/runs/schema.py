@@ -59,6 +59,7 @@ class RunConfig:
     resume: bool | str
     ckpt_every_n_steps: int
     nan_policy: str
+    test: bool = True
 
     def __post_init__(self) -> None:
         if self.match_radius <= 0:

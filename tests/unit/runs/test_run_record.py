@@ -134,6 +134,17 @@ def test_is_finished_needs_the_outputs_and_a_finished_status(tmp_path: Path) -> 
     assert not is_finished(out, {"config_hash": "h"})
 
 
+def test_a_test_false_run_is_finished_without_metrics_json(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    out.mkdir()
+    record = {"config_hash": "h", "status": FINISHED, "tested": False}
+    assert not is_finished(out, record)  # no model.ckpt yet
+    (out / "model.ckpt").write_bytes(b"x")
+    assert is_finished(out, record)
+    assert not is_finished(out, {**record, "status": "running"})
+    assert not is_finished(out, {**record, "tested": True})  # a tested run needs its metrics
+
+
 # --------------------------------------------------------------------------- lock
 
 
