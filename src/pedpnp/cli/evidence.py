@@ -122,17 +122,24 @@ def _pass(
     split: str,
     metrics: EvidenceMetrics,
     grid: tuple[list[float], list[float], int, float],
-    states: SceneStates | None = None,
+    boot: EvidenceMetrics | None = None,
     progress: bool = True,
-) -> None:
+) -> SceneStates | None:
+    """One pass over ``split``: every map into ``metrics``; with ``boot`` (a few of the maps),
+    those into it too, recorded per scene for the bootstrap (returned). Keeping the bootstrap's
+    states to the maps it needs keeps its memory and time small (each map holds two ``(T, bins)``
+    histograms per scene)."""
     loader = getattr(datamodule, f"{split}_dataloader")()
     scenes = datamodule.eval_batches[split].batch_scenes
+    states = SceneStates(boot) if boot is not None else None
     with torch.no_grad():
         for i, batch in enumerate(tqdm(loader, desc=f"evidence {split}", disable=not progress)):
             maps, occupancy, missed = _maps(module, batch, *grid)
             metrics.update(maps, occupancy, missed)
-            if states is not None:
+            if boot is not None and states is not None:
+                boot.update(maps, occupancy, missed)
                 states.record(scenes[i])
+    return states
 
 
 def _interval(x: np.ndarray) -> dict[str, float]:
@@ -195,13 +202,14 @@ def run_evidence(cfg: DictConfig) -> dict[str, Any]:
         chosen[f"fused_by_{e}"] = variant_name("fused", *best[e])
         chosen[f"shifted_by_{e}"] = variant_name("shifted", *best[e])
     test = EvidenceMetrics(names, steps, grid, radius, bins)
-    states = SceneStates(test)
-    _pass(module, datamodule, "test", test, knobs, states, progress)
+    boot = EvidenceMetrics(sorted(set(chosen.values())), steps, grid, radius, bins)
+    states = _pass(module, datamodule, "test", test, knobs, boot, progress)
+    assert states is not None
     test_values = test.compute()
 
     keys = sorted({f"{chosen[k]}/{e}" for k in chosen for e in ENDPOINTS})
     draws = states.replicates(
-        lambda: test.compute(sorted(set(chosen.values()))),
+        boot.compute,
         keys,
         int(cfg.bootstrap.replicates),
         int(cfg.bootstrap.seed),

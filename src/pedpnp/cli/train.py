@@ -25,6 +25,7 @@ Ctrl-C, 143 (``SIGTERM_EXIT``) stopped by SIGTERM after saving a checkpoint. ``r
 from __future__ import annotations
 
 import contextlib
+import errno
 import logging
 import math
 import os
@@ -38,6 +39,7 @@ from typing import Any, NoReturn
 
 import hydra
 import lightning as L
+import torch
 from hydra import compose, initialize_config_dir
 from hydra.core.hydra_config import HydraConfig
 from hydra.errors import (
@@ -716,6 +718,22 @@ def _log_file() -> Path | None:
     return Path(hc.runtime.output_dir) / f"{hc.job.name}.log"
 
 
+#: What torch's CPU and CUDA allocators and oneDNN say when memory runs out.
+_OOM_TEXT = ("out of memory", "can't allocate memory", "could not create a primitive")
+
+
+def out_of_memory(err: BaseException) -> bool:
+    """Whether ``err`` is memory exhaustion: a ``MemoryError``, torch's ``OutOfMemoryError``, or a
+    ``RuntimeError`` whose text is one of the allocators' (oneDNN's "could not create a primitive"
+    is how a failed CPU allocation inside a convolution reads)."""
+    if isinstance(err, MemoryError):
+        return True
+    oom = getattr(torch, "OutOfMemoryError", ())
+    if oom and isinstance(err, oom):
+        return True
+    return isinstance(err, RuntimeError) and any(t in str(err).lower() for t in _OOM_TEXT)
+
+
 def _exit_failed(err: Exception) -> NoReturn:
     """``run failed: <type>: <message> (log: <file>)`` on stderr, one paragraph, and exit status 1
     (the traceback goes to the log file only). In a multirun (``-m``) the error is re-raised
@@ -725,10 +743,20 @@ def _exit_failed(err: Exception) -> NoReturn:
     where = _log_file()
     line = f"run failed: {type(cause).__name__}: {text} (log: {where or 'none'})"
     if isinstance(cause, OSError) and cause.errno in DISK_FULL_ERRNOS:
+        what, fix = "disk full", "free space there"
+        if cause.errno == errno.EFBIG:
+            what = "file too large"
+            fix = "raise the file-size limit (ulimit -f) or write to a file system that allows it"
         line = (
-            f"run failed: disk full: {text}; the checkpoints written before it are complete "
-            "(writes are atomic): free space there, then run the same command plus resume=true "
+            f"run failed: {what}: {text}; the checkpoints written before it are complete "
+            f"(writes are atomic): {fix}, then run the same command plus resume=true "
             f"(log: {where or 'none'})"
+        )
+    elif out_of_memory(cause):
+        line = (
+            f"run failed: out of memory: {type(cause).__name__}: {text}; lower data.batch_size "
+            "or the model's size (scale=, the backbone/model widths), or free memory, then run "
+            f"the same command plus resume=true (log: {where or 'none'})"
         )
     record = log.makeRecord(log.name, logging.ERROR, __file__, 0, line, (), sys.exc_info())
     for handler in logging.getLogger().handlers:

@@ -9,6 +9,8 @@ import json
 import math
 import os
 import shutil
+import zipfile
+import zlib
 from pathlib import Path
 from typing import Any
 
@@ -65,13 +67,18 @@ def write_curves(path: str | os.PathLike[str], curves: dict[str, dict[str, Any]]
     atomic_write(path, lambda tmp: np.savez_compressed(tmp, **arrays))
 
 
+#: What ``np.load`` of a truncated, bit-flipped or foreign ``.npz`` raises: the zip reader's
+#: errors (a bad CRC, a cut central directory), zlib's, a short read, a missing or pickled member.
+_UNREADABLE = (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, zlib.error)
+
+
 def read_curves(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
     """``curves.npz`` as ``{"scene.precision": (T, nb), ...}``."""
     try:
-        with np.load(path) as z:
+        with np.load(path, allow_pickle=False) as z:
             return {k: z[k] for k in z.files}
-    except (OSError, ValueError) as err:
-        raise ResultsError(f"{path}: cannot read curves: {err}") from err
+    except _UNREADABLE as err:
+        raise ResultsError(f"{path}: cannot read curves: {type(err).__name__}: {err}") from err
 
 
 def _pct(v: Any) -> str:
@@ -186,8 +193,10 @@ def read_bootstrap(path: str | os.PathLike[str]) -> dict[str, Any]:
             }
     except ResultsError:
         raise
-    except (OSError, ValueError, KeyError) as err:
-        raise ResultsError(f"{path}: cannot read the bootstrap: {err}") from err
+    except _UNREADABLE as err:
+        raise ResultsError(
+            f"{path}: cannot read the bootstrap: {type(err).__name__}: {err}"
+        ) from err
 
 
 def _numpy(value: Any) -> np.ndarray:

@@ -247,8 +247,9 @@ class AtomicCheckpointIO(TorchCheckpointIO):
 
 #: Free bytes below which a failed write counts as a full disk (:func:`disk_full_error`).
 DISK_FULL_BYTES = 1 << 20
-#: The ``OSError`` numbers of a full disk or quota (``pedpnp.train`` says "disk full" for them).
-DISK_FULL_ERRNOS = (errno.ENOSPC, errno.EDQUOT)
+#: The ``OSError`` numbers of a full disk, a quota or a file-size limit (``EFBIG``: ``ulimit -f``
+#: or the file system's largest file); ``pedpnp.train`` says "disk full" / "file too large".
+DISK_FULL_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
 
 
 def disk_full_error(err: BaseException, tmp: Path, path: str | os.PathLike[str]) -> BaseException:

@@ -117,3 +117,78 @@ def test_evidence_table_rows_and_intervals() -> None:
     assert text.count("\n| ") == 6  # header + 6 rows, the first after the title line
     assert "+1.00 [+0.50, +1.50]" in text and "speed 1.4 m/s, weight 2" in text
     assert "40 scenes" in text and "200 paired resamples" in text
+
+
+class _Scenes:
+    def __init__(self, n: int) -> None:
+        self.batch_scenes = list(range(n))
+
+
+class _FakeData:
+    """Two validation and three test 'scenes' of one hand-made batch each."""
+
+    def __init__(self) -> None:
+        self.spec = OmegaConf.create({"dt": 0.5})
+        self.batches = {"val": [make_batch(seed=s) for s in (1, 2)],
+                        "test": [make_batch(seed=s) for s in (3, 4, 5)]}  # fmt: skip
+        self.eval_batches = {k: _Scenes(len(v)) for k, v in self.batches.items()}
+
+    def setup(self, stage: str) -> None:
+        pass
+
+    def val_dataloader(self):
+        return list(self.batches["val"])
+
+    def test_dataloader(self):
+        return list(self.batches["test"])
+
+
+def test_run_evidence_chooses_on_val_scores_on_test_and_writes_both_files(
+    module_and_batch, tmp_path, monkeypatch
+) -> None:
+    import json
+
+    import pedpnp.cli.evidence as ev
+
+    module, _ = module_and_batch
+    data = _FakeData()
+    monkeypatch.setattr(ev, "load_for_evaluation", lambda cfg: (module, data, "x.ckpt", None))
+    cfg = OmegaConf.create({
+        "ckpt": "x.ckpt", "out_dir": str(tmp_path),
+        "evidence": {"speeds": [0.0, 1.0], "weights": [0.5, 2.0], "shift_m": 3.2},
+        "bootstrap": {"replicates": 20, "seed": 0},
+        "trainer": {"enable_progress_bar": False},
+    })  # fmt: skip
+    result = ev.run_evidence(cfg)
+    saved = json.loads((tmp_path / "evidence.json").read_text())
+    assert saved == json.loads(json.dumps(result))
+    assert (tmp_path / "evidence.md").read_text() == ev.evidence_table(saved)
+    val = saved["val"]
+    for e in ("missed_ap", "avg_map"):
+        sel = saved["selected_on_val"][e]
+        best = max(
+            (val[f"{variant_name('fused', s, w)}/{e}"] for s in (0.0, 1.0) for w in (0.5, 2.0)),
+        )
+        assert val[f"{variant_name('fused', sel['speed_m_s'], sel['weight'])}/{e}"] == best
+        # the test number of the chosen map is the grid's own test number
+        name = saved["maps"][f"fused_by_{e}"]
+        assert saved["test"][f"fused_by_{e}"][e] == saved["test_grid"][f"{name}/{e}"]
+    assert saved["bootstrap"] == {"replicates": 20, "seed": 0, "scenes": 3}
+    assert saved["shift_m"] == pytest.approx(3.2)  # 2 cells of the 1.6 m scene grid
+    d = saved["test_differences"]["scene-agg/avg_map"]
+    assert d["lo"] <= d["mean"] <= d["hi"]
+
+
+def test_run_evidence_refuses_a_checkpoint_without_an_operating_point(
+    module_and_batch, tmp_path, monkeypatch
+) -> None:
+    import pedpnp.cli.evidence as ev
+
+    module, _ = module_and_batch
+    module.net.op_threshold.fill_(float("nan"))
+    monkeypatch.setattr(ev, "load_for_evaluation", lambda cfg: (module, _FakeData(), "x", None))
+    cfg = OmegaConf.create({"ckpt": "x", "out_dir": str(tmp_path),
+                            "evidence": {"speeds": [1.0], "weights": [1.0], "shift_m": 8}})  # fmt: skip
+    with pytest.raises(EvaluateConfigError, match="operating point"):
+        ev.run_evidence(cfg)
+    assert not (tmp_path / "evidence.json").exists()

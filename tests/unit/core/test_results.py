@@ -12,8 +12,10 @@ from pedpnp.core.results import (
     headline,
     publish,
     read_bootstrap,
+    read_curves,
     staging,
     write_bootstrap,
+    write_curves,
 )
 
 
@@ -79,3 +81,28 @@ def test_headline_reads_the_numbers_a_person_looks_at_first() -> None:
     assert "ADE/FDE 1.23/2.10 m; stationary 1.50/2.60 m" in text
     assert "constant velocity (oracle) n/a/n/a m" in text  # NaN and absent alike
     assert "AP@0.5 m 84.50 %" in text
+
+
+def _corruptions(good: bytes) -> dict[str, bytes]:
+    """A valid .npz cut short, with its compressed data bit-flipped, empty, and not a zip."""
+    flipped = bytearray(good)
+    for i in range(60, min(len(good) - 30, 200)):  # inside the first member's deflate stream
+        flipped[i] ^= 0xFF
+    return {
+        "truncated": good[: len(good) // 2],
+        "flipped": bytes(flipped),
+        "empty": b"",
+        "text": b"not an archive\n",
+    }
+
+
+@pytest.mark.parametrize("kind", ["truncated", "flipped", "empty", "text"])
+def test_a_broken_curves_or_bootstrap_file_is_one_results_error(tmp_path: Path, kind: str) -> None:
+    rng = np.random.default_rng(0)
+    write_curves(tmp_path / "c.npz", {"scene": {"precision": rng.random((6, 500))}})
+    write_bootstrap(tmp_path / "b.npz", ["k"], rng.random((50, 1)), ["s0"], 0)
+    for name, read in (("c.npz", read_curves), ("b.npz", read_bootstrap)):
+        bad = tmp_path / f"{kind}-{name}"
+        bad.write_bytes(_corruptions((tmp_path / name).read_bytes())[kind])
+        with pytest.raises(ResultsError, match=str(bad)):
+            read(bad)
