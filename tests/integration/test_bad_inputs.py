@@ -240,6 +240,16 @@ def _flipped_checkpoint(tmp: Path) -> None:
     flip_byte_in_tensor_data(tmp / "flip.ckpt")
 
 
+def _foreign_checkpoints(tmp: Path) -> None:
+    """Another Lightning model's checkpoint (its own hyper-parameters) and a pedpnp checkpoint
+    of before hyper-parameters were saved, with no config.yaml beside it."""
+    import torch
+
+    weights = {"state_dict": {"w": torch.zeros(4)}, "global_step": 3}
+    torch.save({**weights, "hyper_parameters": {"lr": 0.1}}, tmp / "foreign.ckpt")
+    torch.save(weights, tmp / "legacy.ckpt")
+
+
 def _empty_run_folder(tmp: Path) -> None:
     (tmp / "run").mkdir()
 
@@ -437,6 +447,8 @@ CASES: list[Case] = [
     # checkpoints that are not what they seem (third pass)
     Case("z01", "evaluate", (*E, "ckpt={tmp}/evil.ckpt"), 2, (CFG + "{tmp}/evil.ckpt: refused: its pickle needs io.open", "nothing of it was run"), setup=_unsafe_checkpoint, after=_nothing_ran),
     Case("z02", "evaluate", (*E, "ckpt={tmp}/flip.ckpt"), 4, (DATA + "{tmp}/flip.ckpt: content hash mismatch",), setup=_flipped_checkpoint),
+    Case("z06", "evaluate", (*E, "ckpt={tmp}/foreign.ckpt"), 4, (DATA + "{tmp}/foreign.ckpt: not a pedpnp checkpoint: its hyper-parameters lack actor_grid, backbone",), setup=_foreign_checkpoints),
+    Case("z07", "evaluate", (*E, "ckpt={tmp}/legacy.ckpt"), 2, (CFG + "{tmp}/legacy.ckpt is a legacy checkpoint (no hyper-parameters) and no training config.yaml was found", "allowed: the training run's config.yaml"), setup=_foreign_checkpoints),
     # paths, environment and secrets (third pass)
     Case("z03", "train", T, 2, (CFG + "PEDPNP_MLFLOW_DIR = '': set but empty; unset it or name a folder",), env={"PEDPNP_MLFLOW_DIR": ""}),
     Case("z04", "train", (*T, "logger.tracking_uri=http://ann:s3cret@localhost:5000"), 2, (CFG + "logger.tracking_uri = 'http://ann:***@localhost:5000': holds a password",), after=_no_secret),

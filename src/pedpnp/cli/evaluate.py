@@ -178,6 +178,22 @@ def resolve_checkpoint(cfg: DictConfig, work: Path) -> tuple[Path, str | None, P
     return Path(local), ckpt, train_cfg
 
 
+def missing_module_arguments(hparams: Any) -> list[str]:
+    """The arguments :class:`PnPModule` needs that ``hparams`` (a checkpoint's hyper-parameters)
+    lacks, sorted; all of them when it is no mapping."""
+    import inspect
+
+    required = [
+        name
+        for name, p in inspect.signature(PnPModule.__init__).parameters.items()
+        if name != "self"
+        and p.default is inspect.Parameter.empty
+        and p.kind is inspect.Parameter.POSITIONAL_OR_KEYWORD
+    ]
+    have = hparams.keys() if hasattr(hparams, "keys") else ()
+    return sorted(set(required) - set(have))
+
+
 def current_checkpoint(ckpt_path: Path, train_cfg: Path | None) -> tuple[bytes, dict[str, Any]]:
     """``(checkpoint bytes, hyper-parameters)`` of ``ckpt_path``, or for a legacy checkpoint of its
     upgrade made with the training run's ``train_cfg`` (see :mod:`pedpnp.training.checkpoint`).
@@ -202,11 +218,20 @@ def current_checkpoint(ckpt_path: Path, train_cfg: Path | None) -> tuple[bytes, 
     if not isinstance(checkpoint, dict) or "state_dict" not in checkpoint:
         raise DataFileError(f"{ckpt_path}: not a Lightning checkpoint (no state_dict)")
     if not is_legacy(checkpoint):
-        return data, checkpoint[HPARAMS_KEY]
+        hparams = checkpoint[HPARAMS_KEY]
+        lacking = missing_module_arguments(hparams)
+        if lacking:
+            raise DataFileError(
+                f"{ckpt_path}: not a pedpnp checkpoint: its hyper-parameters lack "
+                f"{', '.join(lacking)} (another model's or another version's); pass a checkpoint "
+                "written by pedpnp.train (<out>/model.ckpt or <out>/checkpoints/*.ckpt)"
+            )
+        return data, hparams
     if train_cfg is None:
-        raise FileNotFoundError(
-            f"evaluate: {ckpt_path} is a legacy checkpoint (no hyper-parameters) and no training "
-            "config.yaml was found beside it or one folder up to upgrade it"
+        raise EvaluateConfigError(
+            f"{ckpt_path} is a legacy checkpoint (no hyper-parameters) and no training "
+            "config.yaml was found beside it or one folder up to upgrade it; allowed: the "
+            "training run's config.yaml (or .hydra/config.yaml) beside the checkpoint"
         )
     upgraded = seal(upgrade_state(checkpoint, OmegaConf.load(train_cfg)))
     buffer = io.BytesIO()

@@ -142,7 +142,7 @@ def test_evaluate_upgrades_a_legacy_checkpoint_and_says_so(trained, tmp_path, ca
     assert hparams["seed"] == 7 and data != found.read_bytes()
     upgraded = PnPModule.load_from_checkpoint(io.BytesIO(data), weights_only=True)
     assert identical(outputs(upgraded), outputs(module))
-    with pytest.raises(FileNotFoundError, match=r"no training config\.yaml"):
+    with pytest.raises(ev.EvaluateConfigError, match=r"no training config\.yaml"):
         ev.current_checkpoint(found, None)
     assert ev.current_checkpoint(path, None) == (path.read_bytes(), dict(module.hparams))
 
