@@ -66,7 +66,7 @@ from pedpnp.core.paths import CONF_DIR
 from pedpnp.core.results import headline, write_metrics
 from pedpnp.data.cache import DataFileError
 from pedpnp.runs.config_check import ConfigError, check_config, parameters
-from pedpnp.runs.logger import OFFLINE_LOG, ResilientMLFlowLogger
+from pedpnp.runs.logger import OFFLINE_LOG, PARAM_CHARS, ResilientMLFlowLogger, param_values
 from pedpnp.runs.resume import (
     CONFIG_HASH_TAG,
     DONE,
@@ -350,7 +350,11 @@ def _record(cfg: DictConfig, logger: Any, out_dir: Path, resumed: bool) -> None:
     params = OmegaConf.to_container(cfg, resolve=True)
     params.pop("resume", None)  # MLflow refuses a param that changes within a run
     if logger is not None:
-        logger.log_hyperparams(flatten(params))
+        flat, long = param_values(flatten(params))
+        if long:
+            log.info("params over %d characters, shortened in MLflow (the whole values are in "
+                     "the run's config.yaml artifact): %s", PARAM_CHARS, ", ".join(long))  # fmt: skip
+        logger.log_hyperparams(flat)
     if rank_zero_only.rank != 0:  # DDP ranks > 0 (re-launched, or SLURM tasks) write nothing
         return
     update_record(

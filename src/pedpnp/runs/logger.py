@@ -74,6 +74,31 @@ class _Client:
         return call
 
 
+#: The longest param value Lightning's ``MLFlowLogger.log_hyperparams`` keeps (it cuts the rest
+#: without a word).
+PARAM_CHARS = 250
+#: What a shortened param value ends with: the whole value is in the run's ``config.yaml`` artifact.
+LONG_PARAM_SUFFIX = " ... (whole value: config.yaml artifact)"
+
+
+def param_values(
+    params: dict[str, Any], limit: int = PARAM_CHARS
+) -> tuple[dict[str, Any], list[str]]:
+    """``(params to log, the keys shortened)``: a value whose text is longer than ``limit`` is
+    cut to ``limit`` characters ending in :data:`LONG_PARAM_SUFFIX`, so MLflow's param says it
+    is cut and where the whole value is; the others are unchanged."""
+    out: dict[str, Any] = {}
+    long: list[str] = []
+    for key, value in params.items():
+        text = str(value)
+        if len(text) > limit:
+            out[key] = text[: limit - len(LONG_PARAM_SUFFIX)] + LONG_PARAM_SUFFIX
+            long.append(key)
+        else:
+            out[key] = value
+    return out, sorted(long)
+
+
 class ResilientMLFlowLogger(MLFlowLogger):
     """Lightning's ``MLFlowLogger`` that keeps training when the tracking store is unreachable or
     locked: the failing call is retried once, then the logger goes offline for the rest of the

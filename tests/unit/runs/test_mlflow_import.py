@@ -186,3 +186,14 @@ def test_the_command_refuses_a_missing_log_and_a_broken_store(tmp_path, capsys):
     assert err.value.code == 1
     message = capsys.readouterr().err
     assert "pedpnp-mlflow-import: error: MLflow" in message and "Traceback" not in message
+
+
+def test_long_params_are_shortened_saying_so_and_where_the_whole_value_is() -> None:
+    from pedpnp.runs.logger import LONG_PARAM_SUFFIX, PARAM_CHARS, param_values
+
+    long_value = ["x" * 20] * 30  # its str is 690 characters
+    out, long = param_values({"a": 1, "b": long_value, "c": "y" * PARAM_CHARS})
+    assert long == ["b"]
+    assert out["a"] == 1 and out["c"] == "y" * PARAM_CHARS  # at the limit: kept as it is
+    assert len(out["b"]) == PARAM_CHARS and out["b"].endswith(LONG_PARAM_SUFFIX)
+    assert str(long_value).startswith(out["b"][: -len(LONG_PARAM_SUFFIX)])
