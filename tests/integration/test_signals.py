@@ -72,3 +72,33 @@ def test_sigterm_in_evaluate_publishes_nothing(tmp_path: Path) -> None:
     assert f"SIGTERM: stopped evaluate; nothing new was published into {out}" in err
     assert "Traceback" not in err
     assert not (out / "metrics.json").exists() and not (out / "bootstrap.npz").exists()
+
+
+def test_sigterm_while_train_builds_its_cache_is_one_line_and_frees_the_folder(
+    tmp_path: Path,
+) -> None:
+    env = run_env(tmp_path)
+    run = tmp_path / "run"
+    args = [sys.executable, "-m", "pedpnp.train", *SMOKE, "data.generate_workers=1"]
+    args += ["data.splits.train=[0,40]", f"hydra.run.dir={run}"]
+    proc = subprocess.Popen(args, cwd=tmp_path, env=env, text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)  # fmt: skip
+    _wait_for(lambda: len(list((tmp_path / "cache").rglob("train/scene_*.npz"))) >= 2, proc)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 143, err[-3000:]
+    lines = [x for x in err.splitlines() if "SIGTERM" in x]
+    assert lines == [
+        "SIGTERM: stopped train while it built the data and the network; nothing was trained "
+        "and the scene files written are complete; rerun the same command"
+    ]
+    assert "Traceback" not in err
+    assert not (run / "pedpnp_run.lock").exists()  # the folder is free for the rerun
+    if (tmp_path / "mlflow.db").exists():  # the cache is built before any MLflow run exists
+        import mlflow
+
+        client = mlflow.MlflowClient(tracking_uri=f"sqlite:///{tmp_path}/mlflow.db")
+        exps = [e.experiment_id for e in client.search_experiments()]
+        assert not [r for r in client.search_runs(exps) if r.info.status == "RUNNING"]
+    for path in (tmp_path / "cache").rglob("train/scene_*.npz"):
+        assert load_scene(path)

@@ -60,6 +60,7 @@ from pedpnp.cli._errors import (
     exit_config_error,
     exit_data_error,
     report_log_errors_once,
+    stop_signals,
 )
 from pedpnp.core.io import atomic_write
 from pedpnp.core.paths import CONF_DIR
@@ -544,8 +545,20 @@ def _run_in(cfg: DictConfig, cfg_hash: str, out_dir: Path, resumed: _Resumed | N
                 log.info("resuming MLflow run %s in %s", resumed.run_id, out_dir)
             else:
                 log.info("resuming the run in %s from its folder (it has no MLflow run)", out_dir)
+        stops = (  # one sweep job is stopped by the launcher's own handling instead
+            contextlib.nullcontext()
+            if _multirun()
+            else stop_signals(
+                "train while it built the data and the network",
+                "nothing was trained and the scene files written are complete; rerun the same "
+                "command",
+            )
+        )
         try:
-            datamodule, module = _build(cfg)
+            with stops:
+                datamodule, module = _build(cfg)
+                if _local_rank_zero():  # the cache now, before an MLflow run exists (fit's own
+                    datamodule.prepare_data()  # prepare_data then finds it complete)
         except SystemExit as err:
             if err.code == 2 and resumed is None and replace is None:
                 _remove_new_folder(out_dir)
@@ -564,6 +577,12 @@ def _run_in(cfg: DictConfig, cfg_hash: str, out_dir: Path, resumed: _Resumed | N
             _end_failed_run(logger, err)
             _mark_ended(out_dir, err)
             raise
+
+
+def _local_rank_zero() -> bool:
+    """Whether this process is its node's first (Lightning runs ``prepare_data`` there only;
+    a DDP child or a SLURM task other than the first has ``LOCAL_RANK`` / ``SLURM_LOCALID`` set)."""
+    return all(os.environ.get(k, "0") == "0" for k in ("LOCAL_RANK", "SLURM_LOCALID"))
 
 
 def _finished(resumed: _Resumed) -> float:
