@@ -1,6 +1,6 @@
 # pedpnp: the composed config of `python -m pedpnp.train`. Groups: paths data model backbone loss
-# curriculum trainer callbacks logger scale (and `+experiment=<row>`, a paper-table row, and
-# `+sweep=<name>`). `scale` comes last so it sets sizes for every group; command-line overrides win
+# curriculum optim scheduler trainer callbacks logger scale (and `+experiment=<row>`, a
+# paper-table row, and `+sweep=<name>`). `scale` comes last so it sets sizes for every group; command-line overrides win
 # over all of them. The keys, types and allowed ranges of the top-level scalars and of the blocks
 # optim, detection, grid, actor_grid and metrics are pedpnp.runs.schema's dataclasses; their
 # values are set here (and by `scale`), once.
@@ -12,6 +12,8 @@ defaults:
   - backbone: pixor
   - loss: default
   - curriculum: paper
+  - optim: adam
+  - scheduler: none
   - trainer: default
   - callbacks: default
   - logger: mlflow
@@ -38,9 +40,6 @@ optimized_metric: val/scene_avg_map
 optimized_mode: max
 # Centre distance (m) for matching detections to ground truth: motion targets and motion metrics.
 match_radius: 0.5
-
-optim:
-  lr: 1.0e-3
 
 detection:
   pos_radius: 0.75      # anchor positive within this distance (m) of a detectable centroid

@@ -145,6 +145,7 @@ def check_config(cfg: DictConfig, choices: Mapping[str, Any] | None = None) -> N
     for key, cls in BLOCKS.items():
         check_block(key, cfg.get(key), cls)
     _check_groups(cfg)
+    _check_scheduler(cfg.get("scheduler"))
     if "spec" in cfg.data:
         from pedpnp.data.spec import FrameSpec
 
@@ -488,6 +489,29 @@ def _check_groups(cfg: DictConfig) -> None:
             if "_target_" not in node:
                 _fail(f"callbacks.{name}", node, "missing its _target_")
             check_target(f"callbacks.{name}", node)
+
+
+def _check_scheduler(node: DictConfig | None) -> None:
+    """``scheduler`` (``conf/scheduler/``): a known ``name`` and exactly its keys, in range."""
+    from pedpnp.runs.schema import SCHEDULER_KEYS
+
+    if node is None or "name" not in node:
+        _fail("scheduler", node, "missing its name; allowed: scheduler=" + "|".join(SCHEDULER_KEYS))
+    name = node.name
+    if name not in SCHEDULER_KEYS:
+        _fail("scheduler.name", name, "allowed: " + ", ".join(SCHEDULER_KEYS))
+    allowed = ("name", *SCHEDULER_KEYS[name])
+    for key in node:
+        if key not in allowed:
+            _fail(f"scheduler.{key}", node[key], f"unknown key of scheduler={name}; allowed: "
+                  + ", ".join(allowed))  # fmt: skip
+    for key in SCHEDULER_KEYS[name]:
+        if key not in node:
+            _fail(f"scheduler.{key}", None, f"missing; scheduler={name} needs it")
+    if name == "cosine" and not 0 <= float(node.min_lr_ratio) <= 1:
+        _fail("scheduler.min_lr_ratio", node.min_lr_ratio, "must lie in [0, 1]")
+    if name == "onecycle" and not 0 < float(node.pct_start) < 1:
+        _fail("scheduler.pct_start", node.pct_start, "must lie in (0, 1)")
 
 
 #: the keys of the ``loss`` block

@@ -81,14 +81,29 @@ class RunConfig:
         _one_of("optimized_mode", self.optimized_mode, {"min": "", "max": ""})
 
 
+#: ``optim.name`` and ``scheduler.name`` (the options of ``conf/optim/`` and ``conf/scheduler/``;
+#: :mod:`pedpnp.training.optim` builds them, a test keeps the lists equal) with each scheduler's
+#: keys.
+OPTIMIZER_NAMES = ("adam", "adamw")
+SCHEDULER_KEYS = {"none": (), "cosine": ("min_lr_ratio",), "onecycle": ("pct_start",)}
+
+
 @dataclass
 class OptimConfig:
-    """``optim``: the optimiser."""
+    """``optim`` (``conf/optim/``): the optimiser (:mod:`pedpnp.training.optim`)."""
 
+    name: str
     lr: float
+    weight_decay: float
+    betas: list[float]
 
     def __post_init__(self) -> None:
+        _one_of("optim.name", self.name, {k: "" for k in OPTIMIZER_NAMES})
         _positive("optim.", self, ("lr",))
+        if not self.weight_decay >= 0:
+            fail("optim.weight_decay", self.weight_decay, "must be >= 0")
+        if len(self.betas) != 2 or not all(0 <= b < 1 for b in self.betas):
+            fail("optim.betas", list(self.betas), "needs 2 values in [0, 1)")
 
 
 @dataclass
@@ -247,6 +262,7 @@ GROUPS = (
     "backbone",
     "loss",
     "curriculum",
+    "scheduler",
     "trainer",
     "callbacks",
     "logger",

@@ -42,6 +42,8 @@ def module_hparams(
         "loss": _plain(cfg.loss),
         "curriculum": _plain(cfg.curriculum),
         "lr": float(cfg.optim.lr),
+        "optim": {k: v for k, v in _plain(cfg.optim).items() if k != "lr"},
+        "scheduler": _plain(cfg.scheduler) if cfg.get("scheduler") is not None else None,
         "match_radius": float(cfg.match_radius),
         "metrics": _plain(cfg.metrics),
         "nan_policy": str(cfg.nan_policy),

@@ -53,6 +53,7 @@ from pedpnp.training.losses import (
     motion_nll_loss,
     scene_occupancy_loss,
 )
+from pedpnp.training.optim import make_optimizer, make_scheduler
 
 log = logging.getLogger(__name__)
 NAN_POLICIES = ("stop", "skip")
@@ -137,6 +138,8 @@ class PnPModule(L.LightningModule):
         metrics: dict[str, Any] | None = None,
         nan_policy: str = "stop",
         seed: int = 0,
+        optim: dict[str, Any] | None = None,
+        scheduler: dict[str, Any] | None = None,
     ) -> None:
         super().__init__()
         self.save_hyperparameters(logger=False)  # the run's config is logged by pedpnp.train
@@ -172,6 +175,11 @@ class PnPModule(L.LightningModule):
         self.weights = LossWeights(**_fields(loss.get("weights", {})))
         self.curriculum = Curriculum(**_fields(curriculum))
         self.lr, self.match_radius = lr, match_radius
+        #: the optimiser's other arguments (name, weight_decay, betas) and the schedule
+        #: (:mod:`pedpnp.training.optim`); a checkpoint without them: fixed-rate Adam
+        self.optim_cfg = {k: v for k, v in (optim or {}).items() if k != "lr"}
+        self.scheduler_cfg = dict(scheduler) if scheduler else None
+        make_optimizer([torch.zeros(1, requires_grad=True)], lr=lr, **self.optim_cfg)  # refuse now
         self.hn_ratio = float(loss.get("hard_negative_ratio", 3.0))
         self.num_steps = int(num_steps)
         cfg = {**METRIC_DEFAULTS, **(metrics or {})}
@@ -514,8 +522,17 @@ class PnPModule(L.LightningModule):
     def on_test_epoch_end(self) -> None:
         self._log_epoch("test")
 
-    def configure_optimizers(self) -> torch.optim.Optimizer:
-        return torch.optim.Adam(self.parameters(), lr=self.lr)
+    def configure_optimizers(self) -> Any:
+        """``optim`` over every parameter and, unless ``scheduler`` is ``none``, its schedule
+        stepped once per optimiser step over the run's ``estimated_stepping_batches``."""
+        optimizer = make_optimizer(self.parameters(), lr=self.lr, **self.optim_cfg)
+        total = 0
+        if self.scheduler_cfg and self.scheduler_cfg.get("name", "none") != "none":
+            total = int(self.trainer.estimated_stepping_batches)
+        schedule = make_scheduler(optimizer, self.scheduler_cfg, total)
+        if schedule is None:
+            return optimizer
+        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": schedule, "interval": "step"}}
 
 
 def metrics_meta(

@@ -203,14 +203,16 @@ def test_module_defaults_are_the_configs():
 
     conf = OmegaConf.load(CONF_DIR / "config.yaml")
     metrics = OmegaConf.to_container(conf.metrics)
-    metrics.pop("dt")  # ${grid.dt}: the data's
+    metrics.pop("dt")  # ${data.spec.dt}: the data's
     metrics.pop("occupancy_radius")  # ${data.occupancy_radius}: the data's
     defaults = dict(METRIC_DEFAULTS, ap_thresholds=list(METRIC_DEFAULTS["ap_thresholds"]))
     assert defaults.pop("dt") is None  # no step length known: figure labels in steps
     assert defaults.pop("occupancy_radius") is None  # the metrics' own default radius
     assert defaults == metrics
     params = inspect.signature(PnPModule).parameters
-    assert params["lr"].default == conf.optim.lr
+    adam = OmegaConf.load(CONF_DIR / "optim" / "adam.yaml")  # the default optim group
+    assert params["lr"].default == adam.lr
+    assert params["optim"].default is None and params["scheduler"].default is None  # = adam, none
     assert params["match_radius"].default == conf.match_radius
     assert params["nan_policy"].default == conf.nan_policy
     assert params["seed"].default == conf.seed

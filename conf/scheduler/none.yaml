@@ -1,0 +1,2 @@
+# A fixed learning rate: optim.lr throughout (the paper's).
+name: none
