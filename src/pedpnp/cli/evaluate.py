@@ -48,6 +48,7 @@ and one line on stderr for a bad data file (:mod:`pedpnp.cli._errors`).
 
 from __future__ import annotations
 
+import contextlib
 import io
 import logging
 import math
@@ -64,7 +65,7 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
-from pedpnp.cli._errors import data_errors_exit, exit_config_error, stop_signals
+from pedpnp.cli._errors import Stopped, data_errors_exit, exit_config_error, stop_signals
 from pedpnp.core.checkpoint_file import (
     CorruptCheckpointError,
     UnsafeCheckpointError,
@@ -298,9 +299,16 @@ def log_to_mlflow(cfg: DictConfig, run_id: str | None, out_dir: Path, scalars: d
     metrics = [
         Metric(f"eval/{k}", float(v), now, 0) for k, v in scalars.items() if math.isfinite(v)
     ]
-    for i in range(0, len(metrics), 500):
-        client.log_batch(run_id, metrics=metrics[i : i + 500])
-    client.log_artifacts(run_id, str(out_dir), "evaluation")
+    try:
+        for i in range(0, len(metrics), 500):
+            client.log_batch(run_id, metrics=metrics[i : i + 500])
+        client.log_artifacts(run_id, str(out_dir), "evaluation")
+    except BaseException as err:  # a stop signal or a store error mid-upload: not left RUNNING
+        if new_run:
+            status = "KILLED" if isinstance(err, Stopped | KeyboardInterrupt) else "FAILED"
+            with contextlib.suppress(Exception):
+                client.set_terminated(run_id, status=status)
+        raise
     if new_run:
         client.set_terminated(run_id)
     return run_id
