@@ -26,26 +26,35 @@ def _wait_for(pred, proc: subprocess.Popen, timeout: float = 120.0) -> None:
         time.sleep(0.05)
 
 
-def test_sigterm_in_simulate_leaves_complete_scenes_and_one_line(tmp_path: Path) -> None:
+def _sigterm_mid_generation(module: str, tmp_path: Path, run_dir: Path) -> tuple[list[str], str]:
+    """``python -m <module>`` at smoke scale generating 40 training scenes on one worker,
+    SIGTERM once two are written; returns ``(argv, stderr)`` after checking exit 143, no
+    traceback and that every scene file written loads."""
     env = run_env(tmp_path)
-    args = [sys.executable, "-m", "pedpnp.simulate", *SMOKE, "data.generate_workers=1"]
-    args += ["data.splits.train=[0,40]", f"hydra.run.dir={tmp_path}/sim"]
+    args = [sys.executable, "-m", module, *SMOKE, "data.generate_workers=1"]
+    args += ["data.splits.train=[0,40]", f"hydra.run.dir={run_dir}"]
     proc = subprocess.Popen(args, cwd=tmp_path, env=env, text=True,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)  # fmt: skip
     _wait_for(lambda: len(list((tmp_path / "cache").rglob("train/scene_*.npz"))) >= 2, proc)
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 143, err[-3000:]
+    assert "Traceback" not in err
+    for path in (tmp_path / "cache").rglob("train/scene_*.npz"):
+        assert load_scene(path)  # complete files only
+    return args, err
+
+
+def test_sigterm_in_simulate_leaves_complete_scenes_and_one_line(tmp_path: Path) -> None:
+    env = run_env(tmp_path)
+    args, err = _sigterm_mid_generation("pedpnp.simulate", tmp_path, tmp_path / "sim")
     lines = [x for x in err.splitlines() if "SIGTERM" in x]
     assert lines == [
         "SIGTERM: stopped simulate; the scene files written are complete; rerun the same "
         "command to generate the rest"
     ]
-    assert "Traceback" not in err
     written = sorted((tmp_path / "cache").rglob("train/scene_*.npz"))
     assert 2 <= len(written) < 40
-    for path in written:
-        assert load_scene(path)  # complete files only
     done = subprocess.run(args, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
     assert len(list((tmp_path / "cache").rglob("train/scene_*.npz"))) == 40
@@ -77,22 +86,13 @@ def test_sigterm_in_evaluate_publishes_nothing(tmp_path: Path) -> None:
 def test_sigterm_while_train_builds_its_cache_is_one_line_and_frees_the_folder(
     tmp_path: Path,
 ) -> None:
-    env = run_env(tmp_path)
     run = tmp_path / "run"
-    args = [sys.executable, "-m", "pedpnp.train", *SMOKE, "data.generate_workers=1"]
-    args += ["data.splits.train=[0,40]", f"hydra.run.dir={run}"]
-    proc = subprocess.Popen(args, cwd=tmp_path, env=env, text=True,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)  # fmt: skip
-    _wait_for(lambda: len(list((tmp_path / "cache").rglob("train/scene_*.npz"))) >= 2, proc)
-    proc.send_signal(signal.SIGTERM)
-    _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 143, err[-3000:]
+    _, err = _sigterm_mid_generation("pedpnp.train", tmp_path, run)
     lines = [x for x in err.splitlines() if "SIGTERM" in x]
     assert lines == [
         "SIGTERM: stopped train while it built the data and the network; nothing was trained "
         "and the scene files written are complete; rerun the same command"
     ]
-    assert "Traceback" not in err
     assert not (run / "pedpnp_run.lock").exists()  # the folder is free for the rerun
     if (tmp_path / "mlflow.db").exists():  # the cache is built before any MLflow run exists
         import mlflow
@@ -100,5 +100,3 @@ def test_sigterm_while_train_builds_its_cache_is_one_line_and_frees_the_folder(
         client = mlflow.MlflowClient(tracking_uri=f"sqlite:///{tmp_path}/mlflow.db")
         exps = [e.experiment_id for e in client.search_experiments()]
         assert not [r for r in client.search_runs(exps) if r.info.status == "RUNNING"]
-    for path in (tmp_path / "cache").rglob("train/scene_*.npz"):
-        assert load_scene(path)

@@ -18,9 +18,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import numpy as np
-
-from pedpnp.report.stats import holm, paired_difference
+from pedpnp.report.stats import paired_table
 
 HERE = Path(__file__).resolve().parent
 ROWS = ("fcn_coordconv", "sagnn")
@@ -57,19 +55,7 @@ def main() -> None:
             pooled_x, pooled_a = pooled_x + x, pooled_a + a
         if len(groups) > 1:
             rows.append((label, "pooled", pooled_x, pooled_a))
-    tests = [paired_difference(x, a) for _, _, x, a in rows]
-    adjusted = holm([t["p"] for t in tests])
-    lines = [
-        "| comparison (test, points) | row | n | map: mean ± sd | P_agg: mean ± sd "
-        "| Δ [95 % CI] | p | Holm p | mdd80 |",
-        "|---|---|---|---|---|---|---|---|---|",
-    ]
-    for (label, group, x, a), t, h in zip(rows, tests, adjusted, strict=True):
-        lines.append(
-            f"| {label} | {group} | {t['n']} | {np.mean(x):.2f} ± {np.std(x, ddof=1):.2f} | "
-            f"{np.mean(a):.2f} ± {np.std(a, ddof=1):.2f} | {t['mean']:+.2f} "
-            f"[{t['lo']:+.2f}, {t['hi']:+.2f}] | {t['p']:.3g} | {h:.3g} | {t['mdd80']:.2f} |"
-        )
+    lines = paired_table(rows, ("comparison (test, points)", "row", "map", "P_agg"))
     lines += ["", "Per checkpoint: Δ vs P_agg [95 % scene-bootstrap CI], and the val choice:", ""]
     for row in ROWS:
         for seed, r in sorted(runs[row].items()):

@@ -17,9 +17,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import numpy as np
-
-from pedpnp.report.stats import holm, paired_difference
+from pedpnp.report.stats import paired_table
 
 HERE = Path(__file__).resolve().parent
 MODELS = ("sagnn", "multipath")
@@ -53,19 +51,7 @@ def main() -> None:
             pooled_t += t
             pooled_f += f
         rows.append((label, "pooled", pooled_t, pooled_f))
-    tests = [paired_difference(t, f) for _, _, t, f in rows]
-    adjusted = holm([r["p"] for r in tests])
-    lines = [
-        "| endpoint | model | n | true: mean ± sd | false: mean ± sd | Δ true − false [95 % CI] "
-        "| p | Holm p | mdd80 |",
-        "|---|---|---|---|---|---|---|---|---|",
-    ]
-    for (label, group, t, f), r, h in zip(rows, tests, adjusted, strict=True):
-        lines.append(
-            f"| {label} | {group} | {r['n']} | {np.mean(t):.2f} ± {np.std(t, ddof=1):.2f} | "
-            f"{np.mean(f):.2f} ± {np.std(f, ddof=1):.2f} | {r['mean']:+.2f} "
-            f"[{r['lo']:+.2f}, {r['hi']:+.2f}] | {r['p']:.3g} | {h:.3g} | {r['mdd80']:.2f} |"
-        )
+    lines = paired_table(rows, ("endpoint", "model", "true", "false"))
     lines += ["", "Within SA-GNN runs, scene − P_agg Avg. mAP (points), per seed:", ""]
     for g in ("true", "false"):
         per = {

@@ -459,6 +459,17 @@ def _main(cfg: DictConfig) -> None:
     that does not fit the data), 4 a bad data or checkpoint file, 143 / 129 / 130 SIGTERM /
     SIGHUP / Ctrl-C (one line; ``out_dir`` keeps its earlier result set), 1 anything else (one
     paragraph; the traceback in the log file)."""
+    out = cfg.out_dir or HydraConfig.get().runtime.output_dir
+    run_checkpoint_command(
+        cfg, evaluate, "evaluate", f"nothing new was published into {out} (rerun the same command)"
+    )
+
+
+def run_checkpoint_command(cfg: DictConfig, task: Any, what: str, after: str) -> None:
+    """Run ``task(cfg)`` for a command that reads ``cfg.ckpt`` under the exit contract: a missing
+    ``ckpt``, a bad environment or tracking URI and an :class:`EvaluateConfigError` exit 2, a bad
+    file 4 (:func:`data_errors_exit`), a stop signal ``128 + signum`` with ``<SIGNAL>: stopped
+    <what>; <after>`` (:func:`stop_signals`), anything else 1 with one paragraph."""
     from pedpnp.cli.train import _exit_failed
     from pedpnp.runs.config_check import ConfigError, check_environment, check_tracking_uri
 
@@ -469,11 +480,9 @@ def _main(cfg: DictConfig) -> None:
         check_tracking_uri(cfg)
     except ConfigError as err:
         exit_config_error(str(err))
-    out = cfg.out_dir or HydraConfig.get().runtime.output_dir
-    after = f"nothing new was published into {out} (rerun the same command)"
     try:
-        with stop_signals("evaluate", after), data_errors_exit():
-            evaluate(cfg)
+        with stop_signals(what, after), data_errors_exit():
+            task(cfg)
     except EvaluateConfigError as err:
         exit_config_error(str(err))
     except Exception as err:  # unmapped failures: one paragraph, status 1

@@ -31,12 +31,16 @@ import hydra
 import numpy as np
 import torch
 from hydra.core.hydra_config import HydraConfig
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 from torch import Tensor, nn
 from tqdm.auto import tqdm
 
-from pedpnp.cli._errors import data_errors_exit, exit_config_error, stop_signals
-from pedpnp.cli.evaluate import EvaluateConfigError, load_for_evaluation, quote_ckpt_arg
+from pedpnp.cli.evaluate import (
+    EvaluateConfigError,
+    load_for_evaluation,
+    quote_ckpt_arg,
+    run_checkpoint_command,
+)
 from pedpnp.core.io import atomic_write_text
 from pedpnp.core.paths import CONF_DIR
 from pedpnp.metrics.bootstrap import SceneStates
@@ -289,19 +293,10 @@ def evidence_table(result: dict[str, Any]) -> str:
 @hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="evidence")
 def _main(cfg: DictConfig) -> None:
     """Exit statuses as ``pedpnp.evaluate``'s: 2 a config error, 4 a bad file, 128 + signal."""
-    from pedpnp.cli.train import _exit_failed
-
-    if OmegaConf.is_missing(cfg, "ckpt"):
-        exit_config_error("ckpt = ???: missing; allowed: ckpt=<checkpoint file or MLflow run id>")
     out = cfg.out_dir or HydraConfig.get().runtime.output_dir
-    after = f"nothing new was written into {out}"
-    try:
-        with stop_signals("the evidence check", after), data_errors_exit():
-            run_evidence(cfg)
-    except EvaluateConfigError as err:
-        exit_config_error(str(err))
-    except Exception as err:  # unmapped failures: one paragraph, status 1
-        _exit_failed(err)
+    run_checkpoint_command(
+        cfg, run_evidence, "the evidence check", f"nothing new was written into {out}"
+    )
 
 
 def main() -> None:

@@ -199,3 +199,27 @@ def paired_difference(x: list[float], y: list[float]) -> dict[str, float]:
     p = float(stats.ttest_rel(x, y).pvalue) if n > 1 and sd > 0 else math.nan
     return {"n": n, "mean": float(d.mean()), "lo": d.mean() - half, "hi": d.mean() + half,
             "p": p, "mdd80": mdd80(sd, n)}  # fmt: skip
+
+
+def paired_table(
+    rows: list[tuple[str, str, list[float], list[float]]], names: tuple[str, str, str, str]
+) -> list[str]:
+    """A Markdown table of paired comparisons: one line per ``(label, group, x, y)`` with n, the
+    two means ± sd, ``x - y`` with its 95 % t interval (:func:`paired_difference`), p, Holm's p
+    over every row (:func:`holm`) and ``mdd80``. ``names``: the label and group column titles
+    and what ``x`` and ``y`` are called."""
+    label, group, xn, yn = names
+    tests = [paired_difference(x, y) for _, _, x, y in rows]
+    adjusted = holm([t["p"] for t in tests])
+    lines = [
+        f"| {label} | {group} | n | {xn}: mean ± sd | {yn}: mean ± sd | Δ {xn} − {yn} [95 % CI] "
+        "| p | Holm p | mdd80 |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for (lab, grp, x, y), t, h in zip(rows, tests, adjusted, strict=True):
+        lines.append(
+            f"| {lab} | {grp} | {t['n']} | {np.mean(x):.2f} ± {np.std(x, ddof=1):.2f} | "
+            f"{np.mean(y):.2f} ± {np.std(y, ddof=1):.2f} | {t['mean']:+.2f} "
+            f"[{t['lo']:+.2f}, {t['hi']:+.2f}] | {t['p']:.3g} | {h:.3g} | {t['mdd80']:.2f} |"
+        )
+    return lines
