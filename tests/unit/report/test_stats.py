@@ -115,3 +115,18 @@ def test_mdd80_is_the_effect_a_simulated_paired_t_test_detects_80_percent_of_the
     power = float((np.abs(t) > sps.t.ppf(0.975, n - 1)).mean())
     assert power == pytest.approx(0.8, abs=0.01)
     assert math.isnan(mdd80(1.0, 1)) and math.isnan(mdd80(0.0, 5))
+
+
+def test_paired_table_holds_one_line_per_comparison_with_holm_over_all() -> None:
+    from pedpnp.report.stats import holm, paired_difference, paired_table
+
+    rows = [
+        ("a", "g1", [1.0, 2.0, 3.5], [0.5, 1.0, 3.0]),
+        ("b", "g2", [1.0, 1.1, 1.3], [1.0, 1.0, 1.0]),
+    ]
+    lines = paired_table(rows, ("what", "group", "x", "y"))
+    assert lines[0].startswith("| what | group | n | x: mean ± sd | y: mean ± sd | Δ x − y")
+    assert len(lines) == 4
+    p = [paired_difference(x, y)["p"] for *_, x, y in rows]
+    for line, h in zip(lines[2:], holm(p), strict=True):
+        assert f"| {h:.3g} |" in line
