@@ -28,12 +28,16 @@ def test_the_pipeline_tables_rebuild_from_their_eval_tree(tmp_path: Path) -> Non
         assert (out / name).read_bytes() == (PIPELINE / name).read_bytes(), name
 
 
-def test_the_scene_gradient_table_rebuilds(tmp_path: Path) -> None:
-    """``docs/results/scene-grad-cpu-3ep/compare.py`` run on a copy gives the committed table."""
-    study = RESULTS / "scene-grad-cpu-3ep"
+@pytest.mark.parametrize(
+    ("folder", "script"),
+    [("scene-grad-cpu-3ep", "compare.py"), ("evidence-cpu-1ep", "summarize.py")],
+)
+def test_a_study_table_rebuilds(tmp_path: Path, folder: str, script: str) -> None:
+    """``docs/results/<folder>/<script>`` run on a copy gives the committed ``table.md``."""
+    study = RESULTS / folder
     copy = Path(shutil.copytree(study, tmp_path / study.name))
     (copy / "table.md").unlink()
-    subprocess.run([sys.executable, str(copy / "compare.py")], check=True, capture_output=True)
+    subprocess.run([sys.executable, str(copy / script)], check=True, capture_output=True)
     assert (copy / "table.md").read_bytes() == (study / "table.md").read_bytes()
 
 

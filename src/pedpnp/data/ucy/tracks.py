@@ -16,7 +16,9 @@ compensated into the t0 ego frame. The map is empty: every channel of
 :data:`~pedpnp.data.simtown.MAP_CHANNELS` is zero, so models built for SimTown run unchanged.
 
 Labels: every track annotated at t0 whose centroid is inside the input grid; heading = direction of
-motion over the neighbouring annotations (0 if it never moves); ``gt_future[j]`` is the file's
+motion from the previous annotation to t0 (the observed past only; 0 without a previous one or
+without motion); the scene's layout (ego path, parked cars) is placed from the scene's whole window
+of annotations; ``gt_future[j]`` is the file's
 position at ``t0 + (j + 1) dt`` in the t0 ego frame, invalid where the track is not annotated.
 ``extras["behaviour"]`` carries bit 32 (``behind_parked``: the sensor-to-centroid segment crosses a
 static box), ``extras["track_id"]`` the file's pedestrian id. ``gt_velocity``: the displacement
@@ -45,8 +47,9 @@ from pedpnp.data.simtown.config import SimConfig
 from pedpnp.data.simtown.world import MAP_CHANNELS, segment_hits_boxes
 from pedpnp.data.types import B_BEHIND_PARKED, OCC_PARKED, RawFrame
 
-#: Bump when the replay's output changes (invalidates caches); v2: frames carry ``gt_velocity``.
-TRACKS_VERSION = 2
+#: Bump when the replay's output changes (invalidates caches); v2: frames carry ``gt_velocity``;
+#: v3: the heading label is the backward difference (no future annotation is read).
+TRACKS_VERSION = 3
 PED_RADIUS = 0.3
 
 
@@ -401,14 +404,10 @@ def _track_labels(
     pos, valid, n_steps = rp.pos, rp.valid, rp.n_steps
     xy0 = world_to_ego(pos[s0], e0)
     lab = np.flatnonzero(valid[s0] & rp.cfg.grid.contains(xy0))
-    # heading: from the previous to the next annotation where available
-    nxt = np.where(
-        valid[min(s0 + 1, len(pos) - 1), lab],
-        pos[min(s0 + 1, len(pos) - 1), lab].T,
-        pos[s0, lab].T,
-    ).T
+    # heading: from the previous annotation to this one (the observed past only, as SimTown's
+    # label and gt_velocity); 0 where there is no previous one or no motion
     prv = np.where(valid[max(s0 - 1, 0), lab], pos[max(s0 - 1, 0), lab].T, pos[s0, lab].T).T
-    d = nxt - prv
+    d = pos[s0, lab] - prv
     head = np.where(np.hypot(d[:, 0], d[:, 1]) > 1e-6, np.arctan2(d[:, 1], d[:, 0]), 0.0)
     steps = s0 + 1 + np.arange(n_steps)
     inb = steps < len(pos)

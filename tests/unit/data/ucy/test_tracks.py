@@ -71,3 +71,48 @@ def test_futures_are_the_files_positions_in_the_ego_frame():
     assert sum(int((f.gt_num_points >= 10).sum()) for f in frames) > 0
     again = replay_scene(pos, valid, pids, t0s[3], CFG, 0.4, seed=0)
     assert all(np.array_equal(a.points, b.points) for a, b in zip(frames, again, strict=True))
+
+
+def test_no_label_reads_a_future_annotation():
+    """Moving every annotation after t0 changes the futures and no other label: boxes (the
+    heading label included) and velocities are the same. (The scene's layout, ego pose and parked
+    cars, is placed from the whole scene window, futures included: not covered here.)"""
+    from pedpnp.data.ucy.tracks import _Replay, _track_labels, _velocity
+
+    rng = np.random.default_rng(0)
+    steps, n, s0 = 30, 12, 10
+    pos = np.cumsum(rng.normal(0.0, 0.5, (steps, n, 2)), 0)  # random walks near the origin
+    valid = np.ones((steps, n), dtype=bool)
+    moved = pos.copy()
+    moved[s0 + 1 :] += rng.normal(0.0, 2.0, moved[s0 + 1 :].shape)
+    e0 = np.array([0.5, -0.3, 0.7])
+    out = []
+    for p in (pos, moved):
+        rp = _Replay(p, valid, np.arange(n), CFG, 0.4, 1.0, 12, None, np.zeros((0, 6)), {})
+        lab, boxes, fut, _ = _track_labels(rp, s0, e0)
+        out.append((lab, boxes, fut, _velocity(rp, s0, lab, e0)))
+    (lab_a, boxes_a, fut_a, vel_a), (lab_b, boxes_b, fut_b, vel_b) = out
+    assert lab_a.size > 5
+    np.testing.assert_array_equal(lab_a, lab_b)
+    np.testing.assert_array_equal(boxes_a, boxes_b)
+    np.testing.assert_array_equal(vel_a, vel_b)
+    assert not np.array_equal(fut_a, fut_b)  # the futures did move
+
+
+def test_the_heading_label_is_the_backward_difference():
+    rows = read_tracks(ZARA1)
+    pos, valid, pids = dense_tracks(rows)
+    t0 = scene_t0s(pos.shape[0], CFG, 0.4, history=8)[3][:1]
+    (frame,) = replay_scene(pos, valid, pids, t0, CFG, 0.4, seed=0)
+    e0 = np.array(frame.meta["ego_pose_world"])
+    s0 = frame.meta["t0_step"]
+    column = {int(p): c for c, p in enumerate(pids)}
+    checked = 0
+    for i, pid in enumerate(frame.extras["track_id"]):
+        c = column[int(pid)]
+        d = pos[s0, c] - pos[s0 - 1, c]
+        if valid[s0 - 1, c] and np.hypot(*d) > 0.05:
+            want = np.arctan2(d[1], d[0]) - e0[2]
+            assert abs(np.angle(np.exp(1j * (frame.gt_boxes[i, 2] - want)))) < 1e-4
+            checked += 1
+    assert checked > 5
