@@ -194,7 +194,10 @@ def test_ctrl_c_before_training_exits_130_with_one_line(tmp_path: Path):
     )  # fmt: skip
     said = proc.stdout + proc.stderr
     assert proc.returncode == 130, said[-3000:]
-    assert "Traceback" not in said and "Ctrl-C: stopped before or after training" in said
+    assert "Traceback" not in said
+    assert (
+        "Ctrl-C: stopped train while it built the data and the network; nothing was trained" in said
+    )
 
 
 def test_a_constructor_config_error_removes_only_a_folder_made_for_it(tmp_path: Path):

@@ -373,11 +373,31 @@ def _run_id(logger: Any) -> str | None:
     return None if value is None else str(value)
 
 
+@contextlib.contextmanager
+def data_errors() -> Iterator[None]:
+    """Run the block; a bad data file (a truncated or corrupt cache file, a malformed source row,
+    a file where the cache needs a folder) exits with status 4 and one line naming it."""
+    try:
+        yield
+    except DataFileError as err:
+        exit_data_error(err)
+    except (FileExistsError, NotADirectoryError, IsADirectoryError) as err:
+        if not err.filename:  # only a path conflict in the data cache is a data error
+            raise
+        exit_data_error(
+            DataFileError(
+                f"{err.filename}: {err.strerror} (a file where the data cache needs a folder, or "
+                "the reverse); move or delete it to have it regenerated"
+            )
+        )
+
+
 def _fit(trainer: L.Trainer, module: PnPModule, datamodule: Any, ckpt_path: str | None) -> None:
     """``trainer.fit``; the known failures exit with their status (module docstring)."""
     last = _last_checkpoint(trainer)
     try:
-        trainer.fit(module, datamodule=datamodule, ckpt_path=ckpt_path)
+        with data_errors():
+            trainer.fit(module, datamodule=datamodule, ckpt_path=ckpt_path)
     except NonFiniteLossError as err:
         where = last.parent / f"nonfinite-step{err.global_step}.ckpt"
         if err.weights_ok:
@@ -389,17 +409,6 @@ def _fit(trainer: L.Trainer, module: PnPModule, datamodule: Any, ckpt_path: str 
             err,
             where,
             last,
-        )
-    except DataFileError as err:  # a truncated / corrupt cache file, a malformed source row
-        exit_data_error(err)
-    except (FileExistsError, NotADirectoryError, IsADirectoryError) as err:
-        if not err.filename:  # only a path conflict in the data cache is a data error
-            raise
-        exit_data_error(
-            DataFileError(
-                f"{err.filename}: {err.strerror} (a file where the data cache needs a folder, or "
-                "the reverse); move or delete it to have it regenerated"
-            )
         )
     except SIGTERMException:
         log.warning(
@@ -558,7 +567,8 @@ def _run_in(cfg: DictConfig, cfg_hash: str, out_dir: Path, resumed: _Resumed | N
             with stops:
                 datamodule, module = _build(cfg)
                 if _local_rank_zero():  # the cache now, before an MLflow run exists (fit's own
-                    datamodule.prepare_data()  # prepare_data then finds it complete)
+                    with data_errors():  # prepare_data then finds it complete)
+                        datamodule.prepare_data()
         except SystemExit as err:
             if err.code == 2 and resumed is None and replace is None:
                 _remove_new_folder(out_dir)
