@@ -46,7 +46,7 @@ from pedpnp.core.paths import CONF_DIR
 from pedpnp.metrics.bootstrap import SceneStates
 from pedpnp.metrics.missed import MissedOccupancyAP
 from pedpnp.metrics.occupancy import OccupancyAP
-from pedpnp.metrics.suite import match_detections
+from pedpnp.metrics.suite import missed_truths
 from pedpnp.models.evidence import fuse, step_radii, subthreshold_evidence
 from pedpnp.training.module import PnPModule
 
@@ -109,10 +109,7 @@ def _maps(
         for w in weights:
             maps[variant_name("fused", s, w)] = fuse(agg, ev, w)
             maps[variant_name("shifted", s, w)] = fuse(agg, moved, w)
-    match = match_detections(pred.detections, batch, module.match_radius)
-    matched = torch.zeros(batch.gt_boxes.shape[0], dtype=torch.bool)
-    matched[match[match >= 0]] = True
-    missed = ~matched
+    missed = missed_truths(pred.detections, batch, module.match_radius)
     return (
         maps,
         batch.occupancy,
@@ -125,11 +122,12 @@ def _pass(
     datamodule: Any,
     split: str,
     metrics: EvidenceMetrics,
-    grid: tuple[list[float], list[float], int, float],
+    knobs: tuple[list[float], list[float], int, float],
     boot: EvidenceMetrics | None = None,
     progress: bool = True,
 ) -> SceneStates | None:
-    """One pass over ``split``: every map into ``metrics``; with ``boot`` (a few of the maps),
+    """One pass over ``split`` with the grid ``knobs`` (speeds, weights, shift in cells, dt): every
+    map into ``metrics``; with ``boot`` (a few of the maps),
     those into it too, recorded per scene for the bootstrap (returned). Keeping the bootstrap's
     states to the maps it needs keeps its memory and time small (each map holds two ``(T, bins)``
     histograms per scene)."""
@@ -138,9 +136,9 @@ def _pass(
     states = SceneStates(boot) if boot is not None else None
     with torch.no_grad():
         for i, batch in enumerate(tqdm(loader, desc=f"evidence {split}", disable=not progress)):
-            maps, occupancy, missed = _maps(module, batch, *grid)
+            maps, occupancy, missed = _maps(module, batch, *knobs)
             metrics.update(maps, occupancy, missed)
-            if boot is not None and states is not None:
+            if states is not None:
                 boot.update(maps, occupancy, missed)
                 states.record(scenes[i])
     return states

@@ -759,10 +759,7 @@ def out_of_memory(err: BaseException) -> bool:
     """Whether ``err`` is memory exhaustion: a ``MemoryError``, torch's ``OutOfMemoryError``, or a
     ``RuntimeError`` whose text is one of the allocators' (oneDNN's "could not create a primitive"
     is how a failed CPU allocation inside a convolution reads)."""
-    if isinstance(err, MemoryError):
-        return True
-    oom = getattr(torch, "OutOfMemoryError", ())
-    if oom and isinstance(err, oom):
+    if isinstance(err, MemoryError | torch.OutOfMemoryError):
         return True
     return isinstance(err, RuntimeError) and any(t in str(err).lower() for t in _OOM_TEXT)
 

@@ -84,6 +84,15 @@ def match_detections(
     )
 
 
+def missed_truths(det: DetectionsLike, batch: BatchLike, radius: float) -> Tensor:
+    """``(N,)`` bool: the truths of ``batch`` that no detection of ``det`` matched within
+    ``radius`` metres (:func:`match_detections`), seen by LiDAR or not."""
+    match = match_detections(det, batch, radius)
+    matched = torch.zeros(batch.gt_boxes.shape[0], dtype=torch.bool, device=det.boxes.device)
+    matched[match[match >= 0]] = True
+    return ~matched
+
+
 class PnPMetrics(nn.Module):
     """The metrics of one evaluation split (val or test) of a PnP model: ``update`` per batch,
     ``compute`` the flat ``metrics.json`` scalars (docs/metrics.md) and the curves.
@@ -326,10 +335,7 @@ class PnPMetrics(nn.Module):
         """Undetected occupancy, missed coverage, its AP and its unoccupied-ring control on the
         truths (seen by LiDAR or not) that no detection of ``det`` matched; returns that ``(N,)``
         mask."""
-        match_all = self._match(det, batch)
-        matched = torch.zeros(batch.gt_boxes.shape[0], dtype=torch.bool, device=det.boxes.device)
-        matched[match_all[match_all >= 0]] = True
-        missed = ~matched
+        missed = missed_truths(det, batch, self.match_radius)
         future, valid = batch.gt_future[missed], batch.gt_future_valid[missed]
         frame = batch.batch_idx[missed]
         occupancy, det_xy = batch.occupancy, det.boxes[:, :2]
